@@ -1,0 +1,79 @@
+"""Small TD3 / SAC networks and replay-like batches shared by the tests."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhNormal, ValueOperator
+
+OBS_DIM = 6
+ACT_DIM = 2
+
+
+def action_spec() -> Bounded:
+    return Bounded(-torch.ones(ACT_DIM), torch.ones(ACT_DIM), (ACT_DIM,))
+
+
+class CriticNet(nn.Module):
+    """Q(s, a) as an MLP on the concatenation."""
+
+    def __init__(self, obs_dim: int = OBS_DIM, hidden: int = 32) -> None:
+        super().__init__()
+        self.mlp = MLP(in_features=obs_dim + ACT_DIM, out_features=1, num_cells=[hidden, hidden])
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([observation, action], -1))
+
+
+def make_td3_nets(obs_key: str = "observation", obs_dim: int = OBS_DIM):
+    torch.manual_seed(0)
+    body = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=ACT_DIM, num_cells=[32, 32]), nn.Tanh()
+    )
+    actor = Actor(body, in_keys=[obs_key], spec=action_spec())
+    critic = ValueOperator(CriticNet(obs_dim), in_keys=[obs_key, "action"])
+    return actor, critic
+
+
+def make_sac_nets(obs_key: str = "observation", obs_dim: int = OBS_DIM):
+    torch.manual_seed(0)
+    body = nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2 * ACT_DIM, num_cells=[32, 32]),
+        NormalParamExtractor(),
+    )
+    module = TensorDictModule(body, in_keys=[obs_key], out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec(),
+        distribution_class=TanhNormal,
+        return_log_prob=True,
+    )
+    critic = ValueOperator(CriticNet(obs_dim), in_keys=[obs_key, "action"])
+    return actor, critic
+
+
+def make_batch(batch: int = 64, obs_key: str = "observation", obs_dim: int = OBS_DIM, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            obs_key: torch.rand(batch, obs_dim, generator=g),
+            "action": torch.rand(batch, ACT_DIM, generator=g) * 2 - 1,
+            "next": {
+                obs_key: torch.rand(batch, obs_dim, generator=g),
+                "reward": torch.randn(batch, 1, generator=g),
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+        },
+        [batch],
+    )
+
+
+@pytest.fixture
+def batch() -> TensorDict:
+    return make_batch()

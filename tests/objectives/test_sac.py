@@ -1,0 +1,104 @@
+import pytest
+import torch
+from conftest import make_batch, make_sac_nets
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from torchrl_frm import FRMSACLoss
+
+SHARED = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
+
+
+def build(cls=FRMSACLoss, nets=None, seed=0, **kwargs):
+    actor, critic = nets if nets is not None else make_sac_nets()
+    torch.manual_seed(seed)
+    loss = cls(actor, critic, **kwargs)
+    loss.make_value_estimator(gamma=0.99)
+    SoftUpdate(loss, tau=0.005)
+    return loss
+
+
+def run(loss, batch, seed=5):
+    torch.manual_seed(seed)
+    td = batch.clone()
+    out = loss(td)
+    return out, td
+
+
+@pytest.mark.parametrize("frm", [dict(frm_side="none"), dict(eps=0.0), dict(eps=1e-30)])
+def test_matches_sacloss_exactly_when_perturbation_vanishes(batch, frm):
+    # eps=1e-30 runs the FRM path (PGD with rewound noise) while f + delta == f in float32:
+    # equality then also proves the final loss draws the same noise as SACLoss.
+    nets = make_sac_nets()
+    out_plain, td_plain = run(build(SACLoss, nets), batch)
+    rng_plain = torch.get_rng_state()
+    out_frm, td_frm = run(build(FRMSACLoss, nets, **frm), batch)
+    assert torch.equal(rng_plain, torch.get_rng_state())
+    for key in SHARED:
+        assert torch.equal(out_plain[key], out_frm[key]), key
+    assert torch.equal(td_plain["td_error"], td_frm["td_error"])
+
+
+def test_adversarial_losses_exceed_clean_on_average():
+    nets = make_sac_nets()
+    gaps_q, gaps_a = [], []
+    for seed in range(5):
+        out, _ = run(build(nets=nets, loss_function="l2"), make_batch(seed=seed), seed=seed)
+        gaps_q.append(out["frm_gap_qvalue"])
+        gaps_a.append(out["frm_gap_actor"])
+        assert out["frm_delta_linf_actor"] == pytest.approx(0.03)
+    assert torch.stack(gaps_q).mean() > 0 and torch.stack(gaps_a).mean() > 0
+
+
+def test_actor_objective_uses_fixed_noise_and_entropy_term(batch):
+    # With the noise fixed, the clean value PGD saw at delta = 0 equals SACLoss's actor loss
+    # (alpha * log_prob - min Q) for the same seed: frm_gap_actor = adv - that clean loss.
+    nets = make_sac_nets()
+    plain, _ = run(build(SACLoss, nets, alpha_init=3.0), batch)
+    out, _ = run(build(nets=nets, frm_side="actor", alpha_init=3.0), batch)
+    torch.testing.assert_close(out["loss_actor"] - out["frm_gap_actor"], plain["loss_actor"])
+    assert out["frm_gap_actor"] > 0
+
+
+@pytest.mark.parametrize("side", ["actor", "critic", "both"])
+def test_gradients_reach_the_right_parameters(batch, side):
+    loss = build(frm_side=side)
+    out, _ = run(loss, batch)
+    assert all(p.grad is None for p in loss.parameters())
+    out["loss_actor"].backward()
+    actor_grads = [p.grad is not None for p in loss.actor_network_params.values(True, True)]
+    critic_grads = [p.grad is not None for p in loss.qvalue_network_params.values(True, True)]
+    assert all(actor_grads) and not any(critic_grads)
+    loss.zero_grad(set_to_none=True)
+    out["loss_qvalue"].backward()
+    actor_grads = [p.grad is not None for p in loss.actor_network_params.values(True, True)]
+    critic_grads = [p.grad is not None for p in loss.qvalue_network_params.values(True, True)]
+    assert not any(actor_grads) and all(critic_grads)
+
+
+def test_kappa_zero_is_clean_sac(batch):
+    nets = make_sac_nets()
+    plain, _ = run(build(SACLoss, nets), batch)
+    out, _ = run(build(nets=nets, kappa=0.0), batch)
+    for key in ("loss_actor", "loss_qvalue"):
+        torch.testing.assert_close(out[key], plain[key])
+
+
+def test_reduction_none_shapes(batch):
+    out, _ = run(build(reduction="none", scalar_output_mode="exclude"), batch)
+    n = batch.shape[0]
+    assert out["loss_qvalue"].shape == out["frm_gap_qvalue"].shape == (n,)
+    assert out["frm_delta_linf_actor"].shape == (n,)
+
+
+def test_random_start_is_reproducible(batch):
+    nets = make_sac_nets()
+    first, _ = run(build(nets=nets, start="random"), batch)
+    second, _ = run(build(nets=nets, start="random"), batch)
+    assert torch.equal(first["loss_actor"], second["loss_actor"])
+    assert first["frm_delta_linf_qvalue"] <= 0.05
+
+
+def test_value_network_rejected():
+    actor, critic = make_sac_nets()
+    with pytest.raises(ValueError, match="v2"):
+        FRMSACLoss(actor, critic, value_network=critic)

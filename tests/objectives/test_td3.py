@@ -1,0 +1,292 @@
+import pytest
+import torch
+from conftest import ACT_DIM, OBS_DIM, action_spec, make_batch, make_td3_nets
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import Actor, ValueOperator
+from torchrl.objectives import SoftUpdate, TD3Loss
+
+from torchrl_frm import FRMTD3Loss
+
+SHARED = [
+    "loss_actor",
+    "loss_qvalue",
+    "pred_value",
+    "state_action_value_actor",
+    "next_state_value",
+    "target_value",
+]
+
+
+def build(cls=FRMTD3Loss, nets=None, seed=0, **kwargs):
+    actor, critic = nets if nets is not None else make_td3_nets()
+    torch.manual_seed(seed)  # the Q-ensemble copies are resampled at construction
+    loss = cls(actor, critic, action_spec=action_spec(), **kwargs)
+    loss.make_value_estimator(gamma=0.99)
+    SoftUpdate(loss, tau=0.005)
+    return loss
+
+
+def run(loss, batch, seed=5):
+    torch.manual_seed(seed)
+    return loss(batch.clone())
+
+
+@pytest.mark.parametrize(
+    "frm", [dict(frm_side="none"), dict(eps=0.0), dict(eps=1e-30), dict(num_steps=0)]
+)
+def test_matches_td3loss_exactly_when_perturbation_vanishes(batch, frm):
+    # eps=1e-30 runs the whole FRM path, but f + delta == f in float32.
+    nets = make_td3_nets()
+    plain, frm_loss = build(TD3Loss, nets), build(FRMTD3Loss, nets, **frm)
+    out_plain, out_frm = run(plain, batch), run(frm_loss, batch)
+    for key in SHARED:
+        assert torch.equal(out_plain[key], out_frm[key]), key
+    if frm.get("eps") == 1e-30:
+        assert "frm_gap_actor" in out_frm.keys() and "frm_gap_qvalue" in out_frm.keys()
+        assert out_frm["frm_gap_qvalue"] == 0 and out_frm["frm_gap_actor"] == 0
+    else:
+        assert not any(k.startswith("frm_") for k in out_frm.keys())
+
+
+def test_adversarial_losses_exceed_clean_on_average():
+    nets = make_td3_nets()
+    gaps_q, gaps_a = [], []
+    for seed in range(5):
+        out = run(build(nets=nets, loss_function="l2"), make_batch(seed=seed))
+        gaps_q.append(out["frm_gap_qvalue"])
+        gaps_a.append(out["frm_gap_actor"])
+        assert out["frm_delta_linf_qvalue"] == pytest.approx(0.03)
+    assert torch.stack(gaps_q).mean() > 0 and torch.stack(gaps_a).mean() > 0
+
+
+def _linear_nets(w_obs, w_act, actor_weight):
+    actor_lin = nn.Linear(OBS_DIM, ACT_DIM, bias=False)
+    actor_lin.weight.data.copy_(actor_weight)
+    actor = Actor(actor_lin, in_keys=["observation"], spec=action_spec())
+
+    class LinearQ(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(OBS_DIM + ACT_DIM, 1)
+            self.lin.weight.data.copy_(torch.cat([w_obs, w_act])[None])
+            self.lin.bias.data.fill_(0.3)
+
+        def forward(self, observation, action):
+            return self.lin(torch.cat([observation, action], -1))
+
+    return actor, ValueOperator(LinearQ(), in_keys=["observation", "action"])
+
+
+def test_linear_actor_and_critic_closed_form(batch):
+    torch.manual_seed(0)
+    w_obs, w_act = torch.randn(OBS_DIM), torch.randn(ACT_DIM)
+    W = 0.05 * torch.randn(ACT_DIM, OBS_DIM)  # small: actions stay inside the bounds
+    nets = _linear_nets(w_obs, w_act, W)
+    eps = 0.05
+    loss = build(nets=nets, num_qvalue_nets=1, loss_function="l2", eps=eps)
+    plain = build(TD3Loss, nets=nets, num_qvalue_nets=1, loss_function="l2")
+    for module in (loss, plain):  # the ensemble copy was resampled: make it linear again
+        for params in (module.qvalue_network_params, module.target_qvalue_network_params):
+            params["module", "lin", "weight"].data.copy_(torch.cat([w_obs, w_act])[None, None])
+            params["module", "lin", "bias"].data.fill_(0.3)
+    out = run(loss, batch)
+    step = min(3 * 0.01, eps)
+    # actor: -Q(f+d, W(f+d)) is linear in d with slope -(w_obs + W^T w_act)
+    slope = w_obs + W.T @ w_act
+    torch.testing.assert_close(out["frm_gap_actor"], step * slope.abs().sum(), rtol=1e-5, atol=1e-6)
+    # critic: the residual |Q - y| grows by step * ||w_obs||_1 in every sample
+    plain = run(plain, batch)
+    residual = (plain["pred_value"][0] - plain["target_value"]).abs()
+    expected = (residual + step * w_obs.abs().sum()).pow(2).mean()
+    torch.testing.assert_close(out["loss_qvalue"], expected, rtol=1e-5, atol=1e-6)
+
+
+def _grad_owners(loss, name):
+    actor = [
+        p.grad is not None and p.grad.abs().sum() > 0
+        for p in loss.actor_network_params.values(True, True)
+    ]
+    critic = [
+        p.grad is not None and p.grad.abs().sum() > 0
+        for p in loss.qvalue_network_params.values(True, True)
+    ]
+    return any(actor), any(critic)
+
+
+@pytest.mark.parametrize("side", ["actor", "critic", "both"])
+def test_gradients_reach_the_right_parameters(batch, side):
+    loss = build(frm_side=side)
+    out = run(loss, batch)
+    params = list(loss.parameters())
+    assert all(p.grad is None for p in params)  # PGD left no gradient behind
+    out["loss_actor"].backward()
+    assert _grad_owners(loss, "actor") == (True, False)
+    loss.zero_grad(set_to_none=True)
+    out["loss_qvalue"].backward()
+    assert _grad_owners(loss, "critic") == (False, True)
+
+
+def test_separate_entry_points_for_two_optimizers(batch):
+    loss = build()
+    actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
+    critic_opt = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
+    value, value_meta = loss.value_loss(batch.clone())
+    value.backward()
+    critic_opt.step()
+    actor, actor_meta = loss.actor_loss(batch.clone())
+    actor.backward()
+    actor_opt.step()
+    assert "frm_gap_qvalue" in value_meta and "frm_gap_actor" in actor_meta
+    assert value.shape == actor.shape == torch.Size([])
+
+
+def test_kappa_mixes_clean_and_adversarial(batch):
+    nets = make_td3_nets()
+    outs = {k: run(build(nets=nets, kappa=k), batch) for k in (0.0, 0.5, 1.0)}
+    plain = run(build(TD3Loss, nets), batch)
+    for key in ("loss_actor", "loss_qvalue"):
+        torch.testing.assert_close(outs[0.0][key], plain[key])
+        torch.testing.assert_close(outs[0.5][key], (outs[0.0][key] + outs[1.0][key]) / 2)
+    torch.testing.assert_close(
+        outs[1.0]["loss_qvalue"] - plain["loss_qvalue"], outs[0.5]["frm_gap_qvalue"]
+    )
+
+
+def test_eps_schedule_and_state_dict(batch):
+    loss = build(step_size=0.02)
+    loss.eps = 0.01
+    out = run(loss, batch)
+    assert out["frm_delta_linf_actor"] == pytest.approx(0.01)
+    other = build()
+    other.load_state_dict(loss.state_dict())
+    assert other.eps == 0.01
+    with pytest.raises(ValueError, match="eps"):
+        loss.eps = -1.0
+
+
+def test_reduction_none_keeps_per_sample_diagnostics(batch):
+    out = run(build(reduction="none"), batch)
+    assert out["loss_qvalue"].shape == out["frm_gap_qvalue"].shape == (batch.shape[0],)
+    assert out["frm_delta_linf_actor"].shape == (batch.shape[0],)
+
+
+def test_feature_key_inferred_and_renamable():
+    nets = make_td3_nets(obs_key="obs")
+    loss = build(nets=nets)
+    assert loss.tensor_keys.feature == "obs"
+    out = run(loss, make_batch(obs_key="obs"))
+    assert out["frm_gap_qvalue"] > 0
+
+
+def test_set_keys_reaches_value_estimator(batch):
+    loss = build()
+    loss.set_keys(reward="r")
+    assert loss.value_estimator.tensor_keys.reward == "r"
+    renamed = batch.clone()
+    renamed["next", "r"] = renamed["next"].pop("reward")
+    assert torch.isfinite(run(loss, renamed)["loss_qvalue"])
+    with pytest.raises(ValueError, match="not an accepted"):
+        loss.set_keys(observation_key="x")
+
+
+def test_ambiguous_feature_key_raises():
+    actor = Actor(nn.Linear(2 * OBS_DIM, ACT_DIM), in_keys=["a", "b"], spec=action_spec())
+
+    class Q(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(2 * OBS_DIM + ACT_DIM, 1)
+
+        def forward(self, a, b, action):
+            return self.lin(torch.cat([a, b, action], -1))
+
+    critic = ValueOperator(Q(), in_keys=["a", "b", "action"])
+    with pytest.raises(ValueError, match="feature_key"):
+        FRMTD3Loss(actor, critic, action_spec=action_spec())
+    loss = FRMTD3Loss(actor, critic, action_spec=action_spec(), feature_key="b")
+    assert loss.tensor_keys.feature == "b"
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(frm_side="left"), "frm_side"),
+        (dict(kappa=1.5), "kappa"),
+        (dict(eps=-0.1), "eps"),
+        (dict(step_size=0), "step_size"),
+        (dict(num_steps=-1), "num_steps"),
+    ],
+)
+def test_bad_settings_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        build(**kwargs)
+
+
+def test_encoder_trained_by_critic_loss_only():
+    torch.manual_seed(0)
+    encoder = TensorDictModule(nn.Linear(OBS_DIM, 4), in_keys=["observation"], out_keys=["hidden"])
+    actor = Actor(
+        nn.Sequential(nn.Linear(4, ACT_DIM), nn.Tanh()), in_keys=["hidden"], spec=action_spec()
+    )
+
+    class Q(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(4 + ACT_DIM, 1)
+
+        def forward(self, hidden, action):
+            return self.lin(torch.cat([hidden, action], -1))
+
+    critic = ValueOperator(Q(), in_keys=["hidden", "action"])
+    loss = build(nets=(actor, critic), encoder=encoder)
+    assert loss.tensor_keys.feature == "hidden"
+    assert "observation" in loss.in_keys and "hidden" not in loss.in_keys
+    batch = make_batch()
+    out = run(loss, batch)
+    enc = list(loss.encoder_network_params.values(True, True))
+    out["loss_actor"].backward()
+    assert all(p.grad is None for p in enc)
+    assert any(p.grad is not None for p in loss.actor_network_params.values(True, True))
+    out["loss_qvalue"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc)
+    assert "hidden" not in batch.keys()
+    target = [p.clone() for p in loss.target_encoder_network_params.values(True, True)]
+    with torch.no_grad():
+        for p in enc:
+            p.add_(1.0)
+    updater = SoftUpdate(loss, tau=0.5)
+    updater.step()
+    moved = [p for p in loss.target_encoder_network_params.values(True, True)]
+    assert all(not torch.equal(a, b) for a, b in zip(target, moved, strict=True))
+
+
+def test_encoder_output_must_be_read_by_both_networks():
+    encoder = TensorDictModule(nn.Linear(OBS_DIM, 4), in_keys=["observation"], out_keys=["hidden"])
+    actor, critic = make_td3_nets()
+    with pytest.raises(ValueError, match="does not read the encoder output"):
+        build(nets=(actor, critic), encoder=encoder)
+
+
+def test_keyword_tensor_call():
+    loss = build()
+    loss.select_out_keys("loss_actor", "loss_qvalue")
+    b = make_batch()
+    la, lq = loss(
+        observation=b["observation"],
+        action=b["action"],
+        next_observation=b["next", "observation"],
+        next_reward=b["next", "reward"],
+        next_done=b["next", "done"],
+        next_terminated=b["next", "terminated"],
+    )
+    assert la.shape == lq.shape == torch.Size([])
+
+
+def test_batch_dims_beyond_one():
+    loss = build()
+    b = make_batch(batch=24).reshape(4, 6)
+    assert isinstance(b, TensorDict)
+    out = run(loss, b)
+    assert torch.isfinite(out["loss_qvalue"]) and out["frm_gap_qvalue"] > 0

@@ -1,0 +1,209 @@
+"""What FRMTD3Loss and FRMSACLoss share: settings, the feature entry, the encoder, diagnostics."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor
+
+from torchrl_frm.pgd import PGDConfig, PGDResult, Start, StepRule
+
+FRMSide = Literal["none", "actor", "critic", "both"]
+_SIDES = ("none", "actor", "critic", "both")
+
+
+class RNGSnapshot:
+    """The global RNG state (CPU, and the CUDA device of ``device``) at construction.
+
+    :meth:`restore` rewinds to it, so that every PGD step and the final loss draw the same
+    reparameterisation noise, and the RNG ends where one plain loss call would leave it.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self._device = device
+        self._cpu = torch.get_rng_state()
+        self._cuda = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
+
+    def restore(self) -> None:
+        """Rewind the global RNG to the snapshot."""
+        torch.set_rng_state(self._cpu)
+        if self._cuda is not None:
+            torch.cuda.set_rng_state(self._cuda, self._device)
+
+
+def _infer_feature_key(
+    actor_network: TensorDictModule, qvalue_network: TensorDictModule, action_key: NestedKey
+) -> NestedKey:
+    shared = [
+        key for key in actor_network.in_keys if key in qvalue_network.in_keys and key != action_key
+    ]
+    if len(shared) != 1:
+        raise ValueError(
+            "Cannot infer the feature entry: the actor and the critic share the input keys "
+            f"{shared} (besides the action). Pass feature_key=... explicitly."
+        )
+    return shared[0]
+
+
+class FRMMixin:
+    """FRM settings and helpers mixed into a TorchRL actor-critic loss.
+
+    Owns: the side(s) FRM acts on, the training :class:`~torchrl_frm.pgd.PGDConfig`, the mixing
+    weight ``kappa``, the schedulable ``eps``, the optional encoder, and the diagnostics.
+    """
+
+    encoder_network: TensorDictModule | None
+
+    def _init_frm(
+        self,
+        *,
+        actor_network: TensorDictModule,
+        qvalue_network: TensorDictModule,
+        frm_side: FRMSide,
+        eps: float,
+        step_size: float,
+        num_steps: int,
+        step_rule: StepRule,
+        start: Start,
+        kappa: float,
+        encoder: TensorDictModule | None,
+        feature_key: NestedKey | None,
+    ) -> None:
+        if frm_side not in _SIDES:
+            raise ValueError(f"frm_side must be one of {_SIDES}, got {frm_side!r}.")
+        if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 <= kappa <= 1:
+            raise ValueError(f"kappa must be a number in [0, 1], got {kappa!r}.")
+        self.frm_side = frm_side
+        self.kappa = float(kappa)
+        self.pgd_config = PGDConfig(eps, step_size, num_steps, step_rule, start)
+        self._start_generators: dict[torch.device, torch.Generator] = {}
+
+        if encoder is not None:
+            if len(encoder.out_keys) != 1:
+                raise ValueError(
+                    f"the encoder must write exactly one feature entry, got {encoder.out_keys}."
+                )
+            encoded = encoder.out_keys[0]
+            if feature_key is not None and feature_key != encoded:
+                raise ValueError(
+                    f"feature_key={feature_key!r} differs from the encoder output {encoded!r}."
+                )
+            feature_key = encoded
+            for name, net in (("actor", actor_network), ("critic", qvalue_network)):
+                if feature_key not in net.in_keys:
+                    raise ValueError(
+                        f"the {name} does not read the encoder output {feature_key!r}: "
+                        f"its in_keys are {net.in_keys}."
+                    )
+            self.convert_to_functional(encoder, "encoder_network", create_target_params=True)
+        else:
+            self.encoder_network = None
+        if feature_key is None:
+            feature_key = _infer_feature_key(actor_network, qvalue_network, self.tensor_keys.action)
+        self.set_keys(feature=feature_key)
+
+    @property
+    def eps(self) -> float:
+        """The l_inf radius of the training perturbation; assign a float to schedule it."""
+        return self.pgd_config.eps
+
+    @eps.setter
+    def eps(self, value: float) -> None:
+        self.pgd_config = dataclasses.replace(self.pgd_config, eps=value)
+
+    def get_extra_state(self) -> dict:
+        """Saved in ``state_dict``: the current eps, so a resumed run keeps its schedule."""
+        return {"eps": self.eps}
+
+    def set_extra_state(self, state: dict) -> None:
+        """Restore what :meth:`get_extra_state` saved."""
+        self.eps = state["eps"]
+
+    def _side_active(self, side: Literal["actor", "critic"]) -> bool:
+        config = self.pgd_config
+        moves = config.num_steps > 0 or config.start == "random"
+        return self.frm_side in (side, "both") and config.eps > 0 and moves
+
+    def _set_in_keys(self) -> None:
+        super()._set_in_keys()
+        if getattr(self, "encoder_network", None) is None:
+            return
+        feature = self.tensor_keys.feature
+        keys = [key for key in self._in_keys if key not in (feature, ("next", feature))]
+        keys += list(self.encoder_network.in_keys)
+        keys += [("next", key) for key in self.encoder_network.in_keys]
+        self._in_keys = list(dict.fromkeys(keys))
+
+    def _encoded(self, tensordict: TensorDictBase, *, train_encoder: bool) -> TensorDictBase:
+        """Write the encoder's features of ``s`` and ``s'`` into a shallow copy of the input.
+
+        Current features keep their graph to the encoder only when ``train_encoder`` (the critic
+        loss); the actor loss sees detached features. Next-state features come from the target
+        encoder, without gradient, like the rest of the TD target.
+        """
+        if self.encoder_network is None:
+            return tensordict
+        tensordict = tensordict.clone(False)
+        params = self.encoder_network_params
+        if not train_encoder:
+            params = params.detach()
+        with params.to_module(self.encoder_network, preserve_module_state=False):
+            self.encoder_network(tensordict)
+        next_td = tensordict.get("next").copy()
+        with (
+            torch.no_grad(),
+            self.target_encoder_network_params.to_module(
+                self.encoder_network, preserve_module_state=False
+            ),
+        ):
+            self.encoder_network(next_td)
+        tensordict.set("next", next_td)
+        return tensordict
+
+    def _with_feature(self, tensordict: TensorDictBase, feature: Tensor) -> TensorDictBase:
+        """A shallow copy of ``tensordict`` whose feature entry is ``feature``."""
+        out = tensordict.clone(False)
+        out.set(self.tensor_keys.feature, feature)
+        return out
+
+    def _run_pgd(self, objective, features: Tensor) -> PGDResult:
+        generator = None
+        if self.pgd_config.start == "random":
+            generator = self._start_generators.get(features.device)
+            if generator is None:
+                generator = torch.Generator(features.device)
+                generator.manual_seed(int(torch.randint(2**62, ())))
+                self._start_generators[features.device] = generator
+        return self.pgd_config.run(objective, features, generator=generator)
+
+    def _clean_objective(self, result: PGDResult, objective, features: Tensor) -> Tensor:
+        """Per-sample objective at the clean features (free with a zero start)."""
+        if self.pgd_config.start == "zero" and result.objective_at_start is not None:
+            return result.objective_at_start
+        with torch.no_grad():
+            return objective(features.detach())
+
+    def _diagnostics(
+        self,
+        side: str,
+        loss_adv: Tensor,
+        loss_clean: Tensor,
+        delta: Tensor,
+        tensordict: TensorDictBase,
+    ) -> dict[str, Tensor]:
+        delta_linf = delta.abs().amax(-1)
+        return {
+            f"frm_gap_{side}": (loss_adv - loss_clean).detach(),
+            f"frm_delta_linf_{side}": self._reduce_loss(
+                delta_linf, tensordict=tensordict, reduction=self._diagnostic_reduction
+            ),
+        }
+
+    @property
+    def _diagnostic_reduction(self) -> str:
+        return "none" if self.reduction == "none" else "mean"

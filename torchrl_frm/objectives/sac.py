@@ -1,0 +1,205 @@
+"""FRMSACLoss: TorchRL's SACLoss with feature-space PGD on the actor and/or critic side."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tensordict import TensorDictBase, TensorDictParams
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SACLoss
+from torchrl.objectives.sac import compute_rsample_log_prob
+from torchrl.objectives.utils import _cache_values, distance_loss
+
+from torchrl_frm.objectives._frm import FRMMixin, FRMSide, RNGSnapshot
+from torchrl_frm.pgd import Start, StepRule
+
+
+class FRMSACLoss(FRMMixin, SACLoss):
+    """SAC (v2, no state-value network) loss with the Feature-Space Robustness Module.
+
+    Critic side (eqs. 6-9): the soft TD target is computed once per update from clean next
+    features (:meth:`SACLoss._compute_target_v2`); PGD maximises the TD loss of the Q ensemble over
+    the current features; the Q heads are regressed at ``f + delta``.
+
+    Actor side (eqs. 10-12, with SAC's entropy term): PGD maximises the per-sample actor loss
+    ``alpha * log pi(a~|f + delta) - min_i Q_i(f + delta, a~)``, ``a~`` the reparameterised action,
+    with actor and critic frozen and the reparameterisation noise fixed across PGD steps (the
+    global RNG is rewound before each draw, so the final loss uses that same noise and the RNG
+    ends where one SACLoss call leaves it). The actor loss is then taken at ``f + delta``.
+
+    Feature entry, encoder rule, FRM keyword arguments and diagnostics are those of
+    :class:`~torchrl_frm.FRMTD3Loss`; every other keyword goes to
+    :class:`~torchrl.objectives.SACLoss`. With ``frm_side="none"`` or ``eps=0`` every output
+    equals SACLoss's exactly.
+    """
+
+    @dataclass
+    class _AcceptedKeys(SACLoss._AcceptedKeys):
+        """SACLoss's keys plus ``feature``: the entry FRM perturbs."""
+
+        feature: NestedKey = "observation"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    encoder_network: TensorDictModule | None
+    encoder_network_params: TensorDictParams
+    target_encoder_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        qvalue_network: TensorDictModule,
+        *,
+        frm_side: FRMSide = "both",
+        eps: float = 0.05,
+        step_size: float = 0.01,
+        num_steps: int = 3,
+        step_rule: StepRule = "sign",
+        start: Start = "zero",
+        kappa: float = 1.0,
+        encoder: TensorDictModule | None = None,
+        feature_key: NestedKey | None = None,
+        **kwargs,
+    ) -> None:
+        if kwargs.get("value_network") is not None:
+            raise ValueError("FRMSACLoss supports SAC v2 only (value_network=None).")
+        super().__init__(actor_network, qvalue_network, **kwargs)
+        self._init_frm(
+            actor_network=actor_network,
+            qvalue_network=qvalue_network,
+            frm_side=frm_side,
+            eps=eps,
+            step_size=step_size,
+            num_steps=num_steps,
+            step_rule=step_rule,
+            start=start,
+            kappa=kappa,
+            encoder=encoder,
+            feature_key=feature_key,
+        )
+        self._frm_diagnostics: dict[str, Tensor] = {}
+
+    @property
+    @_cache_values
+    def _cached_detach_actor_network_params(self) -> TensorDictParams:
+        return self.actor_network_params.detach()
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """SACLoss's output plus the FRM diagnostics of the active sides."""
+        self._frm_diagnostics = {}
+        out = super().forward(tensordict)
+        for key, value in self._frm_diagnostics.items():
+            out.set(key, value)
+        self._frm_diagnostics = {}
+        return out
+
+    def _qvalues(self, tensordict: TensorDictBase, feature: Tensor, params) -> Tensor:
+        """Q ensemble at ``(feature, action)``: shape ``[num_qvalue_nets, *batch]``."""
+        td = self._with_feature(tensordict, feature)
+        return (
+            self._vmap_qnetworkN0(td, params).get(self.tensor_keys.state_action_value).squeeze(-1)
+        )
+
+    def _td_loss(self, qvalues: Tensor, target_value: Tensor) -> Tensor:
+        """Per-sample TD loss summed over the Q heads, before reduction."""
+        return distance_loss(
+            qvalues, target_value.expand_as(qvalues), loss_function=self.loss_function
+        ).sum(0)
+
+    def qvalue_v2_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
+        """SAC's Q loss, taken at critic-side adversarial features when that side is on."""
+        tensordict = self._encoded(tensordict, train_encoder=True)
+        if not self._side_active("critic"):
+            return super().qvalue_v2_loss(tensordict)
+        weights = self._maybe_get_priority_weight(tensordict)
+        target_value = self._compute_target_v2(tensordict)
+        base = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        features = base.get(self.tensor_keys.feature)
+        frozen = self._cached_detached_qvalue_params
+
+        def objective(feature: Tensor) -> Tensor:
+            return self._td_loss(self._qvalues(base, feature, frozen), target_value)
+
+        result = self._run_pgd(objective, features)
+        qvalues = self._qvalues(base, features + result.delta, self.qvalue_network_params)
+        loss_adv = self._reduce_loss(
+            self._td_loss(qvalues, target_value), tensordict=tensordict, weights=weights
+        )
+        if self.kappa < 1:
+            clean_q = self._qvalues(base, features, self.qvalue_network_params)
+            loss_clean = self._reduce_loss(
+                self._td_loss(clean_q, target_value), tensordict=tensordict, weights=weights
+            )
+            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
+        else:
+            clean = self._clean_objective(result, objective, features)
+            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
+            loss = loss_adv
+        self._frm_diagnostics.update(
+            self._diagnostics("qvalue", loss_adv, loss_clean, result.delta, tensordict)
+        )
+        td_error = (qvalues - target_value).abs().detach().max(0)[0]
+        return loss, {"td_error": td_error}
+
+    def _frozen_actor_loss(
+        self, tensordict: TensorDictBase, feature: Tensor, noise: RNGSnapshot
+    ) -> Tensor:
+        """Per-sample ``alpha log pi - min Q`` with every parameter frozen and fixed noise."""
+        noise.restore()
+        td = self._with_feature(tensordict, feature)
+        with (
+            set_exploration_type(ExplorationType.RANDOM),
+            (
+                self._cached_detach_actor_network_params.to_module(
+                    self.actor_network, preserve_module_state=False
+                )
+            ),
+        ):
+            action, log_prob = compute_rsample_log_prob(self.actor_network.get_dist(td))
+        td_q = td.select(*self.qvalue_network.in_keys, strict=False)
+        td_q.set(self.tensor_keys.action, action)
+        min_q = (
+            self._vmap_qnetworkN0(td_q, self._cached_detached_qvalue_params)
+            .get(self.tensor_keys.state_action_value)
+            .min(0)[0]
+            .squeeze(-1)
+        )
+        return self._alpha * log_prob - min_q
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
+        """SAC's actor loss, taken at actor-side adversarial features when that side is on."""
+        tensordict = self._encoded(tensordict, train_encoder=False)
+        if not self._side_active("actor"):
+            return super().actor_loss(tensordict)
+        keys = {*self.actor_network.in_keys, *self.qvalue_network.in_keys}
+        keys.discard(self.tensor_keys.action)
+        base = tensordict.select(*keys, strict=False)
+        features = base.get(self.tensor_keys.feature)
+        noise = RNGSnapshot(features.device)
+
+        def objective(feature: Tensor) -> Tensor:
+            return self._frozen_actor_loss(base, feature, noise)
+
+        result = self._run_pgd(objective, features)
+        if self.kappa < 1:
+            noise.restore()
+            loss_clean, _ = super().actor_loss(tensordict)
+        noise.restore()
+        loss_adv, metadata = super().actor_loss(
+            self._with_feature(tensordict, features + result.delta)
+        )
+        if self.kappa < 1:
+            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
+        else:
+            clean = self._clean_objective(result, objective, features)
+            weights = self._maybe_get_priority_weight(tensordict)
+            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
+            loss = loss_adv
+        self._frm_diagnostics.update(
+            self._diagnostics("actor", loss_adv, loss_clean, result.delta, tensordict)
+        )
+        return loss, metadata

@@ -1,0 +1,236 @@
+"""FRMTD3Loss: TorchRL's TD3Loss with feature-space PGD on the actor and/or critic side."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.envs.utils import step_mdp
+from torchrl.objectives import TD3Loss
+from torchrl.objectives.utils import _cache_values, distance_loss
+
+from torchrl_frm.objectives._frm import FRMMixin, FRMSide
+from torchrl_frm.pgd import Start, StepRule
+
+
+class FRMTD3Loss(FRMMixin, TD3Loss):
+    """TD3 loss with the Feature-Space Robustness Module (FRM).
+
+    Critic side (paper eqs. 6-9): the TD target ``y`` is computed once per update from the clean
+    next features with the target networks (target smoothing noise drawn once); PGD maximises the
+    TD loss of the whole Q ensemble over a perturbation ``delta`` of the current features; every
+    Q head is then regressed onto ``y`` at ``f + delta``.
+
+    Actor side (eqs. 10-12): PGD maximises ``-Q_0(f + delta, pi(f + delta))`` with actor and
+    critic frozen; the actor loss ``-Q_0(f + delta, pi_theta(f + delta))`` is then taken at the
+    perturbed features (critic parameters detached, as in TD3Loss).
+
+    The feature is the entry both networks read (``tensor_keys.feature``): by default the one
+    input key the actor and the critic share, e.g. ``"observation"``. With ``encoder`` (a
+    :class:`~tensordict.nn.TensorDictModule` writing the feature from the observation), the
+    encoder output is perturbed instead; the encoder is trained by the critic loss only (the
+    actor sees detached features, the SAC-AE / DrQ rule) and next-state features come from a
+    target encoder that :class:`~torchrl.objectives.SoftUpdate` updates with the other targets.
+
+    Args:
+        actor_network, qvalue_network: as :class:`~torchrl.objectives.TD3Loss`.
+
+    Keyword Args:
+        frm_side: ``"none"``, ``"actor"``, ``"critic"`` or ``"both"`` (default, the paper).
+        eps: l_inf radius in feature units (0.05). Schedulable: ``loss.eps = 0.02``.
+        step_size: PGD step, the paper's alpha (0.01).
+        num_steps: PGD steps K (3).
+        step_rule: ``"sign"`` (l_inf PGD, default) or ``"gradient"`` (eq. 5 literally).
+        start: ``"zero"`` (the paper) or ``"random"``.
+        kappa: weight of the adversarial loss, ``kappa * L_adv + (1 - kappa) * L_clean``
+            (1.0: the paper, adversarial loss only).
+        encoder: optional learned encoder whose output is the feature.
+        feature_key: the feature entry, when it cannot be inferred.
+        **kwargs: every other :class:`~torchrl.objectives.TD3Loss` keyword argument.
+
+    With ``frm_side="none"`` or ``eps=0`` every output equals TD3Loss's exactly. Otherwise the
+    output also holds, per active side (``actor`` / ``qvalue``), ``frm_gap_<side>`` (adversarial
+    minus clean loss) and ``frm_delta_linf_<side>`` (mean l_inf norm of delta).
+    """
+
+    @dataclass
+    class _AcceptedKeys(TD3Loss._AcceptedKeys):
+        """TD3Loss's keys plus ``feature``: the entry FRM perturbs."""
+
+        feature: NestedKey = "observation"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    encoder_network: TensorDictModule | None
+    encoder_network_params: TensorDictParams
+    target_encoder_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        qvalue_network: TensorDictModule,
+        *,
+        frm_side: FRMSide = "both",
+        eps: float = 0.05,
+        step_size: float = 0.01,
+        num_steps: int = 3,
+        step_rule: StepRule = "sign",
+        start: Start = "zero",
+        kappa: float = 1.0,
+        encoder: TensorDictModule | None = None,
+        feature_key: NestedKey | None = None,
+        **kwargs,
+    ) -> None:
+        super().__init__(actor_network, qvalue_network, **kwargs)
+        self._init_frm(
+            actor_network=actor_network,
+            qvalue_network=qvalue_network,
+            frm_side=frm_side,
+            eps=eps,
+            step_size=step_size,
+            num_steps=num_steps,
+            step_rule=step_rule,
+            start=start,
+            kappa=kappa,
+            encoder=encoder,
+            feature_key=feature_key,
+        )
+
+    @property
+    @_cache_values
+    def _cached_detach_actor_network_params(self) -> TensorDictParams:
+        return self.actor_network_params.detach()
+
+    def _frozen_actor_loss(self, tensordict: TensorDictBase, feature: Tensor) -> Tensor:
+        """Per-sample ``-Q_0(f, pi(f))`` with every parameter frozen (the PGD objective)."""
+        td = self._with_feature(tensordict, feature)
+        with self._cached_detach_actor_network_params.to_module(
+            self.actor_network, preserve_module_state=False
+        ):
+            td = self.actor_network(td)
+        with self._cached_detach_qvalue_network_params[0].to_module(
+            self.qvalue_network, preserve_module_state=False
+        ):
+            td = self.qvalue_network(td)
+        return -td.get(self.tensor_keys.state_action_value).squeeze(-1)
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
+        """TD3's actor loss, taken at actor-side adversarial features when that side is on."""
+        tensordict = self._encoded(tensordict, train_encoder=False)
+        if not self._side_active("actor"):
+            return super().actor_loss(tensordict)
+        keys = {*self.actor_network.in_keys, *self.qvalue_network.in_keys}
+        keys.discard(self.tensor_keys.action)
+        base = tensordict.select(*keys, strict=False)
+        features = base.get(self.tensor_keys.feature)
+
+        def objective(feature: Tensor) -> Tensor:
+            return self._frozen_actor_loss(base, feature)
+
+        result = self._run_pgd(objective, features)
+        adversarial = self._with_feature(tensordict, features + result.delta)
+        loss_adv, metadata = super().actor_loss(adversarial)
+        if self.kappa < 1:
+            loss_clean, _ = super().actor_loss(tensordict)
+            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
+        else:
+            clean = self._clean_objective(result, objective, features)
+            weights = self._maybe_get_priority_weight(tensordict)
+            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
+            loss = loss_adv
+        metadata.update(self._diagnostics("actor", loss_adv, loss_clean, result.delta, tensordict))
+        return loss, metadata
+
+    def _td_target(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """TD3's target ``y`` from clean next features: drawn and computed once per update.
+
+        Mirrors :meth:`TD3Loss.value_loss` step for step, so the random draws match. Writes the
+        next-state value into ``tensordict`` and returns ``(target_value, next_target_qvalue)``.
+        """
+        action = tensordict.get(self.tensor_keys.action)
+        noise = (torch.randn_like(action) * self.policy_noise).clamp(
+            -self.noise_clip, self.noise_clip
+        )
+        with torch.no_grad():
+            next_td = step_mdp(tensordict).select(*self.actor_network.in_keys, strict=False)
+            with self.target_actor_network_params.to_module(
+                self.actor_network, preserve_module_state=False
+            ):
+                next_td = self.actor_network(next_td)
+            next_action = (next_td.get(self.tensor_keys.action) + noise).clamp(
+                self.min_action, self.max_action
+            )
+            next_td.set(self.tensor_keys.action, next_action)
+            next_val_td = next_td.select(*self.qvalue_network.in_keys, strict=False).expand(
+                self.num_qvalue_nets, *next_td.batch_size
+            )
+            next_target_qvalue = (
+                self._vmap_qvalue_network00(next_val_td, self.target_qvalue_network_params)
+                .get(self.tensor_keys.state_action_value)
+                .squeeze(-1)
+                .min(0)[0]
+            )
+            tensordict.set(
+                ("next", self.tensor_keys.state_action_value), next_target_qvalue.unsqueeze(-1)
+            )
+            target_value = self.value_estimator.value_estimate(tensordict).squeeze(-1)
+        return target_value, next_target_qvalue
+
+    def _qvalues(self, tensordict: TensorDictBase, feature: Tensor, params) -> Tensor:
+        """Q ensemble at ``(feature, action)``: shape ``[num_qvalue_nets, *batch]``."""
+        td = self._with_feature(tensordict, feature)
+        td = td.expand(self.num_qvalue_nets, *td.batch_size)
+        return (
+            self._vmap_qvalue_network00(td, params)
+            .get(self.tensor_keys.state_action_value)
+            .squeeze(-1)
+        )
+
+    def _td_loss(self, qvalues: Tensor, target_value: Tensor) -> Tensor:
+        """Per-sample TD loss summed over the Q heads, before reduction."""
+        return distance_loss(
+            qvalues, target_value.expand_as(qvalues), loss_function=self.loss_function
+        ).sum(0)
+
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
+        """TD3's critic loss, taken at critic-side adversarial features when that side is on."""
+        tensordict = self._encoded(tensordict, train_encoder=True)
+        if not self._side_active("critic"):
+            return super().value_loss(tensordict)
+        weights = self._maybe_get_priority_weight(tensordict)
+        tensordict = tensordict.clone(False)
+        target_value, next_target_qvalue = self._td_target(tensordict)
+        base = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        features = base.get(self.tensor_keys.feature)
+        frozen = self._cached_detach_qvalue_network_params
+
+        def objective(feature: Tensor) -> Tensor:
+            return self._td_loss(self._qvalues(base, feature, frozen), target_value)
+
+        result = self._run_pgd(objective, features)
+        qvalues = self._qvalues(base, features + result.delta, self.qvalue_network_params)
+        loss_adv = self._reduce_loss(
+            self._td_loss(qvalues, target_value), tensordict=tensordict, weights=weights
+        )
+        if self.kappa < 1:
+            clean_q = self._qvalues(base, features, self.qvalue_network_params)
+            loss_clean = self._reduce_loss(
+                self._td_loss(clean_q, target_value), tensordict=tensordict, weights=weights
+            )
+            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
+        else:
+            clean = self._clean_objective(result, objective, features)
+            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
+            loss = loss_adv
+        metadata = {
+            "td_error": (qvalues - target_value).pow(2),
+            "next_state_value": next_target_qvalue,
+            "pred_value": qvalues.detach(),
+            "target_value": target_value,
+        }
+        metadata.update(self._diagnostics("qvalue", loss_adv, loss_clean, result.delta, tensordict))
+        return loss, metadata

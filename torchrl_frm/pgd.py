@@ -1,0 +1,238 @@
+"""The one feature-space PGD routine of torchrl_frm.
+
+Every perturbation in the package (the FRM losses, the TensorDict transform, the robustness
+metrics and the closed-loop attacks) calls :func:`feature_pgd`. It is pure torch: it knows nothing
+of TorchRL, networks or keys, only an objective of a feature tensor and an l_inf ball around it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Literal, NamedTuple
+
+import torch
+from torch import Tensor
+
+StepRule = Literal["sign", "gradient"]
+Start = Literal["zero", "random"]
+
+_STEP_RULES = ("sign", "gradient")
+_STARTS = ("zero", "random")
+
+
+class PGDResult(NamedTuple):
+    """What :func:`feature_pgd` returns.
+
+    Attributes:
+        delta: the perturbation, shape of ``features``, detached, ``|delta|_inf <= eps``.
+        objective_at_start: the objective evaluated at the starting point (per sample when the
+            objective returns per-sample values), detached; ``None`` when no step was taken.
+            With ``start="zero"`` it is the clean objective, obtained at no extra cost.
+        objective_at_end: the objective at ``features + delta`` when ``restarts > 0`` (it is
+            needed to pick the best restart), else ``None``.
+    """
+
+    delta: Tensor
+    objective_at_start: Tensor | None
+    objective_at_end: Tensor | None
+
+
+def check_pgd_args(
+    eps: float,
+    step_size: float,
+    num_steps: int,
+    step_rule: str = "sign",
+    start: str = "zero",
+    restarts: int = 0,
+) -> None:
+    """Raise ``ValueError`` unless the PGD settings are valid.
+
+    Valid means: ``eps`` finite and ``>= 0``, ``step_size`` finite and ``> 0``, ``num_steps`` and
+    ``restarts`` non-negative integers, ``step_rule`` in ``{"sign", "gradient"}`` and ``start`` in
+    ``{"zero", "random"}``.
+    """
+    for name, value in (("eps", eps), ("step_size", step_size)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name} must be a real number, got {value!r}.")
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value}.")
+    if eps < 0:
+        raise ValueError(f"eps must be >= 0, got {eps}.")
+    if step_size <= 0:
+        raise ValueError(f"step_size must be > 0, got {step_size}.")
+    for name, value in (("num_steps", num_steps), ("restarts", restarts)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}.")
+    if step_rule not in _STEP_RULES:
+        raise ValueError(f"step_rule must be one of {_STEP_RULES}, got {step_rule!r}.")
+    if start not in _STARTS:
+        raise ValueError(f"start must be one of {_STARTS}, got {start!r}.")
+
+
+def _check_features(features: Tensor) -> None:
+    if not isinstance(features, Tensor):
+        raise ValueError(f"features must be a torch.Tensor, got {type(features).__name__}.")
+    if not features.is_floating_point():
+        raise ValueError(f"features must have a floating dtype, got {features.dtype}.")
+    if features.ndim == 0:
+        raise ValueError("features must have at least one dimension (the feature dimension).")
+    if not bool(torch.isfinite(features).all()):
+        raise ValueError("features contain NaN or infinite values.")
+
+
+def _random_start(features: Tensor, eps: float, generator: torch.Generator | None) -> Tensor:
+    noise = torch.rand(
+        features.shape, generator=generator, device=features.device, dtype=features.dtype
+    )
+    return (2.0 * noise - 1.0) * eps
+
+
+def _single_run(
+    objective: Callable[[Tensor], Tensor],
+    features: Tensor,
+    delta: Tensor,
+    eps: float,
+    step_size: float,
+    num_steps: int,
+    step_rule: str,
+) -> tuple[Tensor, Tensor | None]:
+    objective_at_start = None
+    for step in range(num_steps):
+        delta.requires_grad_(True)
+        value = objective(features + delta)
+        if step == 0:
+            objective_at_start = value.detach()
+        (grad,) = torch.autograd.grad(value.sum(), delta)
+        direction = grad.sign() if step_rule == "sign" else grad
+        delta = (delta.detach() + step_size * direction).clamp_(-eps, eps)
+    return delta.detach(), objective_at_start
+
+
+def feature_pgd(
+    objective: Callable[[Tensor], Tensor],
+    features: Tensor,
+    *,
+    eps: float,
+    step_size: float,
+    num_steps: int,
+    step_rule: StepRule = "sign",
+    start: Start = "zero",
+    restarts: int = 0,
+    generator: torch.Generator | None = None,
+) -> PGDResult:
+    """Approximately maximise ``objective(features + delta)`` over ``|delta|_inf <= eps``.
+
+    Projected gradient ascent (the paper's eq. 5): ``delta <- clip(delta + step_size * d, -eps,
+    eps)`` for ``num_steps`` steps, with ``d = sign(grad)`` (``step_rule="sign"``, standard
+    l_inf PGD) or ``d = grad`` (``step_rule="gradient"``, eq. 5 literally). Samples are
+    independent: the gradient of ``objective(...).sum()`` is taken, so a per-sample objective
+    gives each sample its own ascent direction.
+
+    Only the gradient with respect to ``delta`` is asked of autograd: parameters never receive
+    ``.grad``, and no graph outlives the call. Works under ``torch.no_grad()`` and on any device.
+
+    Args:
+        objective: maps a feature tensor of the shape of ``features`` to either a scalar or
+            per-sample values of shape ``features.shape[:-1]``. Larger is "worse" (it is maximised).
+        features: the clean features, any float dtype, shape ``[*batch, feature_dim]``.
+        eps: l_inf radius, in the units of the features. ``eps == 0`` returns zeros at once.
+        step_size: PGD step size (the paper's alpha; 0.01 in the paper).
+        num_steps: number of ascent steps K (3 in the paper).
+        step_rule: ``"sign"`` (default) or ``"gradient"``.
+        start: ``"zero"`` (the paper: ``delta_0 = 0``) or ``"random"`` (uniform in the ball).
+        restarts: extra runs from random starts; the per-sample best run is kept. Needs a
+            per-sample objective.
+        generator: optional random generator for the random starts.
+
+    Returns:
+        A :class:`PGDResult` ``(delta, objective_at_start, objective_at_end)``.
+
+    Raises:
+        ValueError: on invalid settings, non-float or non-finite features, or a restart request
+            with an objective that is not per-sample.
+    """
+    check_pgd_args(eps, step_size, num_steps, step_rule, start, restarts)
+    _check_features(features)
+    features = features.detach()
+    if eps == 0:
+        return PGDResult(torch.zeros_like(features), None, None)
+
+    with torch.enable_grad():
+        first_start = (
+            torch.zeros_like(features)
+            if start == "zero"
+            else _random_start(features, eps, generator)
+        )
+        delta, objective_at_start = _single_run(
+            objective, features, first_start, eps, step_size, num_steps, step_rule
+        )
+    if restarts == 0:
+        return PGDResult(delta, objective_at_start, None)
+
+    batch_shape = features.shape[:-1]
+    with torch.no_grad():
+        best_value = objective(features + delta)
+    if best_value.shape != batch_shape:
+        raise ValueError(
+            "restarts need a per-sample objective of shape "
+            f"{tuple(batch_shape)}, got {tuple(best_value.shape)}."
+        )
+    for _ in range(restarts):
+        with torch.enable_grad():
+            candidate, _ = _single_run(
+                objective,
+                features,
+                _random_start(features, eps, generator),
+                eps,
+                step_size,
+                num_steps,
+                step_rule,
+            )
+        with torch.no_grad():
+            value = objective(features + candidate)
+        better = value > best_value
+        delta = torch.where(better.unsqueeze(-1), candidate, delta)
+        best_value = torch.where(better, value, best_value)
+    return PGDResult(delta, objective_at_start, best_value)
+
+
+@dataclass(frozen=True)
+class PGDConfig:
+    """Validated settings of one PGD attack; see :func:`feature_pgd` for their meaning.
+
+    The defaults are the paper's training attack (eps 0.05, step 0.01, 3 steps, zero start).
+    :meth:`evaluation` builds the stronger attack used to *measure* robustness.
+    """
+
+    eps: float = 0.05
+    step_size: float = 0.01
+    num_steps: int = 3
+    step_rule: StepRule = "sign"
+    start: Start = "zero"
+    restarts: int = 0
+
+    def __post_init__(self) -> None:
+        check_pgd_args(
+            self.eps, self.step_size, self.num_steps, self.step_rule, self.start, self.restarts
+        )
+
+    @classmethod
+    def evaluation(cls, eps: float = 0.05, num_steps: int = 20, restarts: int = 2) -> PGDConfig:
+        """A strong attack for evaluation: step ``eps / 4``, random start, ``restarts`` restarts.
+
+        Random starts matter: objectives minimised at ``delta = 0`` (a KL, an action deviation)
+        have a zero gradient there, so a zero start never moves.
+        """
+        step = eps / 4 if eps > 0 else 1.0
+        return cls(eps, step, num_steps, "sign", "random", restarts)
+
+    def run(
+        self,
+        objective: Callable[[Tensor], Tensor],
+        features: Tensor,
+        generator: torch.Generator | None = None,
+    ) -> PGDResult:
+        """Run :func:`feature_pgd` with these settings."""
+        return feature_pgd(objective, features, generator=generator, **asdict(self))
