@@ -77,3 +77,9 @@ def make_batch(batch: int = 64, obs_key: str = "observation", obs_dim: int = OBS
 @pytest.fixture
 def batch() -> TensorDict:
     return make_batch()
+
+
+@pytest.fixture(autouse=True)
+def _seeded():
+    """Random starts draw from the global RNG: seed it so every test is reproducible."""
+    torch.manual_seed(1234)

@@ -1,9 +1,10 @@
 import pytest
 import torch
-from conftest import make_batch, make_sac_nets
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_frm import FRMSACLoss
+
+from conftest import make_batch, make_sac_nets
 
 SHARED = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
 

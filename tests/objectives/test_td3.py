@@ -1,6 +1,5 @@
 import pytest
 import torch
-from conftest import ACT_DIM, OBS_DIM, action_spec, make_batch, make_td3_nets
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -8,6 +7,8 @@ from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_frm import FRMTD3Loss
+
+from conftest import ACT_DIM, OBS_DIM, action_spec, make_batch, make_td3_nets
 
 SHARED = [
     "loss_actor",

@@ -1,0 +1,224 @@
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import Actor, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, TD3Loss
+
+from torchrl_frm import FRMTD3Loss, PGDConfig
+from torchrl_frm.metrics import (
+    PolicyProbe,
+    action_deviation,
+    action_deviation_curve,
+    closed_loop_attack_curve,
+    gradient_norm,
+    policy_divergence,
+    robustness_metrics,
+    value_deviation,
+)
+
+from conftest import ACT_DIM, OBS_DIM, action_spec, make_batch, make_sac_nets, make_td3_nets
+from toy_env import ToyRoadEnv
+
+EPS = 0.05
+STRONG = PGDConfig(eps=EPS, step_size=EPS / 4, num_steps=20, start="random", restarts=8)
+
+
+class LinearQ(nn.Module):
+    def __init__(self, w, u, c=0.3):
+        super().__init__()
+        self.lin = nn.Linear(w.numel() + u.numel(), 1)
+        self.lin.weight.data.copy_(torch.cat([w, u])[None])
+        self.lin.bias.data.fill_(c)
+
+    def forward(self, observation, action):
+        return self.lin(torch.cat([observation, action], -1))
+
+
+def td3_linear(W, w, u, cls=TD3Loss):
+    lin = nn.Linear(W.shape[1], W.shape[0], bias=False)
+    lin.weight.data.copy_(W)
+    spec = Bounded(-10 * torch.ones(W.shape[0]), 10 * torch.ones(W.shape[0]), (W.shape[0],))
+    actor = Actor(lin, in_keys=["observation"], spec=spec)
+    critic = ValueOperator(LinearQ(w, u), in_keys=["observation", "action"])
+    loss = cls(actor, critic, action_spec=spec, num_qvalue_nets=1)
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        params["module", "lin", "weight"].data.copy_(torch.cat([w, u])[None, None])
+    return loss
+
+
+def box_vertices_max(W, eps):
+    best = 0.0
+    for signs in itertools.product((-1.0, 1.0), repeat=W.shape[1]):
+        best = max(best, (W @ (eps * torch.tensor(signs))).pow(2).sum().item())
+    return best
+
+
+def linear_case(dim=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    W = torch.randn(2, dim, generator=g)
+    w, u = torch.randn(dim, generator=g), torch.randn(2, generator=g)
+    batch = make_batch(batch=32, obs_dim=dim, seed=seed)
+    return W, w, u, batch
+
+
+def test_linear_critic_value_deviation_and_gradient_norm_closed_form():
+    W, w, u, batch = linear_case()
+    probe = PolicyProbe(td3_linear(W, w, u))
+    dev = value_deviation(probe, batch, PGDConfig(eps=EPS, step_size=0.02, num_steps=3))
+    torch.testing.assert_close(dev, torch.full((32,), EPS * w.abs().sum().item()))
+    torch.testing.assert_close(gradient_norm(probe, batch), torch.full((32,), w.norm().item()))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_linear_deterministic_policy_action_attack_reaches_vertex_maximum(seed):
+    W, w, u, batch = linear_case(seed=seed)
+    probe = PolicyProbe(td3_linear(W, w, u))
+    dev = action_deviation(probe, batch, STRONG, attack="action")
+    expected = box_vertices_max(W, EPS)
+    torch.testing.assert_close(dev.pow(2), torch.full((32,), expected), rtol=1e-5, atol=1e-8)
+    # TD3's KL is the same objective over 2 sigma^2
+    kl = policy_divergence(probe, batch, STRONG)
+    torch.testing.assert_close(kl, torch.full((32,), expected / (2 * 0.1**2)), rtol=1e-5, atol=1e-6)
+
+
+class LinearGaussian(nn.Module):
+    def __init__(self, W, log_std):
+        super().__init__()
+        self.lin = nn.Linear(W.shape[1], W.shape[0], bias=False)
+        self.lin.weight.data.copy_(W)
+        self.log_std = nn.Parameter(torch.full((W.shape[0],), log_std))
+
+    def forward(self, observation):
+        loc = self.lin(observation)
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+def test_linear_gaussian_policy_kl_reaches_closed_form_maximum():
+    W, w, u, batch = linear_case(seed=4)
+    sigma = 0.3
+    module = TensorDictModule(
+        LinearGaussian(W, torch.log(torch.tensor(sigma)).item()),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec(),
+        distribution_class=TanhNormal,
+        return_log_prob=True,
+    )
+    critic = ValueOperator(LinearQ(w, u), in_keys=["observation", "action"])
+    probe = PolicyProbe(SACLoss(actor, critic))
+    kl = policy_divergence(probe, batch, STRONG)
+    expected = box_vertices_max(W, EPS) / (2 * sigma**2)
+    torch.testing.assert_close(kl, torch.full((32,), expected), rtol=1e-5, atol=1e-7)
+
+
+def test_metrics_invariant_to_batch_order():
+    W, w, u, batch = linear_case(seed=5)
+    loss = td3_linear(W, w, u)
+    perm = torch.randperm(32, generator=torch.Generator().manual_seed(0))
+    a = robustness_metrics(loss, batch, config=STRONG)
+    b = robustness_metrics(loss, batch[perm], config=STRONG)
+    for key in (
+        "value_deviation_mean",
+        "value_deviation_q95",
+        "policy_kl_mean",
+        "grad_norm_mean",
+        "action_deviation_mean",
+    ):
+        assert a[key] == pytest.approx(b[key], rel=1e-5), key
+
+
+@pytest.mark.parametrize("nets,cls", [(make_td3_nets, FRMTD3Loss), (make_sac_nets, SACLoss)])
+def test_table_two_on_nonlinear_policies(nets, cls):
+    actor, critic = nets()
+    kwargs = dict(action_spec=action_spec()) if cls is FRMTD3Loss else {}
+    loss = cls(actor, critic, **kwargs)
+    batch = make_batch(batch=64)
+    small = robustness_metrics(loss, batch, eps=0.01)
+    large = robustness_metrics(loss, batch, eps=0.1)
+    assert small["attack"]["eps"] == 0.01 and small["attack"]["start"] == "random"
+    assert small["num_states"] == 64
+    for key in ("value_deviation_mean", "policy_kl_mean", "action_deviation_mean"):
+        assert 0 < small[key] < large[key], key
+    assert small["value_deviation_q95"] >= small["value_deviation_mean"] * 0.5
+    assert small["grad_norm_mean"] == pytest.approx(large["grad_norm_mean"])
+    # worst case beats random perturbations of the same size
+    probe = PolicyProbe(loss)
+    cfg = PGDConfig.evaluation(0.1)
+    rand = action_deviation(
+        probe, batch, cfg, attack="random", generator=torch.Generator().manual_seed(0)
+    ).mean()
+    assert large["action_deviation_mean"] > rand
+
+
+def test_action_deviation_curve_grows_with_eps():
+    actor, critic = make_td3_nets()
+    loss = TD3Loss(actor, critic, action_spec=action_spec())
+    curve = action_deviation_curve(loss, make_batch(), [0.0, 0.02, 0.1], attack="critic")
+    assert [row["eps"] for row in curve] == [0.0, 0.02, 0.1]
+    assert curve[0]["action_deviation_mean"] == 0
+    assert curve[1]["action_deviation_mean"] < curve[2]["action_deviation_mean"]
+    assert curve[2]["attack"]["name"] == "critic"
+
+
+def test_closed_loop_attack_curve_on_toy_road():
+    lin = nn.Linear(1, 1, bias=False)
+    lin.weight.data.fill_(-1.0)
+    spec = Bounded(-torch.ones(1), torch.ones(1), (1,))
+    actor = Actor(lin, in_keys=["observation"], spec=spec)
+
+    class Q(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(2, 1)
+
+        def forward(self, observation, action):
+            return self.lin(torch.cat([observation, action], -1))
+
+    loss = TD3Loss(actor, ValueOperator(Q(), in_keys=["observation", "action"]), action_spec=spec)
+    env = ToyRoadEnv(num_envs=8, horizon=10)
+    curve = closed_loop_attack_curve(env, loss, [2.0], attack="action", max_steps=20)
+    clean, attacked = curve
+    # clean: a = -x drives x to 0, every episode completes its route
+    assert clean["crash_rate"] == 0 and clean["route_completion"] == pytest.approx(1.0)
+    # |delta| = 2: a = -(x + delta) puts x at -delta, off the road: every episode crashes at step 1
+    assert attacked["crash_rate"] == 1 and attacked["route_completion"] == pytest.approx(0.1)
+    assert attacked["route_completion_drop"] == pytest.approx(0.9)
+    assert attacked["crash_rate_increase"] == 1 and attacked["episodes"] == 8
+
+
+@pytest.mark.parametrize(
+    "call,match",
+    [
+        (lambda p, b: policy_divergence(p, b, PGDConfig(eps=0.1)), "random start"),
+        (lambda p, b: action_deviation(p, b, PGDConfig(eps=0.1), "action"), "random start"),
+        (lambda p, b: action_deviation(p, b, PGDConfig.evaluation(), "nope"), "attack"),
+    ],
+)
+def test_bad_arguments_raise(call, match):
+    actor, critic = make_td3_nets()
+    probe = PolicyProbe(TD3Loss(actor, critic, action_spec=action_spec()))
+    with pytest.raises(ValueError, match=match):
+        call(probe, make_batch())
+
+
+def test_bad_probe_and_batch_raise():
+    actor, critic = make_td3_nets()
+    loss = TD3Loss(actor, critic, action_spec=action_spec())
+    with pytest.raises(ValueError, match="qvalue_head"):
+        PolicyProbe(loss, qvalue_head=2)
+    with pytest.raises(ValueError, match="td3_sigma"):
+        PolicyProbe(loss, td3_sigma=0.0)
+    with pytest.raises(ValueError, match="TD3Loss or SACLoss"):
+        PolicyProbe(nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="non-empty"):
+        robustness_metrics(loss, TensorDict(batch_size=[0]))
+    assert OBS_DIM and ACT_DIM
