@@ -103,3 +103,31 @@ def test_value_network_rejected():
     actor, critic = make_sac_nets()
     with pytest.raises(ValueError, match="v2"):
         FRMSACLoss(actor, critic, value_network=critic)
+
+
+def test_encoder_trained_by_critic_loss_only():
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torch import nn
+    from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+
+    from conftest import ACT_DIM, OBS_DIM, CriticNet, action_spec
+
+    torch.manual_seed(0)
+    encoder = TensorDictModule(nn.Linear(OBS_DIM, 4), in_keys=["observation"], out_keys=["hidden"])
+    body = nn.Sequential(nn.Linear(4, 2 * ACT_DIM), NormalParamExtractor())
+    actor = ProbabilisticActor(
+        TensorDictModule(body, in_keys=["hidden"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=action_spec(),
+        distribution_class=TanhNormal,
+        return_log_prob=True,
+    )
+    critic = ValueOperator(CriticNet(obs_dim=4), in_keys=["hidden", "action"])
+    loss = build(nets=(actor, critic), encoder=encoder)
+    out, _ = run(loss, make_batch())
+    enc = list(loss.encoder_network_params.values(True, True))
+    out["loss_actor"].backward()
+    assert all(p.grad is None for p in enc)
+    out["loss_qvalue"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc)
+    assert out["frm_gap_qvalue"] > 0

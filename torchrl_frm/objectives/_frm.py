@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -181,29 +182,39 @@ class FRMMixin:
                 self._start_generators[features.device] = generator
         return self.pgd_config.run(objective, features, generator=generator)
 
-    def _clean_objective(self, result: PGDResult, objective, features: Tensor) -> Tensor:
-        """Per-sample objective at the clean features (free with a zero start)."""
-        if self.pgd_config.start == "zero" and result.objective_at_start is not None:
-            return result.objective_at_start
-        with torch.no_grad():
-            return objective(features.detach())
-
-    def _diagnostics(
+    def _mix_with_clean(
         self,
         side: str,
         loss_adv: Tensor,
-        loss_clean: Tensor,
-        delta: Tensor,
+        clean_loss: Callable[[], Tensor],
+        result: PGDResult,
+        objective: Callable[[Tensor], Tensor],
+        features: Tensor,
         tensordict: TensorDictBase,
-    ) -> dict[str, Tensor]:
-        delta_linf = delta.abs().amax(-1)
-        return {
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The loss to optimise and the diagnostics of one side.
+
+        With ``kappa < 1`` the clean loss is needed with its graph: ``clean_loss()`` computes it.
+        With ``kappa == 1`` only its value is: the PGD objective at the clean features, free with
+        a zero start (PGD evaluated it first), one frozen forward otherwise.
+        """
+        if self.kappa < 1:
+            loss_clean = clean_loss()
+            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
+        else:
+            if self.pgd_config.start == "zero" and result.objective_at_start is not None:
+                clean = result.objective_at_start
+            else:
+                with torch.no_grad():
+                    clean = objective(features.detach())
+            weights = self._maybe_get_priority_weight(tensordict)
+            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
+            loss = loss_adv
+        reduction = "none" if self.reduction == "none" else "mean"
+        diagnostics = {
             f"frm_gap_{side}": (loss_adv - loss_clean).detach(),
             f"frm_delta_linf_{side}": self._reduce_loss(
-                delta_linf, tensordict=tensordict, reduction=self._diagnostic_reduction
+                result.delta.abs().amax(-1), tensordict=tensordict, reduction=reduction
             ),
         }
-
-    @property
-    def _diagnostic_reduction(self) -> str:
-        return "none" if self.reduction == "none" else "mean"
+        return loss, diagnostics

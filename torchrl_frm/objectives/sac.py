@@ -129,19 +129,17 @@ class FRMSACLoss(FRMMixin, SACLoss):
         loss_adv = self._reduce_loss(
             self._td_loss(qvalues, target_value), tensordict=tensordict, weights=weights
         )
-        if self.kappa < 1:
+
+        def clean_loss() -> Tensor:
             clean_q = self._qvalues(base, features, self.qvalue_network_params)
-            loss_clean = self._reduce_loss(
+            return self._reduce_loss(
                 self._td_loss(clean_q, target_value), tensordict=tensordict, weights=weights
             )
-            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
-        else:
-            clean = self._clean_objective(result, objective, features)
-            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
-            loss = loss_adv
-        self._frm_diagnostics.update(
-            self._diagnostics("qvalue", loss_adv, loss_clean, result.delta, tensordict)
+
+        loss, diagnostics = self._mix_with_clean(
+            "qvalue", loss_adv, clean_loss, result, objective, features, tensordict
         )
+        self._frm_diagnostics.update(diagnostics)
         td_error = (qvalues - target_value).abs().detach().max(0)[0]
         return loss, {"td_error": td_error}
 
@@ -185,21 +183,17 @@ class FRMSACLoss(FRMMixin, SACLoss):
             return self._frozen_actor_loss(base, feature, noise)
 
         result = self._run_pgd(objective, features)
-        if self.kappa < 1:
-            noise.restore()
-            loss_clean, _ = super().actor_loss(tensordict)
         noise.restore()
         loss_adv, metadata = super().actor_loss(
             self._with_feature(tensordict, features + result.delta)
         )
-        if self.kappa < 1:
-            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
-        else:
-            clean = self._clean_objective(result, objective, features)
-            weights = self._maybe_get_priority_weight(tensordict)
-            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
-            loss = loss_adv
-        self._frm_diagnostics.update(
-            self._diagnostics("actor", loss_adv, loss_clean, result.delta, tensordict)
+
+        def clean_loss() -> Tensor:
+            noise.restore()
+            return super(FRMSACLoss, self).actor_loss(tensordict)[0]
+
+        loss, diagnostics = self._mix_with_clean(
+            "actor", loss_adv, clean_loss, result, objective, features, tensordict
         )
+        self._frm_diagnostics.update(diagnostics)
         return loss, metadata

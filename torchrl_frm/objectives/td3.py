@@ -134,15 +134,16 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         result = self._run_pgd(objective, features)
         adversarial = self._with_feature(tensordict, features + result.delta)
         loss_adv, metadata = super().actor_loss(adversarial)
-        if self.kappa < 1:
-            loss_clean, _ = super().actor_loss(tensordict)
-            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
-        else:
-            clean = self._clean_objective(result, objective, features)
-            weights = self._maybe_get_priority_weight(tensordict)
-            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
-            loss = loss_adv
-        metadata.update(self._diagnostics("actor", loss_adv, loss_clean, result.delta, tensordict))
+        loss, diagnostics = self._mix_with_clean(
+            "actor",
+            loss_adv,
+            lambda: super(FRMTD3Loss, self).actor_loss(tensordict)[0],
+            result,
+            objective,
+            features,
+            tensordict,
+        )
+        metadata.update(diagnostics)
         return loss, metadata
 
     def _td_target(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
@@ -216,21 +217,21 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         loss_adv = self._reduce_loss(
             self._td_loss(qvalues, target_value), tensordict=tensordict, weights=weights
         )
-        if self.kappa < 1:
+
+        def clean_loss() -> Tensor:
             clean_q = self._qvalues(base, features, self.qvalue_network_params)
-            loss_clean = self._reduce_loss(
+            return self._reduce_loss(
                 self._td_loss(clean_q, target_value), tensordict=tensordict, weights=weights
             )
-            loss = self.kappa * loss_adv + (1 - self.kappa) * loss_clean
-        else:
-            clean = self._clean_objective(result, objective, features)
-            loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
-            loss = loss_adv
+
+        loss, diagnostics = self._mix_with_clean(
+            "qvalue", loss_adv, clean_loss, result, objective, features, tensordict
+        )
         metadata = {
             "td_error": (qvalues - target_value).pow(2),
             "next_state_value": next_target_qvalue,
             "pred_value": qvalues.detach(),
             "target_value": target_value,
+            **diagnostics,
         }
-        metadata.update(self._diagnostics("qvalue", loss_adv, loss_clean, result.delta, tensordict))
         return loss, metadata
