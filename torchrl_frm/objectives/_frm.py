@@ -7,10 +7,11 @@ from collections.abc import Callable
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor
+from torchrl.objectives.utils import _cache_values, distance_loss
 
 from torchrl_frm.pgd import PGDConfig, PGDResult, Start, StepRule
 
@@ -124,6 +125,17 @@ class FRMMixin:
     def set_extra_state(self, state: dict) -> None:
         """Restore what :meth:`get_extra_state` saved."""
         self.eps = state["eps"]
+
+    @property
+    @_cache_values
+    def _cached_detach_actor_network_params(self) -> TensorDictParams:
+        return self.actor_network_params.detach()
+
+    def _td_loss(self, qvalues: Tensor, target_value: Tensor) -> Tensor:
+        """Per-sample TD loss summed over the Q heads ``[num_qvalue_nets, *batch]``, unreduced."""
+        return distance_loss(
+            qvalues, target_value.expand_as(qvalues), loss_function=self.loss_function
+        ).sum(0)
 
     def _side_active(self, side: Literal["actor", "critic"]) -> bool:
         config = self.pgd_config

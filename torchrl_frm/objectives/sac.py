@@ -11,7 +11,6 @@ from torch import Tensor
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 from torchrl.objectives.sac import compute_rsample_log_prob
-from torchrl.objectives.utils import _cache_values, distance_loss
 
 from torchrl_frm.objectives._frm import FRMMixin, FRMSide, RNGSnapshot
 from torchrl_frm.pgd import Start, StepRule
@@ -82,11 +81,6 @@ class FRMSACLoss(FRMMixin, SACLoss):
         )
         self._frm_diagnostics: dict[str, Tensor] = {}
 
-    @property
-    @_cache_values
-    def _cached_detach_actor_network_params(self) -> TensorDictParams:
-        return self.actor_network_params.detach()
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """SACLoss's output plus the FRM diagnostics of the active sides."""
@@ -103,12 +97,6 @@ class FRMSACLoss(FRMMixin, SACLoss):
         return (
             self._vmap_qnetworkN0(td, params).get(self.tensor_keys.state_action_value).squeeze(-1)
         )
-
-    def _td_loss(self, qvalues: Tensor, target_value: Tensor) -> Tensor:
-        """Per-sample TD loss summed over the Q heads, before reduction."""
-        return distance_loss(
-            qvalues, target_value.expand_as(qvalues), loss_function=self.loss_function
-        ).sum(0)
 
     def qvalue_v2_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
         """SAC's Q loss, taken at critic-side adversarial features when that side is on."""

@@ -11,7 +11,6 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.envs.utils import step_mdp
 from torchrl.objectives import TD3Loss
-from torchrl.objectives.utils import _cache_values, distance_loss
 
 from torchrl_frm.objectives._frm import FRMMixin, FRMSide
 from torchrl_frm.pgd import Start, StepRule
@@ -100,11 +99,6 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
             feature_key=feature_key,
         )
 
-    @property
-    @_cache_values
-    def _cached_detach_actor_network_params(self) -> TensorDictParams:
-        return self.actor_network_params.detach()
-
     def _frozen_actor_loss(self, tensordict: TensorDictBase, feature: Tensor) -> Tensor:
         """Per-sample ``-Q_0(f, pi(f))`` with every parameter frozen (the PGD objective)."""
         td = self._with_feature(tensordict, feature)
@@ -190,12 +184,6 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
             .get(self.tensor_keys.state_action_value)
             .squeeze(-1)
         )
-
-    def _td_loss(self, qvalues: Tensor, target_value: Tensor) -> Tensor:
-        """Per-sample TD loss summed over the Q heads, before reduction."""
-        return distance_loss(
-            qvalues, target_value.expand_as(qvalues), loss_function=self.loss_function
-        ).sum(0)
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
         """TD3's critic loss, taken at critic-side adversarial features when that side is on."""
