@@ -1,0 +1,184 @@
+import numpy as np
+import pytest
+import torch
+from highway_env import utils
+
+from torchrl_frm.envs.adversary import (
+    FRAMES_PER_SAMPLE,
+    CATAdversary,
+    EgoMemory,
+    adversarial_probability,
+    maneuver_library,
+    reference_trajectory,
+    score_candidates,
+    select_candidate,
+)
+from torchrl_frm.envs.scenarios import LANE_WIDTH, ScenarioBank
+
+from .test_geometry import _polygon
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return ScenarioBank()
+
+
+def far(k):
+    return [1000.0 + 100 * k, 0.0, 0.0]
+
+
+def test_score_matches_hand_computation():
+    # Candidate 0 meets stored trajectory 0 first at sample 2 and trajectory 1 at sample 0;
+    # candidate 1 never meets anyone; candidate 2 would score most but leaves the road.
+    cand = torch.tensor(
+        [
+            [[100.0, 0, 0], far(1), [0.0, 0, 0], far(3)],
+            [[0.0, 20, 0]] * 4,
+            [[0.0, 0, 0]] * 4,
+        ],
+        dtype=torch.float64,
+    )[None]
+    ego = torch.tensor(
+        [
+            [[0.0, 0, 0]] * 4,
+            [[100.0, 0, 0], [50.0, 0, 0], [50.0, 0, 0], [50.0, 0, 0]],
+        ],
+        dtype=torch.float64,
+    )[None]
+    prior = torch.tensor([[0.2, 0.5, 0.3]], dtype=torch.float64)
+    feasible = torch.tensor([[True, True, False]])
+    valid = torch.ones(1, 2, 4, dtype=torch.bool)
+    scores = score_candidates(cand, prior, feasible, ego, valid)
+    assert scores.score[0, 0].item() == pytest.approx(0.2 * (0.99**3 + 0.99**1), rel=1e-12)
+    assert scores.score[0, 1].item() == 0.0 and scores.score[0, 2].item() == -np.inf
+    assert scores.first_overlap[0, 0].tolist() == [2, 0] and scores.first_overlap[
+        0, 1
+    ].tolist() == [-1, -1]
+    index, collides = select_candidate(scores)
+    assert index.item() == 0 and collides.item()
+    # Invalid samples do not count; a trajectory with no valid sample has P2 = 0.
+    valid[0, 0, 2] = False
+    valid[0, 1] = False
+    scores = score_candidates(cand, prior, feasible, ego, valid)
+    assert scores.score[0, 0].item() == 0.0
+
+
+def test_fallback_takes_the_closest_approach():
+    cand = torch.tensor(
+        [[[[0.0, 30, 0]] * 3, [[0.0, 9, 0]] * 3, [[0.0, 6, 0]] * 3]], dtype=torch.float64
+    )
+    ego = torch.zeros(1, 1, 3, 3, dtype=torch.float64)
+    scores = score_candidates(
+        cand,
+        torch.full((1, 3), 1 / 3, dtype=torch.float64),
+        torch.tensor([[True, True, False]]),
+        ego,
+        torch.ones(1, 1, 3, dtype=torch.bool),
+    )
+    index, collides = select_candidate(scores)
+    assert index.item() == 1 and not collides.item()  # 2 is closer but infeasible
+    assert scores.closest[0, 1].item() == pytest.approx(9.0)
+
+
+def test_library_and_candidates(bank):
+    library = maneuver_library()
+    assert len(library) == 66
+    batch = bank.batch(range(len(bank)), dtype=torch.float64)
+    cands = CATAdversary().candidates(batch)
+    assert (cands.feasible.sum(-1) >= 32).all()
+    torch.testing.assert_close(cands.prior.sum(-1), torch.ones(len(bank), dtype=torch.float64))
+    assert (cands.prior[~cands.feasible] == 0).all()
+    start = batch.vehicles[torch.arange(len(bank)), batch.opponent]
+    torch.testing.assert_close(cands.states[:, :, 0], start[:, None].expand(-1, 66, -1))
+    assert (cands.states[..., 3] >= 0).all()
+    keep = [j for j, m in enumerate(library) if m.lane_shift == 0 and m.accel == 0][0]
+    speed = cands.states[:, keep, :, 3]
+    torch.testing.assert_close(speed, start[:, 3:4].expand_as(speed))
+    for j, m in enumerate(library):  # lane changes end exactly one lane over
+        if m.lane_shift:
+            done = int(round((m.shift_start + 3.0) / 0.1))
+            torch.testing.assert_close(
+                cands.states[:, j, done:, 1] - start[:, 1:2],
+                torch.full_like(cands.states[:, j, done:, 1], m.lane_shift * LANE_WIDTH),
+            )
+    # The prior prefers comfort: lane keeping at constant speed is each scenario's most likely.
+    assert (cands.prior.argmax(-1) == keep).all()
+
+
+def test_scores_agree_with_highway_env_polygon_checks(bank):
+    batch = bank.batch([401, 455], dtype=torch.float64)
+    adversary = CATAdversary()
+    cands = adversary.candidates(batch)
+    ego, valid = reference_trajectory(batch)
+    scores = score_candidates(
+        cands.samples(), cands.prior, cands.feasible, ego[:, None], valid[:, None]
+    )
+    samples = cands.samples().numpy()
+    for b in range(2):
+        for j in range(samples.shape[1]):
+            first = -1
+            for k in range(min(samples.shape[2], ego.shape[1])):
+                if (
+                    valid[b, k]
+                    and utils.are_polygons_intersecting(
+                        _polygon(*samples[b, j, k]),
+                        _polygon(*ego[b, k].numpy()),
+                        np.zeros(2),
+                        np.zeros(2),
+                    )[0]
+                ):
+                    first = k
+                    break
+            assert scores.first_overlap[b, j, 0].item() == first
+            if cands.feasible[b, j] and first >= 0:
+                assert scores.score[b, j].item() == pytest.approx(
+                    cands.prior[b, j].item() * 0.99 ** (first + 1)
+                )
+
+
+def test_generate_targets_the_stored_trajectory(bank):
+    batch = bank.batch(range(400, 500), dtype=torch.float64)
+    ego, valid = reference_trajectory(batch)
+    plan = CATAdversary().generate(batch, ego[:, None], valid[:, None])
+    assert plan.states.shape[:2] == (100, round((batch.time_budget.max().item() + 1) / 0.1) + 1)
+    assert plan.collides.float().mean() > 0.5  # the opponent can reach most reference routes
+    # A plan that "collides" does overlap the stored trajectory at some sample.
+    from torchrl_frm.envs.geometry import boxes_overlap
+
+    samples = plan.states[:, FRAMES_PER_SAMPLE::FRAMES_PER_SAMPLE, :3]
+    k = min(samples.shape[1], ego.shape[1])
+    hits = (boxes_overlap(samples[:, :k], ego[:, :k]) & valid[:, :k]).any(-1)
+    assert torch.equal(hits, plan.collides)
+
+
+def test_ego_memory_keeps_the_last_five():
+    memory = EgoMemory(num_scenarios=3, capacity=5, num_samples=4)
+    for n in range(7):
+        memory.push(
+            torch.tensor([1]), torch.full((1, 4, 3), float(n)), torch.ones(1, 4, dtype=torch.bool)
+        )
+    poses, valid = memory.get(torch.tensor([1, 0]))
+    assert sorted(poses[0, :, 0, 0].tolist()) == [2.0, 3.0, 4.0, 5.0, 6.0]
+    assert valid[0].all() and not valid[1].any()
+    # One id twice in a call: both stored, in order.
+    memory.push(
+        torch.tensor([0, 2, 0]),
+        torch.tensor([7.0, 8.0, 9.0]).view(3, 1, 1).expand(3, 4, 3),
+        torch.ones(3, 4, dtype=torch.bool),
+    )
+    poses, valid = memory.get(torch.tensor([0, 2]))
+    assert (
+        poses[0, :2, 0, 0].tolist() == [7.0, 9.0] and valid[0, :2].all() and not valid[0, 2:].any()
+    )
+    assert poses[1, 0, 0, 0].item() == 8.0
+
+
+def test_adversarial_schedule():
+    assert adversarial_probability(0, 100) == 0.0
+    assert adversarial_probability(25, 100) == pytest.approx(0.45)
+    assert adversarial_probability(60, 100) == 0.9 and adversarial_probability(100, 100) == 0.9
+    assert adversarial_probability(10, 100, slope=1.0, cap=1.0) == pytest.approx(0.1)
+    with pytest.raises(ValueError):
+        adversarial_probability(1, 0)
+    with pytest.raises(ValueError):
+        adversarial_probability(1, 10, cap=1.5)

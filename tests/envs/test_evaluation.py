@@ -1,0 +1,94 @@
+import pytest
+import torch
+from torchrl.collectors import Collector
+
+from torchrl_frm.envs.evaluation import cat_evaluation, run_episodes
+from torchrl_frm.envs.factory import make_driving_env
+from torchrl_frm.envs.scripted import IDMLaneKeeper
+
+
+@pytest.fixture(scope="module")
+def keeper():
+    return IDMLaneKeeper().as_policy()
+
+
+def test_factory_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="unknown backend"):
+        make_driving_env("metadrive")
+    with pytest.raises(ValueError, match="num_envs"):
+        make_driving_env(num_envs=0)
+    with pytest.raises(ValueError, match="at least as many scenarios"):
+        make_driving_env(num_envs=3, scenario_ids=[1, 2])
+    with pytest.raises(ValueError, match="adversarial_probability"):
+        make_driving_env(adversarial_probability=-0.1)
+
+
+def test_batched_episodes_equal_one_by_one(keeper):
+    ids = [400, 403, 407]
+    single = run_episodes(make_driving_env(terminate_on_crash=True), keeper, ids, adversarial=True)
+    serial = make_driving_env(num_envs=2, parallel=False, terminate_on_crash=True)
+    batched = run_episodes(serial, keeper, ids, adversarial=True)
+    for field in ("crashed", "route_completion", "arrived", "ego_valid"):
+        assert torch.equal(getattr(single, field), getattr(batched, field)), field
+    torch.testing.assert_close(single.ego_poses, batched.ego_poses)
+
+
+def test_evaluation_targets_the_normal_pass(keeper):
+    env = make_driving_env(terminate_on_crash=True)
+    result = cat_evaluation(env, keeper, [403, 408])
+    summary = result.summary()
+    assert set(summary) >= {
+        "normal/crash_rate",
+        "adversarial/crash_rate",
+        "normal/route_completion",
+    }
+    assert result.normal.ego_valid.any(-1).all()
+    # The opponent was generated against the recorded normal trajectory: regenerate and compare.
+    gym_env = env.gym_env
+    env.reset(None)
+    from tensordict import TensorDict
+
+    env.reset(
+        TensorDict(
+            reset_scenario_id=torch.tensor([408]),
+            reset_adversarial=torch.tensor([1]),
+            reset_ego_poses=result.normal.ego_poses[1],
+            reset_ego_valid=result.normal.ego_valid[1],
+        )
+    )
+    assert gym_env.adversary_choice.collides.item() == (
+        result.normal.ego_valid[1].any().item() and gym_env.adversary_choice.score.item() > 0
+    )
+
+
+@pytest.mark.slow
+def test_adversary_raises_the_scripted_crash_rate(keeper):
+    """Measured: 0 / 30 crashes in normal traffic, 14 / 30 under the adversary (ids 400-429)."""
+    env = make_driving_env(terminate_on_crash=True)
+    summary = cat_evaluation(env, keeper, range(400, 430)).summary()
+    assert summary["normal/crash_rate"] <= 0.05
+    assert summary["adversarial/crash_rate"] >= summary["normal/crash_rate"] + 0.3
+    assert summary["normal/route_completion"] > summary["adversarial/route_completion"]
+
+
+@pytest.mark.slow
+def test_parallel_env_collector_and_schedule(keeper):
+    env = make_driving_env(num_envs=2, scenario_ids=[400, 401, 402, 403])
+    try:
+        env.set_adversarial_probability(1.0)
+        collector = Collector(
+            env, keeper, frames_per_batch=20, total_frames=40, auto_register_policy_transforms=False
+        )
+        batches = list(collector)
+        collector.shutdown()
+    finally:
+        env.close(raise_if_closed=False)
+    data = torch.cat([b.reshape(-1) for b in batches])
+    assert data.numel() == 40
+    assert data["adversarial"].all()
+    # Worker w draws from scenario_ids[w::2].
+    ids = data["scenario_id"].reshape(-1, 1).squeeze(-1)
+    by_worker = batches[0]["scenario_id"]
+    assert set(by_worker[0].flatten().tolist()) <= {400, 402}
+    assert set(by_worker[1].flatten().tolist()) <= {401, 403}
+    assert set(ids.tolist()) <= {400, 401, 402, 403}

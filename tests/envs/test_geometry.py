@@ -1,0 +1,79 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from highway_env import utils
+
+from torchrl_frm.envs.geometry import boxes_overlap, ray_to_boxes, ray_to_lines
+
+
+def pose(x, y, h):
+    return torch.tensor([x, y, h], dtype=torch.float64)
+
+
+@pytest.mark.parametrize(
+    ("dx", "dy", "h", "expected"),
+    [
+        (4.9, 0.0, 0.0, True),
+        (5.1, 0.0, 0.0, False),
+        (0.0, 1.9, 0.0, True),
+        (0.0, 2.1, 0.0, False),
+        (3.4, 0.0, math.pi / 2, True),
+        (3.6, 0.0, math.pi / 2, False),
+    ],
+)
+def test_boxes_overlap_hand_cases(dx, dy, h, expected):
+    assert bool(boxes_overlap(pose(0, 0, 0), pose(dx, dy, h))) is expected
+
+
+def _polygon(x, y, h, length=5.0, width=2.0):
+    points = np.array(
+        [
+            [-length / 2, -width / 2],
+            [-length / 2, width / 2],
+            [length / 2, width / 2],
+            [length / 2, -width / 2],
+        ]
+    ).T
+    rotation = np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]])
+    points = (rotation @ points).T + np.array([x, y])
+    return np.vstack([points, points[:1]])
+
+
+def test_boxes_overlap_matches_highway_env_polygons():
+    rng = np.random.default_rng(0)
+    a = np.column_stack(
+        [rng.uniform(-6, 6, 3000), rng.uniform(-4, 4, 3000), rng.uniform(-np.pi, np.pi, 3000)]
+    )
+    b = np.zeros_like(a)
+    ours = boxes_overlap(torch.as_tensor(a), torch.as_tensor(b)).numpy()
+    theirs = [
+        utils.are_polygons_intersecting(_polygon(*p), _polygon(*q), np.zeros(2), np.zeros(2))[0]
+        for p, q in zip(a, b, strict=True)
+    ]
+    assert 0.2 < ours.mean() < 0.8  # both outcomes are exercised
+    np.testing.assert_array_equal(ours, np.asarray(theirs))
+
+
+def test_ray_to_boxes_distances():
+    origin = torch.zeros(1, 2, dtype=torch.float64)
+    angles = torch.tensor([[0.0, math.pi, math.pi / 2]], dtype=torch.float64)
+    boxes = torch.tensor([[[20.0, 0.0, 0.0], [0.0, 10.0, math.pi / 2]]], dtype=torch.float64)
+    present = torch.tensor([[True, True]])
+    d = ray_to_boxes(origin, angles, boxes, present, 50.0)
+    torch.testing.assert_close(d, torch.tensor([[17.5, 50.0, 7.5]], dtype=torch.float64))
+    # An absent box is not seen; the origin inside a box reads 0.
+    d = ray_to_boxes(origin, angles, boxes, torch.tensor([[False, True]]), 50.0)
+    assert d[0, 0] == 50.0
+    inside = ray_to_boxes(
+        torch.tensor([[20.5, 0.3]], dtype=torch.float64), angles, boxes, present, 50.0
+    )
+    torch.testing.assert_close(inside, torch.zeros(1, 3, dtype=torch.float64))
+
+
+def test_ray_to_lines_distances():
+    angles = torch.tensor([[math.pi / 2, math.pi / 6, -math.pi / 2, 0.0]], dtype=torch.float64)
+    lines = torch.tensor([[6.0, torch.nan]], dtype=torch.float64)
+    d = ray_to_lines(torch.zeros(1, dtype=torch.float64), angles, lines, 50.0)
+    torch.testing.assert_close(d, torch.tensor([[6.0, 12.0, 50.0, 50.0]], dtype=torch.float64))

@@ -1,0 +1,401 @@
+"""CAT's factorized safety-critical resampling, in batched torch, independent of any simulator.
+
+At every adversarial reset, for each scenario in a batch:
+
+1. the opponent (``Scenario.opponent``) gets ``J`` candidate trajectories from a motion prior:
+   the manoeuvre library below (lane keep / change left / change right at several start times,
+   times six speed profiles including hard braking), each with prior weight ``P1`` (a softmax of
+   minus its comfort cost; candidates that would leave the road get weight 0);
+2. the ego side is the per-scenario memory of the ego's last 5 executed trajectories (``P2 = 1``
+   each, as in CAT), seeded with a reference rollout (lane keeping at the initial speed);
+3. both are sampled every 0.5 s (sample ``k`` at ``t = 0.5 (k + 1)`` s) and compared as oriented
+   boxes; at the first overlap, sample ``k``, the collision term is ``P3 = 0.99 ** (k + 1)``;
+4. candidate score = ``sum over stored ego trajectories of P1 * P2 * P3``; the argmax is chosen; if
+   no candidate overlaps any stored trajectory, the one passing closest (centre distance) is;
+5. the simulator replays the chosen plan (``OpponentPlan.states``, one row per 0.1 s frame)
+   non-reactively for the whole episode.
+
+Both backends call :meth:`CATAdversary.generate` unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from torchrl_frm.envs.geometry import boxes_overlap
+from torchrl_frm.envs.scenarios import LANE_WIDTH, ScenarioBatch
+
+SAMPLE_PERIOD = 0.5
+"""Seconds between the samples that the adversary compares."""
+SIM_DT = 0.1
+"""Simulation frame [s] (10 Hz, both backends); plans have one row per frame."""
+FRAMES_PER_SAMPLE = round(SAMPLE_PERIOD / SIM_DT)
+COLLISION_DISCOUNT = 0.99
+"""CAT's per-sample discount: an overlap first seen at sample k scores 0.99 ** (k + 1)."""
+MEMORY_SIZE = 5
+"""Ego trajectories kept per scenario."""
+MAX_SAMPLES = 44
+"""Samples stored per ego trajectory (22 s, beyond the bank's longest time budget)."""
+LANE_CHANGE_DURATION = 3.0
+"""Seconds for a full lane change in the manoeuvre library."""
+MAX_SPEED = 40.0
+
+
+@dataclass(frozen=True)
+class Maneuver:
+    """One opponent manoeuvre: a lateral lane shift and one acceleration phase.
+
+    Attributes:
+        lane_shift: -1 (towards lane 0, highway-env's "left"), 0 (keep) or +1.
+        shift_start: when the lane change starts [s].
+        accel: acceleration of the speed profile's one phase [m/s^2] (0: constant speed).
+        accel_start, accel_duration: when that phase starts and how long it lasts [s].
+    """
+
+    lane_shift: int
+    shift_start: float
+    accel: float
+    accel_start: float
+    accel_duration: float
+
+
+SPEED_PROFILES = (
+    (0.0, 0.0, 0.0),  # constant speed
+    (1.5, 0.0, 4.0),  # speed up
+    (-2.0, 0.0, 3.0),  # slow down
+    (-6.0, 1.0, 2.0),  # hard braking, early
+    (-6.0, 3.0, 2.0),  # hard braking, mid
+    (-6.0, 5.0, 2.0),  # hard braking, late
+)
+"""(accel [m/s^2], start [s], duration [s]) of the library's speed profiles."""
+SHIFT_STARTS = (0.0, 1.0, 2.0, 3.0, 4.0)
+"""Lane-change (cut-in) start times [s]; with the speed profiles they set the cut-in gap."""
+
+
+def maneuver_library() -> list[Maneuver]:
+    """The 66 candidate manoeuvres: (keep + 2 directions x 5 start times) x 6 speed profiles.
+
+    Even with one lane direction blocked (an edge lane), 36 remain feasible.
+    """
+    laterals = [(0, 0.0)] + [(shift, start) for shift in (-1, 1) for start in SHIFT_STARTS]
+    return [
+        Maneuver(shift, start, *profile) for shift, start in laterals for profile in SPEED_PROFILES
+    ]
+
+
+@dataclass
+class Candidates:
+    """Candidate opponent trajectories of a batch of scenarios.
+
+    Attributes:
+        states: ``[B, J, T + 1, 4]`` ``(x, y, heading, speed)`` at ``t = i * SIM_DT``.
+        prior: ``[B, J]`` prior weights ``P1`` (sum to 1 over feasible candidates).
+        feasible: ``[B, J]`` bool, candidates that stay on the road.
+    """
+
+    states: torch.Tensor
+    prior: torch.Tensor
+    feasible: torch.Tensor
+
+    def samples(self) -> torch.Tensor:
+        """``[B, J, K, 3]`` poses at the adversary's sample times ``0.5 (k + 1)`` s."""
+        return self.states[:, :, FRAMES_PER_SAMPLE::FRAMES_PER_SAMPLE, :3]
+
+
+def _smoothstep(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Quintic 0->1 ramp on [0, 1] (flat at both ends) and its first two derivatives."""
+    inside = (u > 0) & (u < 1)
+    u = u.clamp(0, 1)
+    s = u**3 * (10 - 15 * u + 6 * u**2)
+    ds = torch.where(inside, 30 * u**2 * (1 - u) ** 2, torch.zeros_like(u))
+    dds = torch.where(inside, 60 * u * (1 - u) * (1 - 2 * u), torch.zeros_like(u))
+    return s, ds, dds
+
+
+def opponent_candidates(
+    start: torch.Tensor,
+    lanes: torch.Tensor,
+    horizon: float,
+    library: list[Maneuver],
+    temperature: float = 2.0,
+) -> Candidates:
+    """Roll out every manoeuvre of ``library`` from each opponent's start.
+
+    Args:
+        start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``; heading is taken as 0 (along
+            the road), as the bank spawns every vehicle.
+        lanes: ``[B]`` lane counts (to mark lane changes off the road infeasible).
+        horizon: seconds to roll out.
+        library: the manoeuvres.
+        temperature: prior softness: ``P1 = softmax(-cost / temperature)``, cost = mean squared
+            longitudinal plus lateral acceleration [m^2/s^4] over the horizon.
+    """
+    dtype, device = start.dtype, start.device
+    steps = math.ceil(horizon / SIM_DT - 1e-9)
+    t = torch.arange(steps + 1, dtype=dtype, device=device) * SIM_DT  # [T + 1]
+    params = torch.tensor(
+        [[m.lane_shift, m.shift_start, m.accel, m.accel_start, m.accel_duration] for m in library],
+        dtype=dtype,
+        device=device,
+    )  # [J, 5]
+    shift, shift_start, accel, accel_start, accel_duration = params.unbind(-1)
+    # Longitudinal: one constant-acceleration phase, integrated exactly (trapezoid of a ramp).
+    active = (t >= accel_start[:, None]) & (t < (accel_start + accel_duration)[:, None])
+    a = torch.where(active, accel[:, None], torch.zeros_like(active, dtype=dtype))  # [J, T + 1]
+    dv = torch.cat([torch.zeros_like(a[:, :1]), a[:, :-1] * SIM_DT], -1).cumsum(-1)
+    speed = (start[:, 3, None, None] + dv).clamp(0.0, MAX_SPEED)  # [B, J, T + 1]
+    step_dx = (speed[..., 1:] + speed[..., :-1]) * (SIM_DT / 2)
+    x = start[:, 0, None, None] + torch.cat(
+        [torch.zeros_like(step_dx[..., :1]), step_dx.cumsum(-1)], -1
+    )
+    # Lateral: a quintic lane change of one lane width.
+    u = (t - shift_start[:, None]) / LANE_CHANGE_DURATION
+    s, ds, dds = _smoothstep(u)
+    y = start[:, 1, None, None] + (shift[:, None] * LANE_WIDTH * s)
+    y_rate = shift[:, None] * LANE_WIDTH * ds / LANE_CHANGE_DURATION
+    heading = torch.atan2(y_rate.expand_as(speed), speed.clamp(min=0.1))
+    states = torch.stack([x, y.expand_as(x), heading, speed], -1)
+    # Prior: comfort cost; feasibility: the target lane exists.
+    lateral_accel = shift[:, None] * LANE_WIDTH * dds / LANE_CHANGE_DURATION**2
+    longitudinal_accel = torch.diff(speed, dim=-1) / SIM_DT
+    cost = longitudinal_accel.pow(2).mean(-1) + lateral_accel.pow(2).mean(-1)  # [B, J]
+    lane = torch.round(start[:, 1] / LANE_WIDTH)
+    target_lane = lane[:, None] + shift[None, :]
+    feasible = (target_lane >= 0) & (target_lane < lanes[:, None].to(dtype))
+    logits = torch.where(feasible, -cost / temperature, torch.full_like(cost, -torch.inf))
+    return Candidates(states=states, prior=torch.softmax(logits, -1), feasible=feasible)
+
+
+@dataclass
+class CandidateScores:
+    """What the scoring rule saw, per candidate.
+
+    Attributes:
+        score: ``[B, J]`` sum of ``P1 * P2 * P3`` over the stored trajectories (-inf: infeasible).
+        first_overlap: ``[B, J, M]`` first overlapping sample index ``k``, -1 where none.
+        closest: ``[B, J]`` closest centre distance to any stored ego pose [m] (inf if infeasible).
+    """
+
+    score: torch.Tensor
+    first_overlap: torch.Tensor
+    closest: torch.Tensor
+
+
+def score_candidates(
+    opponent: torch.Tensor,
+    prior: torch.Tensor,
+    feasible: torch.Tensor,
+    ego: torch.Tensor,
+    ego_valid: torch.Tensor,
+) -> CandidateScores:
+    """CAT's score of each candidate against the stored ego trajectories.
+
+    Args:
+        opponent: ``[B, J, K, 3]`` candidate poses at the sample times.
+        prior: ``[B, J]`` ``P1``.
+        feasible: ``[B, J]`` bool.
+        ego: ``[B, M, K, 3]`` stored ego poses at the same sample times.
+        ego_valid: ``[B, M, K]`` bool; a trajectory with no valid sample has ``P2 = 0``.
+    """
+    samples = min(opponent.shape[2], ego.shape[2])
+    opponent, ego, ego_valid = (
+        opponent[:, :, :samples],
+        ego[:, :, :samples],
+        ego_valid[:, :, :samples],
+    )
+    overlap = boxes_overlap(opponent.unsqueeze(2), ego.unsqueeze(1)) & ego_valid.unsqueeze(
+        1
+    )  # [B, J, M, K]
+    hit = overlap.any(-1)
+    first = torch.where(hit, overlap.int().argmax(-1), torch.full_like(hit, -1, dtype=torch.int64))
+    p3 = torch.where(
+        hit,
+        COLLISION_DISCOUNT ** (first + 1).to(opponent.dtype),
+        torch.zeros_like(prior[..., None]),
+    )
+    p2 = ego_valid.any(-1).to(opponent.dtype)  # [B, M]
+    score = (prior.unsqueeze(-1) * p2.unsqueeze(1) * p3).sum(-1)
+    distance = (opponent[..., :2].unsqueeze(2) - ego[..., :2].unsqueeze(1)).norm(
+        dim=-1
+    )  # [B, J, M, K]
+    distance = torch.where(ego_valid.unsqueeze(1), distance, torch.full_like(distance, torch.inf))
+    closest = distance.flatten(2).amin(-1)
+    return CandidateScores(
+        score=torch.where(feasible, score, torch.full_like(score, -torch.inf)),
+        first_overlap=first,
+        closest=torch.where(feasible, closest, torch.full_like(closest, torch.inf)),
+    )
+
+
+def select_candidate(scores: CandidateScores) -> tuple[torch.Tensor, torch.Tensor]:
+    """Argmax of the score, or the closest approach where no candidate overlaps.
+
+    Returns:
+        ``(index [B], collides [B] bool)``.
+    """
+    best = scores.score.argmax(-1)
+    collides = scores.score.gather(-1, best[:, None]).squeeze(-1) > 0
+    return torch.where(collides, best, scores.closest.argmin(-1)), collides
+
+
+@dataclass
+class OpponentPlan:
+    """The chosen opponent trajectory of each scenario.
+
+    Attributes:
+        states: ``[B, T + 1, 4]`` ``(x, y, heading, speed)`` per 0.1 s frame, from the start.
+        choice: ``[B]`` index of the chosen manoeuvre in the library.
+        score: ``[B]`` its score (0 when chosen by the closest-approach fallback).
+        collides: ``[B]`` bool, whether it overlaps a stored ego trajectory.
+    """
+
+    states: torch.Tensor
+    choice: torch.Tensor
+    score: torch.Tensor
+    collides: torch.Tensor
+
+
+def reference_trajectory(
+    batch: ScenarioBatch, num_samples: int = MAX_SAMPLES
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The memory's seed: the ego keeping its lane at its initial speed (CAT: the logged route).
+
+    Returns:
+        ``(poses [B, num_samples, 3], valid [B, num_samples])``, valid up to the time budget.
+    """
+    t = (
+        torch.arange(1, num_samples + 1, dtype=batch.ego.dtype, device=batch.ego.device)
+        * SAMPLE_PERIOD
+    )
+    x = batch.ego[:, :1] + batch.ego[:, 3:4] * t
+    poses = torch.stack([x, batch.ego[:, 1:2].expand_as(x), torch.zeros_like(x)], -1)
+    return poses, t <= batch.time_budget[:, None] + 1e-6
+
+
+def _first_occurrences(ids: torch.Tensor) -> torch.Tensor:
+    """Bool mask of the first occurrence of each value in a 1-D tensor."""
+    earlier = (ids[:, None] == ids[None, :]).tril(diagonal=-1)
+    return ~earlier.any(-1)
+
+
+class EgoMemory:
+    """Per-scenario ring buffer of the ego's last ``capacity`` executed trajectories.
+
+    Trajectories are poses at the sample times ``0.5 (k + 1)`` s, ``[K, 3]`` with a ``[K]`` valid
+    mask (samples after the episode ended are invalid).
+    """
+
+    def __init__(
+        self,
+        num_scenarios: int,
+        capacity: int = MEMORY_SIZE,
+        num_samples: int = MAX_SAMPLES,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if capacity < 1 or num_samples < 1 or num_scenarios < 1:
+            raise ValueError("num_scenarios, capacity and num_samples must all be >= 1")
+        self.capacity, self.num_samples = capacity, num_samples
+        self.poses = torch.zeros(num_scenarios, capacity, num_samples, 3, device=device)
+        self.valid = torch.zeros(
+            num_scenarios, capacity, num_samples, dtype=torch.bool, device=device
+        )
+        self.next_slot = torch.zeros(num_scenarios, dtype=torch.int64, device=device)
+
+    def push(self, scenario_ids: torch.Tensor, poses: torch.Tensor, valid: torch.Tensor) -> None:
+        """Store one trajectory per id (``poses [B, K, 3]``, ``valid [B, K]``), evicting the oldest.
+
+        An id repeated in one call stores each of its trajectories, in order.
+        """
+        ids = scenario_ids.to(self.next_slot.device).long()
+        first = _first_occurrences(ids)
+        if not first.all():  # store repeated ids one round at a time, keeping their order
+            self.push(ids[first], poses[first.to(poses.device)], valid[first.to(valid.device)])
+            rest = ~first
+            self.push(ids[rest], poses[rest.to(poses.device)], valid[rest.to(valid.device)])
+            return
+        k = min(poses.shape[1], self.num_samples)
+        slot = self.next_slot[ids]
+        self.poses[ids, slot] = 0.0
+        self.valid[ids, slot] = False
+        self.poses[ids, slot, :k] = poses[:, :k].to(self.poses)
+        self.valid[ids, slot, :k] = valid[:, :k].to(self.valid.device)
+        self.next_slot[ids] = (slot + 1) % self.capacity
+
+    def get(self, scenario_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(poses [B, capacity, K, 3], valid [B, capacity, K])``; empty slots are all invalid."""
+        ids = scenario_ids.to(self.next_slot.device).long()
+        return self.poses[ids], self.valid[ids]
+
+    def clear(self) -> None:
+        """Forget every trajectory."""
+        self.valid.zero_()
+        self.next_slot.zero_()
+
+
+class CATAdversary:
+    """Generates the opponent's plan for a batch of scenarios (see the module docstring).
+
+    Args:
+        library: the manoeuvres (default :func:`maneuver_library`, 66 of them).
+        temperature: prior softness, see :func:`opponent_candidates`.
+    """
+
+    def __init__(self, library: list[Maneuver] | None = None, temperature: float = 2.0) -> None:
+        self.library = maneuver_library() if library is None else list(library)
+        if len(self.library) < 1:
+            raise ValueError("the manoeuvre library is empty")
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        self.temperature = temperature
+
+    def candidates(self, batch: ScenarioBatch, horizon: float | None = None) -> Candidates:
+        """All candidate opponent trajectories of ``batch`` over ``horizon`` s.
+
+        The default horizon is the batch's longest time budget plus 1 s.
+        """
+        if horizon is None:
+            horizon = float(batch.time_budget.max()) + 1.0
+        rows = torch.arange(len(batch.ids), device=batch.vehicles.device)
+        start = batch.vehicles[rows, batch.opponent]
+        return opponent_candidates(start, batch.lanes, horizon, self.library, self.temperature)
+
+    def generate(
+        self, batch: ScenarioBatch, ego_poses: torch.Tensor, ego_valid: torch.Tensor
+    ) -> OpponentPlan:
+        """Choose each scenario's opponent plan against its stored ego trajectories.
+
+        Args:
+            batch: the scenarios.
+            ego_poses: ``[B, M, K, 3]`` stored ego trajectories (e.g. :meth:`EgoMemory.get`).
+            ego_valid: ``[B, M, K]``.
+        """
+        candidates = self.candidates(batch)
+        scores = score_candidates(
+            candidates.samples(),
+            candidates.prior,
+            candidates.feasible,
+            ego_poses.to(candidates.states),
+            ego_valid.to(candidates.states.device),
+        )
+        choice, collides = select_candidate(scores)
+        rows = torch.arange(len(choice), device=choice.device)
+        return OpponentPlan(
+            states=candidates.states[rows, choice],
+            choice=choice,
+            score=scores.score[rows, choice].clamp(min=0.0),
+            collides=collides,
+        )
+
+
+def adversarial_probability(
+    step: int, total_steps: int, slope: float = 1.8, cap: float = 0.9
+) -> float:
+    """CAT's schedule: the chance that an episode is adversarial, ``min(slope t / T, cap)``."""
+    if total_steps <= 0:
+        raise ValueError(f"total_steps must be > 0, got {total_steps}")
+    if step < 0 or slope < 0 or not 0 <= cap <= 1:
+        raise ValueError(f"need step >= 0, slope >= 0, 0 <= cap <= 1; got {step}, {slope}, {cap}")
+    return min(slope * step / total_steps, cap)

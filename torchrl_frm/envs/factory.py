@@ -1,0 +1,77 @@
+"""One factory for the driving envs of every backend."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import partial
+
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+
+from torchrl_frm.envs.scenarios import TRAIN_IDS
+
+BACKENDS = ("highway",)
+
+
+def _make_highway(config: dict):
+    from torchrl_frm.envs.highway import HighwayDrivingEnv
+
+    return HighwayDrivingEnv(config)
+
+
+def make_driving_env(
+    backend: str = "highway",
+    num_envs: int = 1,
+    *,
+    scenario_ids: Sequence[int] = TRAIN_IDS,
+    scenario_order: str = "random",
+    adversarial_probability: float = 0.0,
+    terminate_on_crash: bool = False,
+    reward: dict | None = None,
+    bank_seed: int = 0,
+    parallel: bool = True,
+) -> EnvBase:
+    """A TorchRL driving env ready for a ``Collector``.
+
+    Args:
+        backend: ``"highway"`` (highway-env, one process per env).
+        num_envs: how many envs. For ``"highway"`` with ``num_envs > 1``: a ``ParallelEnv``
+            (``use_buffers=False``, which keeps the parent from busy-waiting on a core) or, with
+            ``parallel=False``, a ``SerialEnv``. Env ``w`` of ``n`` draws from
+            ``scenario_ids[w::n]``, so each scenario's ego memory lives in exactly one process.
+        scenario_ids: the scenarios to draw from (default: the training ids 0-399).
+        scenario_order: ``"random"`` or ``"cycle"``.
+        adversarial_probability: initial chance that a reset is adversarial; change it later with
+            ``env.set_adversarial_probability(p)`` (CAT's schedule).
+        terminate_on_crash: end episodes at a crash (CAT: evaluation yes, training no).
+        reward: :class:`~torchrl_frm.envs.rules.RewardConfig` fields to override.
+        bank_seed: which scenario bank.
+        parallel: see ``num_envs``.
+
+    Raises:
+        ValueError: unknown backend, ``num_envs < 1``, fewer scenarios than envs, or a bad config.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    ids = [int(i) for i in scenario_ids]
+    if len(ids) < num_envs:
+        raise ValueError(f"{num_envs} envs need at least as many scenarios, got {len(ids)}")
+    base = {
+        "scenario_order": scenario_order,
+        "adversarial_probability": float(adversarial_probability),
+        "terminate_on_crash": bool(terminate_on_crash),
+        "reward": dict(reward or {}),
+        "bank_seed": int(bank_seed),
+    }
+    configs = [{**base, "scenario_ids": ids[w::num_envs]} for w in range(num_envs)]
+    first = _make_highway(configs[0])  # builds here, so a bad config fails in this process
+    if num_envs == 1:
+        return first
+    first.close()
+    kwargs = [{"config": config} for config in configs]
+    cls = ParallelEnv if parallel else SerialEnv
+    options = {"use_buffers": False} if parallel else {}
+    env = cls(num_envs, partial(_make_highway), create_env_kwargs=kwargs, **options)
+    env.start()  # so that env.set_adversarial_probability(...) works before the first reset
+    return env
