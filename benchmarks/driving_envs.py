@@ -3,7 +3,7 @@
 Prints one JSON object. Frames are decision steps (0.5 s of driving each). All timings of one
 run come from the same process on the same machine; medians over repeats.
 
-    python benchmarks/driving_envs.py            # full run (about 5 min on 2 cores)
+    python benchmarks/driving_envs.py            # full run (about 6 min on 2 cores)
     python benchmarks/driving_envs.py --quick    # fewer scenarios and frames
 """
 
@@ -13,14 +13,18 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import time
+from dataclasses import fields
 
 import numpy as np
 import torch
 from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_frm.envs.adversary import MEMORY_SIZE, CATAdversary
+from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.factory import make_driving_env
 from torchrl_frm.envs.highway import CATHighwayEnv
@@ -63,8 +67,11 @@ def adversary_seconds(scenario_ids, repeats: int) -> list[float]:
     return times
 
 
-def collector_frames_per_second(env, keeper, frames: int) -> float:
-    """Frames/s of a torchrl Collector over ``env`` (after one warm-up batch)."""
+def collector_frames_per_second(env, keeper, frames: int, buffer=None) -> float:
+    """Frames/s of a torchrl Collector over ``env`` after one warm-up batch.
+
+    With ``buffer``, every batch also extends that replay buffer.
+    """
     width = max(1, env.batch_size.numel())
     per_batch = 20 * width
     collector = Collector(
@@ -79,9 +86,31 @@ def collector_frames_per_second(env, keeper, frames: int) -> float:
     start, seen = time.perf_counter(), 0
     for batch in iterator:
         seen += batch.numel()
+        if buffer is not None:
+            buffer.extend(batch.reshape(-1))
     elapsed = time.perf_counter() - start
     collector.shutdown()
     return seen / elapsed
+
+
+def batched_frames_per_second(num_envs: int, keeper, steps: int, repeats: int) -> tuple[float, int]:
+    """Median frames/s of ``BatchedDrivingEnv(num_envs)`` stepping with auto-resets.
+
+    Also returns the bytes of its per-env state (traffic, episode bookkeeping, adversary plan).
+    """
+    env = BatchedDrivingEnv(num_envs, adversarial_probability=0.5)
+    policy = keeper.as_policy()
+    with torch.no_grad():
+        env.rollout(2, policy, break_when_any_done=False)  # warm-up
+        rates = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            env.rollout(steps, policy, break_when_any_done=False)
+            rates.append(num_envs * steps / (time.perf_counter() - start))
+    state_bytes = sum(
+        getattr(obj, f.name).nbytes for obj in (env.traffic, env.episode) for f in fields(obj)
+    )
+    return statistics.median(rates), state_bytes // num_envs
 
 
 def main() -> None:
@@ -96,16 +125,34 @@ def main() -> None:
 
     gym_fps, episode_seconds = gym_frames_per_second(test_ids[:n_scen], keeper)
     generation = adversary_seconds(test_ids[:n_scen], repeats=5)
-    single = make_driving_env()
+    single = make_driving_env("highway")
     torchrl_fps = collector_frames_per_second(single, keeper, frames)
-    parallel = make_driving_env(num_envs=2)
+    parallel = make_driving_env("highway", num_envs=2)
     parallel_fps = collector_frames_per_second(parallel, keeper, frames)
     parallel.close(raise_if_closed=False)
-    start = time.perf_counter()
-    evaluation = cat_evaluation(
-        make_driving_env(terminate_on_crash=True), keeper.as_policy(), test_ids
+
+    batched = {}
+    for num_envs in (1, 16, 256, 1024):
+        steps = 10 if args.quick else max(10, min(60, 6000 // num_envs))
+        fps, per_env_bytes = batched_frames_per_second(num_envs, keeper, steps, repeats=3)
+        batched[f"N={num_envs}"] = {
+            "frames_per_s": round(fps, 1),
+            "over_highway_single_process": round(fps / gym_fps, 1),
+            "state_bytes_per_env": per_env_bytes,
+        }
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(200_000))
+    collector_256 = collector_frames_per_second(
+        make_driving_env("batched", num_envs=256), keeper, 256 * (20 if args.quick else 60), buffer
     )
-    eval_seconds = time.perf_counter() - start
+
+    protocol = {}
+    for backend in ("highway", "batched"):
+        width = 1 if backend == "highway" else 100
+        env = make_driving_env(backend, num_envs=width, terminate_on_crash=True)
+        start = time.perf_counter()
+        summary = cat_evaluation(env, keeper.as_policy(), test_ids).summary()
+        protocol[backend] = {key: round(value, 3) for key, value in summary.items()}
+        protocol[backend]["seconds"] = round(time.perf_counter() - start, 1)
 
     median_episode = statistics.median(episode_seconds)
     median_generation = statistics.median(generation)
@@ -118,6 +165,14 @@ def main() -> None:
             "torchrl_collector_parallel2_frames_per_s": round(parallel_fps, 1),
             "parallel2_over_single": round(parallel_fps / torchrl_fps, 2),
         },
+        "batched": batched,
+        "batched_collector_N=256_into_replay_buffer": {
+            "frames_per_s": round(collector_256, 1),
+            "over_highway_single_process": round(collector_256 / gym_fps, 1),
+            "buffer_frames": len(buffer),
+        },
+        "target_N=256_over_highway_single_process": 300,
+        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "adversary": {
             "generation_ms_median": round(1e3 * median_generation, 2),
             "generation_ms_p90": round(1e3 * float(np.quantile(generation, 0.9)), 2),
@@ -125,11 +180,7 @@ def main() -> None:
             "generation_over_episode": round(median_generation / median_episode, 4),
             "target_generation_over_episode": 0.10,
         },
-        "scripted_ego_cat_protocol": {
-            "scenarios": len(test_ids),
-            **{key: round(value, 3) for key, value in evaluation.summary().items()},
-            "seconds": round(eval_seconds, 1),
-        },
+        "scripted_ego_cat_protocol": {"scenarios": len(test_ids), **protocol},
     }
     print(json.dumps(report, indent=2))
 

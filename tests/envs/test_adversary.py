@@ -5,6 +5,7 @@ from highway_env import utils
 
 from torchrl_frm.envs.adversary import (
     FRAMES_PER_SAMPLE,
+    PLAN_HORIZON,
     CATAdversary,
     EgoMemory,
     adversarial_probability,
@@ -140,7 +141,7 @@ def test_generate_targets_the_stored_trajectory(bank):
     batch = bank.batch(range(400, 500), dtype=torch.float64)
     ego, valid = reference_trajectory(batch)
     plan = CATAdversary().generate(batch, ego[:, None], valid[:, None])
-    assert plan.states.shape[:2] == (100, round((batch.time_budget.max().item() + 1) / 0.1) + 1)
+    assert plan.states.shape[:2] == (100, round(PLAN_HORIZON / 0.1) + 1)
     assert plan.collides.float().mean() > 0.5  # the opponent can reach most reference routes
     # A plan that "collides" does overlap the stored trajectory at some sample.
     from torchrl_frm.envs.geometry import boxes_overlap

@@ -16,17 +16,19 @@ def test_factory_rejects_bad_arguments():
     with pytest.raises(ValueError, match="unknown backend"):
         make_driving_env("metadrive")
     with pytest.raises(ValueError, match="num_envs"):
-        make_driving_env(num_envs=0)
+        make_driving_env("highway", num_envs=0)
     with pytest.raises(ValueError, match="at least as many scenarios"):
-        make_driving_env(num_envs=3, scenario_ids=[1, 2])
+        make_driving_env("highway", num_envs=3, scenario_ids=[1, 2])
     with pytest.raises(ValueError, match="adversarial_probability"):
-        make_driving_env(adversarial_probability=-0.1)
+        make_driving_env("highway", adversarial_probability=-0.1)
 
 
 def test_batched_episodes_equal_one_by_one(keeper):
     ids = [400, 403, 407]
-    single = run_episodes(make_driving_env(terminate_on_crash=True), keeper, ids, adversarial=True)
-    serial = make_driving_env(num_envs=2, parallel=False, terminate_on_crash=True)
+    single = run_episodes(
+        make_driving_env("highway", terminate_on_crash=True), keeper, ids, adversarial=True
+    )
+    serial = make_driving_env("highway", num_envs=2, parallel=False, terminate_on_crash=True)
     batched = run_episodes(serial, keeper, ids, adversarial=True)
     for field in ("crashed", "route_completion", "arrived", "ego_valid"):
         assert torch.equal(getattr(single, field), getattr(batched, field)), field
@@ -34,7 +36,7 @@ def test_batched_episodes_equal_one_by_one(keeper):
 
 
 def test_evaluation_targets_the_normal_pass(keeper):
-    env = make_driving_env(terminate_on_crash=True)
+    env = make_driving_env("highway", terminate_on_crash=True)
     result = cat_evaluation(env, keeper, [403, 408])
     summary = result.summary()
     assert set(summary) >= {
@@ -64,7 +66,7 @@ def test_evaluation_targets_the_normal_pass(keeper):
 @pytest.mark.slow
 def test_adversary_raises_the_scripted_crash_rate(keeper):
     """Measured: 0 / 30 crashes in normal traffic, 14 / 30 under the adversary (ids 400-429)."""
-    env = make_driving_env(terminate_on_crash=True)
+    env = make_driving_env("highway", terminate_on_crash=True)
     summary = cat_evaluation(env, keeper, range(400, 430)).summary()
     assert summary["normal/crash_rate"] <= 0.05
     assert summary["adversarial/crash_rate"] >= summary["normal/crash_rate"] + 0.3
@@ -73,7 +75,7 @@ def test_adversary_raises_the_scripted_crash_rate(keeper):
 
 @pytest.mark.slow
 def test_parallel_env_collector_and_schedule(keeper):
-    env = make_driving_env(num_envs=2, scenario_ids=[400, 401, 402, 403])
+    env = make_driving_env("highway", num_envs=2, scenario_ids=[400, 401, 402, 403])
     try:
         env.set_adversarial_probability(1.0)
         collector = Collector(

@@ -5,7 +5,7 @@ import pytest
 import torch
 from highway_env import utils
 
-from torchrl_frm.envs.geometry import boxes_overlap, ray_to_boxes, ray_to_lines
+from torchrl_frm.envs.geometry import box_collisions, boxes_overlap, ray_to_boxes, ray_to_lines
 
 
 def pose(x, y, h):
@@ -77,3 +77,25 @@ def test_ray_to_lines_distances():
     lines = torch.tensor([[6.0, torch.nan]], dtype=torch.float64)
     d = ray_to_lines(torch.zeros(1, dtype=torch.float64), angles, lines, 50.0)
     torch.testing.assert_close(d, torch.tensor([[6.0, 12.0, 50.0, 50.0]], dtype=torch.float64))
+
+
+def test_swept_collisions_match_highway_env():
+    rng = np.random.default_rng(1)
+    n = 2000
+    a = np.column_stack(
+        [rng.uniform(-8, 8, n), rng.uniform(-4, 4, n), rng.uniform(-np.pi, np.pi, n)]
+    )
+    b = np.column_stack([np.zeros(n), np.zeros(n), rng.uniform(-0.3, 0.3, n)])
+    da, db = rng.uniform(-3, 3, (n, 2)), rng.uniform(-3, 3, (n, 2))
+    inter, will, trans = (
+        t.numpy() for t in box_collisions(*(torch.as_tensor(x) for x in (a, b, da, db)))
+    )
+    ref = [
+        utils.are_polygons_intersecting(_polygon(*p), _polygon(*q), u, v)
+        for p, q, u, v in zip(a, b, da, db, strict=True)
+    ]
+    np.testing.assert_array_equal(inter, [r[0] for r in ref])
+    np.testing.assert_array_equal(will, [r[1] for r in ref])
+    assert 0.1 < will.mean() < 0.9 and will.sum() > inter.sum()
+    expected = np.array([r[2] if r[1] else np.zeros(2) for r in ref])
+    np.testing.assert_allclose(trans, expected, atol=1e-9)

@@ -39,6 +39,9 @@ MEMORY_SIZE = 5
 """Ego trajectories kept per scenario."""
 MAX_SAMPLES = 44
 """Samples stored per ego trajectory (22 s, beyond the bank's longest time budget)."""
+PLAN_HORIZON = MAX_SAMPLES * SAMPLE_PERIOD + 1.0
+"""Seconds every candidate is rolled out for (one horizon for all, so the prior, a mean over it,
+does not depend on which scenarios share a batch)."""
 LANE_CHANGE_DURATION = 3.0
 """Seconds for a full lane change in the manoeuvre library."""
 MAX_SPEED = 40.0
@@ -352,12 +355,9 @@ class CATAdversary:
         self.temperature = temperature
 
     def candidates(self, batch: ScenarioBatch, horizon: float | None = None) -> Candidates:
-        """All candidate opponent trajectories of ``batch`` over ``horizon`` s.
-
-        The default horizon is the batch's longest time budget plus 1 s.
-        """
+        """All candidate opponent trajectories of ``batch`` over ``horizon`` s (default 23 s)."""
         if horizon is None:
-            horizon = float(batch.time_budget.max()) + 1.0
+            horizon = PLAN_HORIZON
         rows = torch.arange(len(batch.ids), device=batch.vehicles.device)
         start = batch.vehicles[rows, batch.opponent]
         return opponent_candidates(start, batch.lanes, horizon, self.library, self.temperature)

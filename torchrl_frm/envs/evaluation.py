@@ -18,7 +18,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_frm.envs.adversary import MAX_SAMPLES
+from torchrl_frm.envs.adversary import MAX_SAMPLES, SAMPLE_PERIOD
 from torchrl_frm.envs.scenarios import TEST_IDS
 
 MAX_EPISODE_STEPS = MAX_SAMPLES
@@ -37,13 +37,25 @@ class EpisodeOutcomes:
     ego_poses: torch.Tensor
     ego_valid: torch.Tensor
 
+    def mean_speed(self) -> torch.Tensor:
+        """``[S]`` average ego speed [m/s] between the first and last recorded poses.
+
+        Distance along the road over the time between them; 0 for single-step episodes.
+        """
+        steps = self.ego_valid[:, 0].sum(-1)
+        last = (steps - 1).clamp(min=0)
+        x = self.ego_poses[:, 0, :, 0]
+        distance = x.gather(1, last.unsqueeze(-1)).squeeze(-1) - x[:, 0]
+        return torch.where(steps > 1, distance / ((steps - 1).clamp(min=1) * SAMPLE_PERIOD), 0.0)
+
     def summary(self) -> dict[str, float]:
-        """Crash rate, route completion, off-road and arrival rates (means over episodes)."""
+        """Crash rate, route completion, off-road and arrival rates, mean speed (episode means)."""
         return {
             "crash_rate": self.crashed.float().mean().item(),
             "route_completion": self.route_completion.float().mean().item(),
             "out_of_road_rate": self.out_of_road.float().mean().item(),
             "arrival_rate": self.arrived.float().mean().item(),
+            "mean_speed": self.mean_speed().mean().item(),
         }
 
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from functools import partial
 
+import torch
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 
 from torchrl_frm.envs.scenarios import TRAIN_IDS
 
-BACKENDS = ("highway",)
+BACKENDS = ("batched", "highway")
 
 
 def _make_highway(config: dict):
@@ -19,7 +20,7 @@ def _make_highway(config: dict):
 
 
 def make_driving_env(
-    backend: str = "highway",
+    backend: str = "batched",
     num_envs: int = 1,
     *,
     scenario_ids: Sequence[int] = TRAIN_IDS,
@@ -29,11 +30,15 @@ def make_driving_env(
     reward: dict | None = None,
     bank_seed: int = 0,
     parallel: bool = True,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
 ) -> EnvBase:
     """A TorchRL driving env ready for a ``Collector``.
 
     Args:
-        backend: ``"highway"`` (highway-env, one process per env).
+        backend: ``"batched"`` (:class:`~torchrl_frm.envs.batched.BatchedDrivingEnv`, every env
+            in one batched tensor simulation, on ``device``) or ``"highway"`` (highway-env, the
+            reference, one process per env, CPU).
         num_envs: how many envs. For ``"highway"`` with ``num_envs > 1``: a ``ParallelEnv``
             (``use_buffers=False``, which keeps the parent from busy-waiting on a core) or, with
             ``parallel=False``, a ``SerialEnv``. Env ``w`` of ``n`` draws from
@@ -46,6 +51,8 @@ def make_driving_env(
         reward: :class:`~torchrl_frm.envs.rules.RewardConfig` fields to override.
         bank_seed: which scenario bank.
         parallel: see ``num_envs``.
+        device: the batched backend's device (``"highway"`` runs on the CPU only).
+        dtype: the batched backend's float dtype.
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, fewer scenarios than envs, or a bad config.
@@ -54,6 +61,8 @@ def make_driving_env(
         raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if backend == "highway" and torch.device(device).type != "cpu":
+        raise ValueError("the highway backend runs on the CPU; use backend='batched' for a device")
     ids = [int(i) for i in scenario_ids]
     if len(ids) < num_envs:
         raise ValueError(f"{num_envs} envs need at least as many scenarios, got {len(ids)}")
@@ -64,6 +73,10 @@ def make_driving_env(
         "reward": dict(reward or {}),
         "bank_seed": int(bank_seed),
     }
+    if backend == "batched":
+        from torchrl_frm.envs.batched import BatchedDrivingEnv
+
+        return BatchedDrivingEnv(num_envs, scenario_ids=ids, device=device, dtype=dtype, **base)
     configs = [{**base, "scenario_ids": ids[w::num_envs]} for w in range(num_envs)]
     first = _make_highway(configs[0])  # builds here, so a bad config fails in this process
     if num_envs == 1:

@@ -15,42 +15,109 @@ VEHICLE_WIDTH = 2.0
 """Vehicle width [m] (highway-env's ``Vehicle.WIDTH``)."""
 
 
+def _box_axes(pose: torch.Tensor) -> torch.Tensor:
+    """``[..., 2, 2]`` unit vectors of a box's length and width directions."""
+    cos, sin = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+    return torch.stack([torch.stack([cos, sin], -1), torch.stack([-sin, cos], -1)], -2)
+
+
+def _projections(
+    delta: torch.Tensor,
+    axes_a: torch.Tensor,
+    axes_b: torch.Tensor,
+    normals: torch.Tensor,
+    half: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Both boxes projected on ``normals [..., K, 2]``: a's radius, b's interval, centred on a."""
+    radius_a = (half * (axes_a.unsqueeze(-3) * normals.unsqueeze(-2)).sum(-1).abs()).sum(-1)
+    radius_b = (half * (axes_b.unsqueeze(-3) * normals.unsqueeze(-2)).sum(-1).abs()).sum(-1)
+    centre_b = (delta.unsqueeze(-2) * normals).sum(-1)
+    return radius_a, centre_b - radius_b, centre_b + radius_b
+
+
+def _interval_distance(lo_a, hi_a, lo_b, hi_b):
+    # highway-env's utils.interval_distance: > 0 when the intervals are apart.
+    return torch.where(lo_a < lo_b, lo_b - hi_a, lo_a - hi_b)
+
+
+def box_collisions(
+    pose_a: torch.Tensor,
+    pose_b: torch.Tensor,
+    displacement_a: torch.Tensor,
+    displacement_b: torch.Tensor,
+    length: float = VEHICLE_LENGTH,
+    width: float = VEHICLE_WIDTH,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Separating-axis test of two oriented rectangles, now and after a displacement.
+
+    The same test as highway-env's ``utils.are_polygons_intersecting`` (touching counts as
+    intersecting), over the eight polygon edge normals in its order.
+
+    Args:
+        pose_a: ``[..., 3]`` pose (box centre and heading).
+        pose_b: ``[..., 3]`` pose, broadcastable with ``pose_a``.
+        displacement_a: ``[..., 2]`` displacement of box a over the next frame.
+        displacement_b: ``[..., 2]`` displacement of box b.
+        length: box length [m], the same for both boxes.
+        width: box width [m].
+
+    Returns:
+        ``(intersecting [...], will_intersect [...], translation [..., 2])``: whether the boxes
+        overlap, whether they will once a moves by its displacement relative to b, and the
+        shortest translation of a that separates them then (zero if they will not overlap).
+    """
+    delta = pose_b[..., :2] - pose_a[..., :2]
+    axes_a, axes_b = _box_axes(pose_a), _box_axes(pose_b)
+    axes_a, axes_b = torch.broadcast_tensors(axes_a, axes_b)
+    x_a, y_a = axes_a.unbind(-2)
+    x_b, y_b = axes_b.unbind(-2)
+    # highway-env's outward edge normals, in its order: the interval distance of overlapping
+    # intervals depends on the normal's sign, and so does the chosen translation.
+    normals = torch.stack([-x_a, y_a, x_a, -y_a, -x_b, y_b, x_b, -y_b], -2)  # [..., 8, 2]
+    half = torch.tensor([length / 2, width / 2], dtype=pose_a.dtype, device=pose_a.device)
+    radius_a, lo_b, hi_b = _projections(delta, axes_a, axes_b, normals, half)
+    intersecting = ~(_interval_distance(-radius_a, radius_a, lo_b, hi_b) > 0).any(-1)
+    sweep = ((displacement_a - displacement_b).unsqueeze(-2) * normals).sum(-1)
+    distance = _interval_distance(
+        -radius_a + sweep.clamp(max=0), radius_a + sweep.clamp(min=0), lo_b, hi_b
+    )
+    will = ~(distance > 0).any(-1)
+    smallest = distance.abs().argmin(-1, keepdim=True)  # first minimum, as highway-env's strict <
+    axis = normals.gather(-2, smallest.unsqueeze(-1).expand(*smallest.shape, 2)).squeeze(-2)
+    away = torch.where(((-delta) * axis).sum(-1, keepdim=True) > 0, axis, -axis)
+    translation = distance.abs().gather(-1, smallest) * away
+    return (
+        intersecting,
+        will,
+        torch.where(will.unsqueeze(-1), translation, torch.zeros_like(translation)),
+    )
+
+
 def boxes_overlap(
     pose_a: torch.Tensor,
     pose_b: torch.Tensor,
     length: float = VEHICLE_LENGTH,
     width: float = VEHICLE_WIDTH,
 ) -> torch.Tensor:
-    """Whether two oriented rectangles overlap (separating-axis test).
+    """Whether two oriented rectangles overlap (separating axes; touching counts as overlap).
+
+    The same test as :func:`box_collisions`' first output, one axis at a time, so that large
+    broadcasts (the adversary's ``[B, J, M, K]``) do not grow by the axis count.
 
     Args:
         pose_a: ``[..., 3]`` pose (box centre and heading).
         pose_b: ``[..., 3]`` pose, broadcastable with ``pose_a``.
         length: box length [m], the same for both boxes.
         width: box width [m].
-
-    Returns:
-        bool tensor ``[...]``; touching boxes do not overlap.
     """
     delta = pose_b[..., :2] - pose_a[..., :2]
-    ca, sa = torch.cos(pose_a[..., 2]), torch.sin(pose_a[..., 2])
-    cb, sb = torch.cos(pose_b[..., 2]), torch.sin(pose_b[..., 2])
-    axes = (
-        torch.stack([torch.stack([ca, sa], -1), torch.stack([-sa, ca], -1)], -2),
-        torch.stack([torch.stack([cb, sb], -1), torch.stack([-sb, cb], -1)], -2),
-    )
+    axes_a, axes_b = _box_axes(pose_a), _box_axes(pose_b)
     half = torch.tensor([length / 2, width / 2], dtype=pose_a.dtype, device=pose_a.device)
-    separated = torch.zeros(
-        torch.broadcast_shapes(pose_a.shape, pose_b.shape)[:-1],
-        dtype=torch.bool,
-        device=pose_a.device,
-    )
-    for axis in (*axes[0].unbind(-2), *axes[1].unbind(-2)):
-        # Projection radius of a box on `axis` = sum over its own axes of half-size * |cos|.
-        radius_a = (half * (axes[0] * axis.unsqueeze(-2)).sum(-1).abs()).sum(-1)
-        radius_b = (half * (axes[1] * axis.unsqueeze(-2)).sum(-1).abs()).sum(-1)
-        gap = (delta * axis).sum(-1).abs()
-        separated = separated | (gap >= radius_a + radius_b)
+    separated = None
+    for axis in (*axes_a.unbind(-2), *axes_b.unbind(-2)):
+        radius_a, lo_b, hi_b = _projections(delta, axes_a, axes_b, axis.unsqueeze(-2), half)
+        apart = (_interval_distance(-radius_a, radius_a, lo_b, hi_b) > 0).squeeze(-1)
+        separated = apart if separated is None else separated | apart
     return ~separated
 
 

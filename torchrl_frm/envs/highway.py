@@ -12,8 +12,6 @@ generate the opponent against; default: this env's per-scenario memory).
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import gymnasium
 import numpy as np
 import torch
@@ -41,19 +39,14 @@ from torchrl_frm.envs.scenarios import (
     ROAD_LENGTH,
     SPEED_LIMIT,
     TRAIN_IDS,
-    ScenarioBank,
+    scenario_bank,
 )
 from torchrl_frm.envs.specs import set_driving_specs
+from torchrl_frm.envs.traffic import Traffic
 
 SIMULATION_FREQUENCY = round(1 / SIM_DT)
 POLICY_FREQUENCY = round(1 / SAMPLE_PERIOD)
 RESET_OPTIONS = {"scenario_id", "adversarial", "target_ego_poses", "target_ego_valid", "config"}
-
-
-@lru_cache(maxsize=4)
-def scenario_bank(bank_seed: int = 0) -> ScenarioBank:
-    """The (cached) scenario bank of ``bank_seed``."""
-    return ScenarioBank(bank_seed)
 
 
 class ReplayVehicle(Vehicle):
@@ -443,3 +436,66 @@ class HighwayDrivingEnv(EnvBase):
             scenario_id=torch.tensor([info["scenario_id"]], dtype=torch.int64),
             ego_pose=torch.as_tensor(info["ego_pose"], dtype=torch.float32),
         )
+
+
+def highway_traffic(env: CATHighwayEnv, dtype: torch.dtype = torch.float64) -> Traffic:
+    """Read a highway-env scene into the batched simulator's :class:`Traffic` (one env).
+
+    Every vehicle's state, action, crash and impact flags, IDM target speed, lanes and MOBIL timer
+    is copied, so both simulators can be stepped from the same scene (the parity tests do).
+    """
+    from torchrl_frm.envs.batched import NUM_SLOTS, PLAN_FRAMES
+
+    vehicles = env.road.vehicles
+    if vehicles[0] is not env.vehicle:
+        raise ValueError("the ego must be the road's first vehicle")
+    if len(vehicles) > NUM_SLOTS:
+        raise ValueError(
+            f"the batched simulator holds {NUM_SLOTS} vehicles, the scene has {len(vehicles)}"
+        )
+    state = np.zeros((NUM_SLOTS, 4))
+    action = np.zeros((NUM_SLOTS, 2))
+    impact = np.zeros((NUM_SLOTS, 2))
+    flags = np.zeros((5, NUM_SLOTS), dtype=bool)  # present, idm, replay, crashed, impact
+    target_speed, timer = np.zeros(NUM_SLOTS), np.zeros(NUM_SLOTS)
+    lane, target_lane = np.zeros(NUM_SLOTS, dtype=np.int64), np.zeros(NUM_SLOTS, dtype=np.int64)
+    plan = np.zeros((PLAN_FRAMES, 4))
+    plan_frame = 0
+    for slot, vehicle in enumerate(vehicles):
+        state[slot] = (*vehicle.position, vehicle.heading, vehicle.speed)
+        action[slot] = (vehicle.action["acceleration"], vehicle.action["steering"])
+        is_idm = isinstance(vehicle, IDMVehicle)
+        flags[:, slot] = (
+            True,
+            is_idm,
+            isinstance(vehicle, ReplayVehicle),
+            vehicle.crashed,
+            vehicle.impact is not None,
+        )
+        if vehicle.impact is not None:
+            impact[slot] = vehicle.impact
+        lane[slot] = vehicle.lane_index[2]
+        target_lane[slot] = vehicle.target_lane_index[2] if is_idm else vehicle.lane_index[2]
+        if is_idm:
+            target_speed[slot], timer[slot] = vehicle.target_speed, vehicle.timer
+        if isinstance(vehicle, ReplayVehicle):
+            plan[: len(vehicle.plan)] = vehicle.plan[:PLAN_FRAMES]
+            plan_frame = vehicle.frame
+    as_t = lambda values, t=dtype: torch.as_tensor(values, dtype=t).unsqueeze(0)  # noqa: E731
+    return Traffic(
+        state=as_t(state),
+        action=as_t(action),
+        present=as_t(flags[0], torch.bool),
+        is_idm=as_t(flags[1], torch.bool),
+        is_replay=as_t(flags[2], torch.bool),
+        crashed=as_t(flags[3], torch.bool),
+        has_impact=as_t(flags[4], torch.bool),
+        impact=as_t(impact),
+        target_speed=as_t(target_speed),
+        lane=as_t(lane, torch.int64),
+        target_lane=as_t(target_lane, torch.int64),
+        timer=as_t(timer),
+        lanes=torch.tensor([len(env.road.network.graph["0"]["1"])]),
+        plan=as_t(plan),
+        plan_frame=torch.tensor([plan_frame]),
+    )

@@ -14,7 +14,8 @@ Coordinates: x along the road [m], lane ``l`` centred at ``y = LANE_WIDTH * l``;
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -141,6 +142,10 @@ class ScenarioBatch:
     present: torch.Tensor
     opponent: torch.Tensor
 
+    def index(self, rows: torch.Tensor) -> ScenarioBatch:
+        """The scenarios at ``rows`` (any index a tensor accepts)."""
+        return ScenarioBatch(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
+
 
 class ScenarioBank:
     """The 500 scenarios, drawn once from ``bank_seed``.
@@ -211,3 +216,9 @@ class ScenarioBank:
             present=as_tensor(present, torch.bool),
             opponent=as_tensor([s.opponent for s in scenarios], torch.int64),
         )
+
+
+@lru_cache(maxsize=4)
+def scenario_bank(bank_seed: int = 0) -> ScenarioBank:
+    """The bank of ``bank_seed``, built once per process."""
+    return ScenarioBank(bank_seed)

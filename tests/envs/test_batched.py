@@ -1,0 +1,165 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_frm.envs.batched import BatchedDrivingEnv
+from torchrl_frm.envs.evaluation import cat_evaluation, run_episodes
+from torchrl_frm.envs.factory import make_driving_env
+from torchrl_frm.envs.highway import HighwayDrivingEnv
+from torchrl_frm.envs.scripted import IDMLaneKeeper
+
+
+@pytest.fixture(scope="module")
+def keeper():
+    return IDMLaneKeeper().as_policy()
+
+
+def request(ids, adversarial):
+    n = len(ids)
+    return TensorDict(
+        reset_scenario_id=torch.tensor(ids).view(n, 1),
+        reset_adversarial=torch.tensor(adversarial).view(n, 1),
+        batch_size=[n],
+    )
+
+
+def test_specs_match_the_highway_backend():
+    batched = BatchedDrivingEnv(3)
+    check_env_specs(batched)
+    highway = HighwayDrivingEnv()
+    for spec in ("observation_spec", "action_spec", "reward_spec", "done_spec"):
+        ours, theirs = getattr(batched, spec), getattr(highway, spec)
+        assert ours[0] == theirs.to(ours.device), spec  # one env of the batch = the highway env
+
+
+def test_partial_reset_touches_only_masked_envs(keeper):
+    env = BatchedDrivingEnv(3)
+    td = env.reset(request([400, 401, 402], [0, 0, 0]))
+    for _ in range(4):
+        td = env.step(keeper(td))["next"]
+    before = env.traffic.state.clone()
+    time_before = env.episode.time.clone()
+    out = env.reset(TensorDict(_reset=torch.tensor([[True], [False], [True]]), batch_size=[3]))
+    assert (
+        torch.equal(env.traffic.state[1], before[1])
+        and env.episode.time[1] == time_before[1] == 2.0
+    )
+    assert (env.episode.time[[0, 2]] == 0).all()
+    assert not torch.equal(env.traffic.state[0], before[0])
+    assert out["observation"].shape == (3, 101)
+
+
+def test_seeded_runs_repeat(keeper):
+    def run(seed):
+        env = BatchedDrivingEnv(4, adversarial_probability=0.5)
+        env.set_seed(seed)
+        with torch.no_grad():
+            return env.rollout(60, keeper, break_when_any_done=False)
+
+    a, b, c = run(3), run(3), run(4)
+    assert torch.equal(a["observation"], b["observation"]) and torch.equal(
+        a["scenario_id"], b["scenario_id"]
+    )
+    assert not torch.equal(a["scenario_id"], c["scenario_id"])
+
+
+def test_batch_equals_envs_run_one_by_one(keeper):
+    ids, modes = [400, 405, 403, 411], [0, 1, 1, 0]
+    together = BatchedDrivingEnv(4)
+    td = together.reset(request(ids, modes))
+    singles = [BatchedDrivingEnv(1) for _ in ids]
+    tds = [env.reset(request([i], [m])) for env, i, m in zip(singles, ids, modes, strict=True)]
+    for _ in range(30):
+        td = together.step(keeper(td))["next"]
+        tds = [env.step(keeper(t))["next"] for env, t in zip(singles, tds, strict=True)]
+        stacked = torch.cat([t["observation"] for t in tds])
+        torch.testing.assert_close(td["observation"], stacked, rtol=0, atol=1e-5)
+        assert torch.equal(td["done"], torch.cat([t["done"] for t in tds]))
+
+
+def test_adversarial_reset_replays_the_plan():
+    env = BatchedDrivingEnv(2)
+    env.reset(request([404, 404], [1, 0]))
+    slot = env.bank[404].opponent + 1
+    assert env.traffic.is_replay[0, slot] and not env.traffic.is_replay[1].any()
+    env.step(TensorDict(action=torch.zeros(2, 2), batch_size=[2]))
+    torch.testing.assert_close(env.traffic.state[0, slot], env.traffic.plan[0, 5])
+
+
+def test_finished_episodes_update_the_memory(keeper):
+    env = BatchedDrivingEnv(2, terminate_on_crash=True)
+    result = run_episodes(env, keeper, [406, 407], adversarial=False)
+    poses, valid = env.memory.get(torch.tensor([406, 407]))
+    assert valid[:, 1].any(-1).all()  # slot 0 = reference seed, slot 1 = this episode
+    torch.testing.assert_close(
+        poses[:, 1][valid[:, 1]], result.ego_poses[:, 0][result.ego_valid[:, 0]]
+    )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"num_envs": 0}, "num_envs"),
+        ({"num_envs": 2, "scenario_ids": [3, 777]}, "unknown scenario id 777"),
+        ({"num_envs": 2, "scenario_ids": []}, "empty"),
+        ({"num_envs": 2, "scenario_order": "sorted"}, "scenario_order"),
+        ({"num_envs": 2, "adversarial_probability": 2.0}, "adversarial_probability"),
+        ({"num_envs": 2, "dtype": torch.float16}, "dtype"),
+        ({"num_envs": 2, "reward": {"bonus": 1.0}}, "unknown reward terms"),
+    ],
+)
+def test_bad_arguments_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        BatchedDrivingEnv(**kwargs)
+
+
+def test_bad_requests_and_actions_raise():
+    env = BatchedDrivingEnv(2)
+    with pytest.raises(ValueError, match="unknown scenario id 600"):
+        env.reset(request([1, 600], [0, 0]))
+    env.reset()
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 2\)"):
+        env.step(TensorDict(action=torch.zeros(2, 3), batch_size=[2]))
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(TensorDict(action=torch.full((2, 2), torch.nan), batch_size=[2]))
+
+
+def test_collector_feeds_a_replay_buffer_with_auto_resets(keeper):
+    env = make_driving_env("batched", num_envs=64, adversarial_probability=0.5)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000))
+    collector = Collector(
+        env,
+        keeper,
+        frames_per_batch=64 * 25,
+        total_frames=64 * 50,
+        auto_register_policy_transforms=False,
+    )
+    for batch in collector:
+        buffer.extend(batch.reshape(-1))
+    collector.shutdown()
+    assert len(buffer) == 64 * 50
+    data = buffer[:]
+    assert data["next", "done"].any()  # episodes ended and were reset automatically
+    assert 0.2 < data["adversarial"].float().mean() < 0.8
+    assert data["scenario_id"].unique().numel() > 64
+
+
+@pytest.mark.slow
+def test_backends_agree_on_the_cat_protocol(keeper):
+    """Scripted ego, 40 test scenes; measured on ids 400-499: the same crash rates on both."""
+    ids = range(400, 440)
+    runs = {
+        backend: cat_evaluation(make_driving_env(backend, terminate_on_crash=True), keeper, ids)
+        for backend in ("highway", "batched")
+    }
+    h, b = (runs[k].summary() for k in ("highway", "batched"))
+    for mode in ("normal", "adversarial"):
+        assert abs(h[f"{mode}/crash_rate"] - b[f"{mode}/crash_rate"]) <= 0.05
+        assert abs(h[f"{mode}/route_completion"] - b[f"{mode}/route_completion"]) <= 0.02
+        assert abs(h[f"{mode}/mean_speed"] - b[f"{mode}/mean_speed"]) <= 0.5
+    margin_h = h["adversarial/crash_rate"] - h["normal/crash_rate"]
+    margin_b = b["adversarial/crash_rate"] - b["normal/crash_rate"]
+    assert margin_b >= 0.3 and abs(margin_h - margin_b) <= 0.05

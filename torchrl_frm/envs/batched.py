@@ -1,0 +1,371 @@
+"""The batched backend: the bank's scenarios simulated as tensor operations, ``N`` envs at once.
+
+Same scenarios, observation, reward, episode rules, adversary and output keys as the highway-env
+backend (:mod:`torchrl_frm.envs.highway`); traffic follows highway-env's models
+(:mod:`torchrl_frm.envs.traffic`). Runs on any device; no Python loop over envs or vehicles in
+``_step`` (only over the 5 frames of a decision).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+
+from torchrl_frm.envs.adversary import (
+    MAX_SAMPLES,
+    PLAN_HORIZON,
+    SAMPLE_PERIOD,
+    SIM_DT,
+    CATAdversary,
+    EgoMemory,
+    reference_trajectory,
+)
+from torchrl_frm.envs.observation import observe
+from torchrl_frm.envs.rules import RewardConfig, step_outcome
+from torchrl_frm.envs.scenarios import MAX_BACKGROUND, TRAIN_IDS, ScenarioBatch, scenario_bank
+from torchrl_frm.envs.specs import ACTION_DIM, set_driving_specs
+from torchrl_frm.envs.traffic import Traffic, closest_lane, simulate_frame
+
+FRAMES_PER_STEP = round(SAMPLE_PERIOD / SIM_DT)
+ACCELERATION_RANGE = 5.0
+STEERING_RANGE = torch.pi / 4
+NUM_SLOTS = 1 + MAX_BACKGROUND
+PLAN_FRAMES = round(PLAN_HORIZON / SIM_DT) + 1
+
+
+@dataclass
+class Episode:
+    """Per-env episode bookkeeping, ``[B]`` unless stated."""
+
+    scenario_id: torch.Tensor
+    adversarial: torch.Tensor
+    start_x: torch.Tensor
+    route_length: torch.Tensor
+    time_budget: torch.Tensor
+    time: torch.Tensor
+    steps: torch.Tensor
+    prev_x: torch.Tensor
+    was_crashed: torch.Tensor
+    over: torch.Tensor
+    last_action: torch.Tensor  # [B, 2] in [-1, 1]
+    executed: torch.Tensor  # [B, MAX_SAMPLES, 3]
+    executed_valid: torch.Tensor  # [B, MAX_SAMPLES]
+
+    def assign(self, rows: torch.Tensor, other: Episode) -> None:
+        """Overwrite the envs at ``rows`` with ``other``'s (a partial reset)."""
+        for field in fields(self):
+            getattr(self, field.name)[rows] = getattr(other, field.name)
+
+
+class BatchedDrivingEnv(EnvBase):
+    """``num_envs`` driving envs simulated together (TorchRL ``batch_size=[num_envs]``).
+
+    Args:
+        num_envs: number of envs (>= 1).
+        scenario_ids: scenarios that automatic resets draw from (default: training ids 0-399).
+        scenario_order: ``"random"`` (a seeded torch generator) or ``"cycle"``.
+        adversarial_probability: chance that an automatic reset is adversarial.
+        terminate_on_crash: end the episode at a crash.
+        reward: :class:`~torchrl_frm.envs.rules.RewardConfig` fields to override.
+        bank_seed: which scenario bank.
+        device: where every tensor lives (envs, adversary, memory).
+        dtype: float dtype of the simulation (float64 for parity checks).
+        lane_changes: MOBIL lane changes for the traffic (highway-env's default: on).
+
+    Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
+    :mod:`torchrl_frm.envs.specs`.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        *,
+        scenario_ids: Sequence[int] = TRAIN_IDS,
+        scenario_order: str = "random",
+        adversarial_probability: float = 0.0,
+        terminate_on_crash: bool = False,
+        reward: dict | RewardConfig | None = None,
+        bank_seed: int = 0,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        lane_changes: bool = True,
+    ) -> None:
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if scenario_order not in ("random", "cycle"):
+            raise ValueError(f"scenario_order must be 'random' or 'cycle', got {scenario_order!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+        super().__init__(device=device, batch_size=torch.Size([int(num_envs)]))
+        self.bank = scenario_bank(int(bank_seed))
+        self.scenario_ids = torch.as_tensor(self.bank.check_ids(scenario_ids), device=self.device)
+        if self.scenario_ids.numel() == 0:
+            raise ValueError("scenario_ids is empty")
+        self.scenario_order = scenario_order
+        self.set_adversarial_probability(adversarial_probability)
+        self.terminate_on_crash = bool(terminate_on_crash)
+        self.reward_config = RewardConfig.from_dict(reward)
+        self.dtype = dtype
+        self.lane_changes = bool(lane_changes)
+        self.adversary = CATAdversary()
+        self._all = self.bank.batch(range(len(self.bank)), device=self.device, dtype=dtype)
+        self.memory = EgoMemory(len(self.bank), device=self.device)
+        self.memory.push(self._all.ids, *reference_trajectory(self._all))
+        self._generator = torch.Generator(device="cpu").manual_seed(0)
+        self._cycle = 0
+        self.traffic: Traffic | None = None
+        self.episode: Episode | None = None
+        set_driving_specs(self, self.batch_size, self.device)
+
+    @property
+    def num_envs(self) -> int:
+        """Number of envs."""
+        return self.batch_size[0]
+
+    def set_adversarial_probability(self, probability: float) -> None:
+        """Chance that later automatic resets are adversarial (CAT's schedule)."""
+        if not 0.0 <= float(probability) <= 1.0:
+            raise ValueError(f"adversarial_probability must be in [0, 1], got {probability}")
+        self.adversarial_probability = float(probability)
+
+    def set_scenarios(self, scenario_ids: Sequence[int], order: str = "random") -> None:
+        """Draw later automatic resets from ``scenario_ids``."""
+        if order not in ("random", "cycle"):
+            raise ValueError(f"order must be 'random' or 'cycle', got {order!r}")
+        ids = self.bank.check_ids(scenario_ids)
+        if not ids:
+            raise ValueError("scenario_ids is empty")
+        self.scenario_ids = torch.as_tensor(ids, device=self.device)
+        self.scenario_order, self._cycle = order, 0
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(0 if seed is None else int(seed))
+
+    # ----------------------------------------------------------------------------------- reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = self.num_envs
+        mask = torch.ones(n, dtype=torch.bool, device=self.device)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(n).to(self.device)
+        if self.traffic is None:
+            mask = torch.ones_like(mask)
+        rows = mask.nonzero().squeeze(-1)
+        if len(rows):
+            ids, adversarial, targets = self._requests(tensordict, rows)
+            traffic, episode = self._initial_state(ids, adversarial, targets)
+            if self.traffic is None:
+                self.traffic, self.episode = traffic, episode
+            else:
+                self.traffic.assign(rows, traffic)
+                self.episode.assign(rows, episode)
+        out = self._output()
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _requests(self, tensordict: TensorDictBase | None, rows: torch.Tensor):
+        count = len(rows)
+
+        def requested(key: str) -> torch.Tensor:
+            if tensordict is None or key not in tensordict.keys():
+                return torch.full((count,), -1, dtype=torch.int64, device=self.device)
+            return tensordict[key].reshape(self.num_envs)[rows].to(self.device).long()
+
+        ids = requested("reset_scenario_id")
+        choose = ids < 0
+        if choose.any():
+            ids = torch.where(choose, self._draw_ids(count), ids)
+        self.bank.check_ids(ids)
+        adversarial = requested("reset_adversarial")
+        draw = (
+            torch.rand(count, generator=self._generator).to(self.device)
+            < self.adversarial_probability
+        )
+        adversarial = torch.where(adversarial < 0, draw, adversarial > 0)
+        targets = None
+        if tensordict is not None and "reset_ego_poses" in tensordict.keys():
+            poses = tensordict["reset_ego_poses"].to(self.device)[rows]
+            valid = tensordict["reset_ego_valid"].to(self.device)[rows]
+            targets = (poses, valid)
+        return ids, adversarial, targets
+
+    def _draw_ids(self, count: int) -> torch.Tensor:
+        pool = self.scenario_ids
+        if self.scenario_order == "cycle":
+            picks = (torch.arange(count) + self._cycle) % len(pool)
+            self._cycle += count
+        else:
+            picks = torch.randint(len(pool), (count,), generator=self._generator)
+        return pool[picks.to(pool.device)]
+
+    def _initial_state(
+        self, ids: torch.Tensor, adversarial: torch.Tensor, targets
+    ) -> tuple[Traffic, Episode]:
+        batch = self._all.index(ids)
+        count, dtype, device = len(ids), self.dtype, self.device
+        state = torch.cat([batch.ego.unsqueeze(1), batch.vehicles], 1)  # [n, N, 4]
+        present = torch.cat(
+            [torch.ones(count, 1, dtype=torch.bool, device=device), batch.present], 1
+        )
+        slots = torch.arange(NUM_SLOTS, device=device)
+        opponent_slot = (batch.opponent + 1).unsqueeze(-1)
+        is_replay = (slots == opponent_slot) & adversarial.unsqueeze(-1)
+        is_idm = present & (slots > 0) & ~is_replay
+        plan = (
+            state[torch.arange(count), opponent_slot.squeeze(-1)]
+            .unsqueeze(1)
+            .expand(count, PLAN_FRAMES, 4)
+            .clone()
+        )
+        if adversarial.any():
+            plan[adversarial] = self._plans(
+                batch.index(adversarial), ids[adversarial], targets, adversarial
+            )
+        target_speed = torch.cat(
+            [torch.zeros(count, 1, dtype=dtype, device=device), batch.target_speed], 1
+        )
+        lane = closest_lane(state[..., 1], batch.lanes)
+        traffic = Traffic(
+            state=state,
+            action=torch.zeros(count, NUM_SLOTS, 2, dtype=dtype, device=device),
+            present=present,
+            is_idm=is_idm,
+            is_replay=is_replay,
+            crashed=torch.zeros_like(present),
+            has_impact=torch.zeros_like(present),
+            impact=torch.zeros(count, NUM_SLOTS, 2, dtype=dtype, device=device),
+            target_speed=torch.where(is_idm, target_speed, torch.zeros_like(target_speed)),
+            lane=lane,
+            target_lane=lane.clone(),
+            # highway-env's IDMVehicle: timer = (x + y) * pi % LANE_CHANGE_DELAY.
+            timer=torch.where(is_idm, (state[..., 0] + state[..., 1]) * torch.pi % 1.0, 0.0),
+            lanes=batch.lanes,
+            plan=plan,
+            plan_frame=torch.zeros(count, dtype=torch.int64, device=device),
+        )
+        zeros = torch.zeros(count, dtype=dtype, device=device)
+        episode = Episode(
+            scenario_id=ids,
+            adversarial=adversarial,
+            start_x=batch.ego[:, 0],
+            route_length=batch.route_length,
+            time_budget=batch.time_budget,
+            time=zeros,
+            steps=torch.zeros(count, dtype=torch.int64, device=device),
+            prev_x=batch.ego[:, 0].clone(),
+            was_crashed=torch.zeros(count, dtype=torch.bool, device=device),
+            over=torch.zeros(count, dtype=torch.bool, device=device),
+            last_action=torch.zeros(count, ACTION_DIM, dtype=dtype, device=device),
+            executed=torch.zeros(count, MAX_SAMPLES, 3, dtype=dtype, device=device),
+            executed_valid=torch.zeros(count, MAX_SAMPLES, dtype=torch.bool, device=device),
+        )
+        return traffic, episode
+
+    def _plans(
+        self, batch: ScenarioBatch, ids: torch.Tensor, targets, adversarial: torch.Tensor
+    ) -> torch.Tensor:
+        if targets is None:
+            poses, valid = self.memory.get(ids)
+        else:
+            poses, valid = targets[0][adversarial], targets[1][adversarial]
+        return self.adversary.generate(batch, poses.to(self.dtype), valid).states
+
+    # ------------------------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict["action"]
+        if action.shape != (self.num_envs, ACTION_DIM):
+            raise ValueError(
+                f"action must have shape ({self.num_envs}, {ACTION_DIM}), got {tuple(action.shape)}"
+            )
+        action = action.to(self.device, self.dtype)
+        if not torch.isfinite(action).all():
+            raise ValueError("action has non-finite entries")
+        action = action.clamp(-1.0, 1.0)
+        traffic, episode = self.traffic, self.episode
+        ego_action = torch.stack(
+            [action[:, 0] * ACCELERATION_RANGE, action[:, 1] * STEERING_RANGE], -1
+        )
+        traffic.action = torch.cat([ego_action.unsqueeze(1), traffic.action[:, 1:]], 1)
+        for _ in range(FRAMES_PER_STEP):
+            simulate_frame(traffic, SIM_DT, self.lane_changes)
+        episode.last_action = action
+        episode.time = episode.time + SAMPLE_PERIOD
+        episode.steps = episode.steps + 1
+        ego = traffic.state[:, 0]
+        crashed = traffic.crashed[:, 0]
+        outcome = step_outcome(
+            x=ego[:, 0],
+            prev_x=episode.prev_x,
+            y=ego[:, 1],
+            start_x=episode.start_x,
+            route_length=episode.route_length,
+            lanes=traffic.lanes,
+            crashed=crashed,
+            was_crashed=episode.was_crashed,
+            time=episode.time,
+            time_budget=episode.time_budget,
+            terminate_on_crash=self.terminate_on_crash,
+            reward=self.reward_config,
+        )
+        episode.prev_x, episode.was_crashed = ego[:, 0], crashed
+        self._record(outcome.terminated | outcome.truncated)
+        out = self._output(outcome)
+        out["reward"] = outcome.reward.float().unsqueeze(-1)
+        out["terminated"] = outcome.terminated.unsqueeze(-1)
+        out["truncated"] = outcome.truncated.unsqueeze(-1)
+        out["done"] = (outcome.terminated | outcome.truncated).unsqueeze(-1)
+        return out
+
+    def _record(self, ends: torch.Tensor) -> None:
+        episode, ego = self.episode, self.traffic.state[:, 0, :3]
+        live = ~episode.over
+        k = (episode.steps - 1).clamp(0, MAX_SAMPLES - 1)
+        rows = torch.arange(self.num_envs, device=self.device)
+        writable = live & (episode.steps - 1 < MAX_SAMPLES)
+        episode.executed[rows[writable], k[writable]] = ego[writable]
+        episode.executed_valid[rows[writable], k[writable]] = True
+        finished = live & ends
+        if finished.any():
+            self.memory.push(
+                episode.scenario_id[finished],
+                episode.executed[finished],
+                episode.executed_valid[finished],
+            )
+        episode.over = episode.over | ends
+
+    def _output(self, outcome=None) -> TensorDict:
+        traffic, episode = self.traffic, self.episode
+        ego = traffic.state[:, 0]
+        obs = observe(
+            ego,
+            episode.last_action,
+            traffic.state[:, 1:],
+            traffic.present[:, 1:],
+            traffic.lanes,
+            episode.start_x,
+            episode.route_length,
+            episode.time,
+            episode.time_budget,
+        )
+        n = self.num_envs
+        false = torch.zeros(n, dtype=torch.bool, device=self.device)
+        completion = (
+            outcome.route_completion
+            if outcome is not None
+            else torch.zeros(n, dtype=self.dtype, device=self.device)
+        )
+        return TensorDict(
+            observation=obs.float(),
+            crashed=traffic.crashed[:, 0].unsqueeze(-1),
+            out_of_road=(outcome.off_road if outcome is not None else false).unsqueeze(-1),
+            arrived=(outcome.arrived if outcome is not None else false).unsqueeze(-1),
+            adversarial=episode.adversarial.unsqueeze(-1),
+            route_completion=completion.float().unsqueeze(-1),
+            scenario_id=episode.scenario_id.unsqueeze(-1),
+            ego_pose=ego[:, :3].float(),
+            batch_size=self.batch_size,
+            device=self.device,
+        )
