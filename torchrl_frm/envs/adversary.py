@@ -332,6 +332,20 @@ class EgoMemory:
         ids = scenario_ids.to(self.next_slot.device).long()
         return self.poses[ids], self.valid[ids]
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The stored trajectories (for checkpoints)."""
+        return {"poses": self.poses, "valid": self.valid, "next_slot": self.next_slot}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state_dict`'s output (shapes must match)."""
+        for name in ("poses", "valid", "next_slot"):
+            if state[name].shape != getattr(self, name).shape:
+                raise ValueError(
+                    f"memory {name} has shape {tuple(state[name].shape)}, expected "
+                    f"{tuple(getattr(self, name).shape)}"
+                )
+            getattr(self, name).copy_(state[name])
+
     def clear(self) -> None:
         """Forget every trajectory."""
         self.valid.zero_()

@@ -27,12 +27,10 @@ from torchrl_frm.envs.adversary import (
 from torchrl_frm.envs.observation import observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
 from torchrl_frm.envs.scenarios import MAX_BACKGROUND, TRAIN_IDS, ScenarioBatch, scenario_bank
-from torchrl_frm.envs.specs import ACTION_DIM, set_driving_specs
+from torchrl_frm.envs.specs import ACCELERATION_RANGE, ACTION_DIM, STEERING_RANGE, set_driving_specs
 from torchrl_frm.envs.traffic import Traffic, closest_lane, simulate_frame
 
 FRAMES_PER_STEP = round(SAMPLE_PERIOD / SIM_DT)
-ACCELERATION_RANGE = 5.0
-STEERING_RANGE = torch.pi / 4
 NUM_SLOTS = 1 + MAX_BACKGROUND
 PLAN_FRAMES = round(PLAN_HORIZON / SIM_DT) + 1
 

@@ -3,7 +3,8 @@
 Registered as ``"torchrl_frm/CATHighway-v0"``. Physics, background traffic (IDM + MOBIL) and
 collisions are highway-env's own; the scene, observation, reward and adversary are this package's
 shared ones. Decisions at 2 Hz, simulation at 10 Hz; actions ``[acceleration, steering]`` in
-[-1, 1], mapped by highway-env's ``ContinuousAction`` to +-5 m/s^2 and +-pi/4 rad.
+[-1, 1], mapped by highway-env's ``ContinuousAction`` to +-5 m/s^2 and +-pi/12 rad
+(:data:`~torchrl_frm.envs.specs.STEERING_RANGE`, the same in both backends).
 
 ``reset(options=...)`` accepts ``scenario_id`` (int), ``adversarial`` (bool) and
 ``target_ego_poses`` / ``target_ego_valid`` (``[M, K, 3]`` / ``[M, K]``: the ego trajectories to
@@ -41,11 +42,16 @@ from torchrl_frm.envs.scenarios import (
     TRAIN_IDS,
     scenario_bank,
 )
-from torchrl_frm.envs.specs import set_driving_specs
+from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE, set_driving_specs
 from torchrl_frm.envs.traffic import Traffic
 
 SIMULATION_FREQUENCY = round(1 / SIM_DT)
 POLICY_FREQUENCY = round(1 / SAMPLE_PERIOD)
+ACTION_CONFIG = {
+    "type": "ContinuousAction",
+    "acceleration_range": (-ACCELERATION_RANGE, ACCELERATION_RANGE),
+    "steering_range": (-STEERING_RANGE, STEERING_RANGE),
+}
 RESET_OPTIONS = {"scenario_id", "adversarial", "target_ego_poses", "target_ego_valid", "config"}
 
 
@@ -113,7 +119,7 @@ class CATHighwayEnv(AbstractEnv):
         config = super().default_config()
         config.update(
             {
-                "action": {"type": "ContinuousAction"},
+                "action": ACTION_CONFIG,
                 "simulation_frequency": SIMULATION_FREQUENCY,
                 "policy_frequency": POLICY_FREQUENCY,
                 "scenario_ids": list(TRAIN_IDS),
@@ -145,8 +151,10 @@ class CATHighwayEnv(AbstractEnv):
                 f"simulation and policy frequency are fixed at {SIMULATION_FREQUENCY} and "
                 f"{POLICY_FREQUENCY} Hz (the adversary samples every 0.5 s, plans per 0.1 s frame)"
             )
-        if cfg["action"].get("type") != "ContinuousAction":
-            raise ValueError(f"the action type must be ContinuousAction, got {cfg['action']}")
+        if cfg["action"] != ACTION_CONFIG:
+            raise ValueError(
+                f"the action config is fixed (both backends share it): {ACTION_CONFIG}"
+            )
         if cfg["scenario_order"] not in ("random", "cycle"):
             raise ValueError(
                 f"scenario_order must be 'random' or 'cycle', got {cfg['scenario_order']!r}"

@@ -14,11 +14,8 @@ from torch import nn
 
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT, SPEED_SCALE
 from torchrl_frm.envs.scenarios import LANE_WIDTH
+from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
 
-ACCELERATION_RANGE = 5.0
-"""m/s^2 per unit of action (highway-env's ContinuousAction)."""
-STEERING_RANGE = math.pi / 4
-"""rad per unit of action."""
 WHEELBASE_HALF = 2.5
 """Half the vehicle length [m], the bicycle model's lever arm."""
 

@@ -12,6 +12,8 @@ ego trajectories to generate the opponent against, used by CAT's evaluation prot
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 
@@ -28,6 +30,13 @@ INFO_KEYS = (
 )
 RESET_KEYS = ("reset_scenario_id", "reset_adversarial", "reset_ego_poses", "reset_ego_valid")
 ACTION_DIM = 2
+ACCELERATION_RANGE = 5.0
+"""m/s^2 per unit of the acceleration action (highway-env's ``ContinuousAction`` default)."""
+STEERING_RANGE = math.pi / 12
+"""rad per unit of the steering action: a third of highway-env's default pi/4, because each
+action is held for a 0.5 s decision (at 25 m/s, full pi/4 lock held that long turns the car by
+~1 rad); with pi/4, TD3 from random exploration left the road in 82% of test episodes after 20k
+frames and learned to stop, with pi/12 it learned to keep its lane (README, recipe section)."""
 
 
 def set_driving_specs(env, batch_size: torch.Size, device: torch.device) -> None:

@@ -1,0 +1,235 @@
+"""CAT + FRM: TD3 (or SAC) with feature-space robustness, trained in CAT's adversarial traffic.
+
+    python recipes/cat_frm.py                                  # the defaults of config.yaml
+    python recipes/cat_frm.py loss.variant=critic loss.eps=0.02 seed=3
+
+Writes ``runs/<name>/``: ``record.json`` (config, metrics over time, final metrics), a checkpoint
+(a killed run restarted with the same command resumes from it), ``policy.pt`` and, unless
+``logger.backend=none``, an offline W&B run (online when W&B is configured; ``WANDB_MODE`` wins).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs.utils import RandomPolicy
+from tqdm.auto import tqdm
+
+from torchrl_frm.envs import cat_evaluation
+from torchrl_frm.metrics import robustness_metrics
+
+from utils import (
+    RunRecord,
+    adversary_probability_at,
+    eps_at,
+    eval_scenarios,
+    load_config,
+    make_collector,
+    make_env,
+    make_eval_env,
+    make_exploration_policy,
+    make_logger,
+    make_loss,
+    make_networks,
+    make_optimizers,
+    make_replay_buffer,
+    make_run_dir,
+    resolve_device,
+    save_checkpoint,
+)
+
+
+def update(cfg: dict, loss, optimizers: dict, updater, batch, step: int) -> dict[str, float]:
+    """One gradient step: the critic every step, the actor (and targets) every ``policy_delay``."""
+    if cfg["loss"]["algorithm"] == "sac":
+        out = loss(batch)
+        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        for optimizer in optimizers.values():
+            optimizer.zero_grad()
+        total.backward()
+        for optimizer in optimizers.values():
+            optimizer.step()
+        updater.step()
+        return {key: value.item() for key, value in out.items() if value.numel() == 1}
+    q_loss, metadata = loss.value_loss(batch)
+    optimizers["critic"].zero_grad()
+    q_loss.backward()
+    optimizers["critic"].step()
+    metrics = {"loss_qvalue": q_loss.item(), **_scalars(metadata)}
+    if step % cfg["optim"]["policy_delay"] == 0:
+        actor_loss, metadata = loss.actor_loss(batch)
+        optimizers["actor"].zero_grad()
+        actor_loss.backward()
+        optimizers["actor"].step()
+        updater.step()
+        metrics.update({"loss_actor": actor_loss.item(), **_scalars(metadata)})
+    return metrics
+
+
+def _scalars(metadata: dict) -> dict[str, float]:
+    return {
+        key: float(value)
+        for key, value in metadata.items()
+        if torch.is_tensor(value) and value.numel() == 1
+    }
+
+
+def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
+    """CAT's normal-then-adversarial protocol on the test scenes, and Table II's metrics.
+
+    The robustness metrics are measured on states the policy visits in the test scenes.
+    """
+    metrics = {
+        f"eval/{k}": v
+        for k, v in cat_evaluation(eval_env, actor, eval_scenarios(cfg)).summary().items()
+    }
+    width = max(1, eval_env.batch_size.numel())
+    steps = max(1, -(-cfg["eval"]["robustness_batch"] // width))
+    with torch.no_grad():
+        states = eval_env.rollout(steps, actor, break_when_any_done=False).reshape(-1)
+    robust = robustness_metrics(
+        loss, states[: cfg["eval"]["robustness_batch"]], eps=cfg["eval"]["robustness_eps"]
+    )
+    metrics.update({f"robust/{k}": v for k, v in robust.items() if isinstance(v, float)})
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """Train (or resume, or skip a finished run); returns the run folder."""
+    cfg = load_config(sys.argv[1:] if argv is None else argv)
+    device = resolve_device(cfg["env"]["device"])
+    run_dir = make_run_dir(cfg)
+    record = RunRecord(run_dir / "record.json", cfg)
+    if record.finished:
+        print(f"already finished: {run_dir}")
+        return run_dir
+    torch.manual_seed(cfg["seed"])
+    np.random.seed(cfg["seed"])
+    env, eval_env = make_env(cfg, device), make_eval_env(cfg, device)
+    env.set_seed(cfg["seed"])
+    actor, qvalue = make_networks(cfg, env, device)
+    loss, updater = make_loss(cfg, actor, qvalue, env, device)
+    optimizers = make_optimizers(cfg, loss)
+    buffer = make_replay_buffer(cfg, device)
+    frames = updates = 0
+    checkpoint = run_dir / "checkpoint.pt"
+    if checkpoint.exists():
+        state = torch.load(checkpoint, map_location=device, weights_only=False)
+        frames, updates = state["frames"], state["updates"]
+        loss.load_state_dict(state["loss"])
+        for name, optimizer in optimizers.items():
+            optimizer.load_state_dict(state["optimizers"][name])
+        buffer.load_state_dict(state["buffer"])
+        if "memory" in state:
+            env.memory.load_state_dict(state["memory"])
+        torch.set_rng_state(state["rng"])
+        print(f"resuming {run_dir} at {frames} frames")
+    record.start_segment(frames)
+    logger = make_logger(cfg, run_dir)
+    if "random" not in record.data["baselines"]:
+        random_policy = RandomPolicy(eval_env.action_spec)
+        record.data["baselines"]["random"] = cat_evaluation(
+            eval_env, random_policy, eval_scenarios(cfg)
+        ).summary()
+        record.save()
+
+    col, interval = cfg["collector"], cfg["eval"]["interval_frames"]
+    ckpt_interval = cfg["output"]["checkpoint_interval_frames"]
+    next_eval, next_ckpt = (
+        (frames // interval + 1) * interval,
+        (frames // ckpt_interval + 1) * ckpt_interval,
+    )
+    env.set_adversarial_probability(adversary_probability_at(cfg, frames))
+    collector = make_collector(
+        cfg, env, make_exploration_policy(cfg, actor, env, device), frames, device
+    )
+    bar = tqdm(
+        total=col["total_frames"], initial=frames, desc=run_dir.name, unit="frame", mininterval=2.0
+    )
+    start, start_frames, latest = time.perf_counter(), frames, {}
+
+    def save(final: bool = False) -> None:
+        state = {
+            "frames": frames,
+            "updates": updates,
+            "loss": loss.state_dict(),
+            "buffer": buffer.state_dict(),
+            "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+            "rng": torch.get_rng_state(),
+        }
+        if hasattr(env, "memory"):  # the batched env's ego memory (the adversary's targets)
+            state["memory"] = env.memory.state_dict()
+        save_checkpoint(checkpoint, state)
+        if final:
+            torch.save(actor.state_dict(), run_dir / "policy.pt")
+
+    for batch in collector:
+        frames += batch.numel()
+        buffer.extend(batch.reshape(-1))
+        env.set_adversarial_probability(adversary_probability_at(cfg, frames))
+        loss.eps = eps_at(cfg, frames)
+        if frames >= col["init_random_frames"]:
+            for _ in range(cfg["optim"]["updates_per_batch"]):
+                updates += 1
+                sample = buffer.sample().to(device)
+                latest.update(update(cfg, loss, optimizers, updater, sample, updates))
+        if frames >= next_eval or frames >= col["total_frames"]:
+            metrics = {
+                **evaluate(cfg, eval_env, actor, loss),
+                **{f"train/{k}": v for k, v in latest.items()},
+            }
+            metrics.update(
+                {
+                    "train/adversarial_probability": adversary_probability_at(cfg, frames),
+                    "train/eps": eps_at(cfg, frames),
+                    "train/updates": updates,
+                }
+            )
+            record.log(frames, metrics)
+            if logger is not None:
+                for key, value in metrics.items():
+                    logger.log_scalar(key, value, step=frames)
+            next_eval += interval
+            bar.set_postfix(
+                fps=f"{(frames - start_frames) / (time.perf_counter() - start):.0f}",
+                completion=f"{metrics['eval/normal/route_completion']:.2f}",
+                crash_adv=f"{metrics['eval/adversarial/crash_rate']:.2f}",
+            )
+        if frames >= next_ckpt:
+            save()
+            next_ckpt += ckpt_interval
+        bar.update(batch.numel())
+    collector.shutdown()
+    bar.close()
+    save(final=True)
+    record.data["final"] = {"frames": frames, "updates": updates, **record.data["history"][-1]}
+    record.data["finished"] = True
+    record.save()
+    if logger is not None:
+        import wandb
+
+        wandb.finish()
+    final, random = record.data["final"], record.data["baselines"]["random"]
+
+    def pair(source: dict, metric: str, prefix: str = "") -> str:
+        normal, adversarial = (
+            source[f"{prefix}normal/{metric}"],
+            source[f"{prefix}adversarial/{metric}"],
+        )
+        return f"{normal:.3f} / {adversarial:.3f}"
+
+    print(f"done: {frames} frames, {updates} updates. Test scenes, normal / adversarial traffic:")
+    for metric in ("route_completion", "crash_rate"):
+        print(
+            f"  {metric:<17} {pair(final, metric, 'eval/')} (random policy: {pair(random, metric)})"
+        )
+    print(f"results: {run_dir / 'record.json'} (metrics), {run_dir / 'policy.pt'} (actor weights)")
+    return run_dir
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+# recipes/cat_frm.py defaults. Override any key on the command line: `loss.variant=critic seed=3`.
+# CAT's TD3 settings (shared/notes/cat-protocol.md), with the frame budget scaled from 1M frames
+# to a 10-minute run on 2 CPU cores; the `paper` comments give CAT's value where it differs.
+
+seed: 0
+
+env:
+  backend: batched          # batched | highway
+  num_envs: 16              # paper: 1 (CAT)
+  device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
+  terminate_on_crash: false # CAT: crashes do not end training episodes
+  bank_seed: 0
+
+collector:
+  total_frames: 60000       # paper: 1000000
+  frames_per_batch: 160     # 10 steps of 16 envs
+  init_random_frames: 4000  # paper: 10000
+  adversary_slope: 1.8      # CAT's schedule p_adv = min(slope * t / T, cap)
+  adversary_cap: 0.9
+
+replay_buffer:
+  size: 1000000
+  batch_size: 256
+
+optim:
+  lr: 3.0e-4
+  updates_per_batch: 40     # paper: one update per frame
+  gamma: 0.99
+  tau: 0.005
+  policy_delay: 2
+
+network:
+  hidden: [256, 256]
+
+loss:
+  algorithm: td3            # td3 | sac
+  variant: joint            # cat (no FRM) | actor | critic | joint
+  eps: 0.05                 # l_inf radius of the feature perturbation (paper: 0.05)
+  step_size: 0.01           # PGD alpha (paper: 0.01)
+  num_steps: 3              # PGD steps K (paper: 3)
+  kappa: 1.0                # weight of the adversarial loss against the clean one
+  eps_warmup_frames: 0      # ramp eps linearly from 0 over this many frames (0: off)
+  policy_noise: 0.2         # TD3 target smoothing
+  noise_clip: 0.5
+  exploration_noise: 0.1
+
+eval:
+  interval_frames: 10000    # paper: 25000
+  num_scenarios: 100        # test ids 400..400+n-1
+  robustness_eps: 0.05
+  robustness_batch: 256
+
+logger:
+  backend: wandb            # wandb | none; wandb runs offline unless W&B is configured
+  project: torchrl_frm
+
+output:
+  dir: runs
+  name: null                # default: <algorithm>_<variant>_eps<eps>_seed<seed>_<config hash>
+  checkpoint_interval_frames: 5000

@@ -1,0 +1,400 @@
+"""Factories and helpers of ``recipes/cat_frm.py``, one ``make_*`` per pipeline piece.
+
+Compose them in your own TorchRL script the same way: env -> networks -> loss -> optimisers ->
+replay buffer -> collector -> logger.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+import yaml
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.modules import (
+    MLP,
+    Actor,
+    AdditiveGaussianModule,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
+from torchrl.objectives import SoftUpdate
+
+from torchrl_frm import FRMSACLoss, FRMTD3Loss
+from torchrl_frm.envs import BACKENDS, OBS_DIM, TEST_IDS, adversarial_probability, make_driving_env
+from torchrl_frm.envs.specs import ACTION_DIM
+
+CONFIG_PATH = Path(__file__).with_name("config.yaml")
+VARIANTS = {"cat": "none", "actor": "actor", "critic": "critic", "joint": "both"}
+"""Recipe variant -> ``frm_side`` of the FRM losses (``cat``: plain CAT, no FRM)."""
+ALGORITHMS = ("td3", "sac")
+
+
+# ------------------------------------------------------------------------------------- config
+def load_config(overrides: list[str] = (), path: Path | str = CONFIG_PATH) -> dict:
+    """The YAML defaults updated by ``section.key=value`` overrides (values parsed as YAML).
+
+    Raises ``ValueError`` for a malformed override or a key the defaults do not have.
+    """
+    config = yaml.safe_load(Path(path).read_text())
+    for override in overrides:
+        key, sep, raw = override.lstrip("-").partition("=")
+        if not sep or not key:
+            raise ValueError(f"overrides look like section.key=value, got {override!r}")
+        target, parts = config, key.split(".")
+        for part in parts[:-1]:
+            if not isinstance(target.get(part), dict):
+                raise ValueError(f"unknown config key {key!r}")
+            target = target[part]
+        if parts[-1] not in target:
+            raise ValueError(f"unknown config key {key!r}")
+        target[parts[-1]] = yaml.safe_load(raw)
+    validate_config(config)
+    return config
+
+
+def validate_config(cfg: dict) -> None:
+    """Every check that can fail before training starts, with a message naming the key."""
+    env, col, loss = cfg["env"], cfg["collector"], cfg["loss"]
+    checks = [
+        (
+            env["backend"] in BACKENDS,
+            f"env.backend must be one of {BACKENDS}, got {env['backend']!r}",
+        ),
+        (
+            loss["variant"] in VARIANTS,
+            f"loss.variant must be one of {sorted(VARIANTS)}, got {loss['variant']!r}",
+        ),
+        (
+            loss["algorithm"] in ALGORITHMS,
+            f"loss.algorithm must be one of {ALGORITHMS}, got {loss['algorithm']!r}",
+        ),
+        (_number(loss["eps"]) and loss["eps"] >= 0, f"loss.eps must be >= 0, got {loss['eps']!r}"),
+        (_number(loss["step_size"]) and loss["step_size"] > 0, "loss.step_size must be > 0"),
+        (
+            isinstance(loss["num_steps"], int) and loss["num_steps"] >= 0,
+            "loss.num_steps must be an int >= 0",
+        ),
+        (_number(loss["kappa"]) and 0 <= loss["kappa"] <= 1, "loss.kappa must be in [0, 1]"),
+        (loss["eps_warmup_frames"] >= 0, "loss.eps_warmup_frames must be >= 0"),
+        (
+            isinstance(env["num_envs"], int) and env["num_envs"] >= 1,
+            "env.num_envs must be an int >= 1",
+        ),
+        (
+            col["frames_per_batch"] >= env["num_envs"],
+            "collector.frames_per_batch must be >= env.num_envs",
+        ),
+        (
+            col["total_frames"] > col["init_random_frames"] >= 0,
+            f"collector.total_frames ({col['total_frames']}) must exceed the random warm-up "
+            f"collector.init_random_frames ({col['init_random_frames']})",
+        ),
+        (cfg["replay_buffer"]["batch_size"] >= 1, "replay_buffer.batch_size must be >= 1"),
+        (cfg["optim"]["updates_per_batch"] >= 1, "optim.updates_per_batch must be >= 1"),
+        (cfg["optim"]["policy_delay"] >= 1, "optim.policy_delay must be >= 1"),
+        (
+            1 <= cfg["eval"]["num_scenarios"] <= len(TEST_IDS),
+            f"eval.num_scenarios must be in [1, {len(TEST_IDS)}]",
+        ),
+        (cfg["eval"]["interval_frames"] >= 1, "eval.interval_frames must be >= 1"),
+        (cfg["logger"]["backend"] in ("wandb", "none"), "logger.backend must be 'wandb' or 'none'"),
+        (
+            cfg["output"]["checkpoint_interval_frames"] >= 1,
+            "output.checkpoint_interval_frames must be >= 1",
+        ),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
+    resolve_device(env["device"])
+    if env["backend"] == "highway" and resolve_device(env["device"]).type != "cpu":
+        env["device"] = "cpu"  # highway-env is CPU-only; networks still use the configured device
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> the first GPU when there is one, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:
+        raise ValueError(f"env.device: {error}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"env.device is {name!r} but no GPU is available")
+    return device
+
+
+def run_name(cfg: dict) -> str:
+    """``<algorithm>_<variant>_eps<eps>_seed<seed>_<hash of the config>`` unless ``output.name``."""
+    if cfg["output"]["name"]:
+        return str(cfg["output"]["name"])
+    relevant = copy.deepcopy(cfg)
+    relevant["output"].pop("name")
+    digest = hashlib.sha1(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:8]
+    loss = cfg["loss"]
+    return f"{loss['algorithm']}_{loss['variant']}_eps{loss['eps']}_seed{cfg['seed']}_{digest}"
+
+
+def make_run_dir(cfg: dict) -> Path:
+    """The run's folder, created; ``ValueError`` if it cannot be written to."""
+    folder = Path(cfg["output"]["dir"]) / run_name(cfg)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise ValueError(f"output.dir {cfg['output']['dir']!r} is not writable: {error}") from None
+    return folder
+
+
+# ---------------------------------------------------------------------------------- factories
+def make_env(cfg: dict, device: torch.device) -> EnvBase:
+    """The training env: the configured backend over the training scenarios (0-399)."""
+    env_cfg = cfg["env"]
+    return make_driving_env(
+        env_cfg["backend"],
+        env_cfg["num_envs"],
+        terminate_on_crash=env_cfg["terminate_on_crash"],
+        bank_seed=env_cfg["bank_seed"],
+        device=device if env_cfg["backend"] == "batched" else "cpu",
+    )
+
+
+def make_eval_env(cfg: dict, device: torch.device) -> EnvBase:
+    """The evaluation env: crashes end episodes (CAT); batched: one env per test scene."""
+    backend = cfg["env"]["backend"]
+    width = cfg["eval"]["num_scenarios"] if backend == "batched" else 1
+    return make_driving_env(
+        backend,
+        width,
+        scenario_ids=TEST_IDS,
+        terminate_on_crash=True,
+        bank_seed=cfg["env"]["bank_seed"],
+        device=device if backend == "batched" else "cpu",
+    )
+
+
+def eval_scenarios(cfg: dict) -> list[int]:
+    """The first ``eval.num_scenarios`` test ids."""
+    return list(TEST_IDS)[: cfg["eval"]["num_scenarios"]]
+
+
+def make_networks(
+    cfg: dict, env: EnvBase, device: torch.device
+) -> tuple[TensorDictModule, TensorDictModule]:
+    """CAT's networks: a 256-256 actor (tanh, or TanhNormal for SAC), a Q MLP on [obs, action]."""
+    hidden = list(cfg["network"]["hidden"])
+    spec = env.action_spec_unbatched.to(device)
+    if cfg["loss"]["algorithm"] == "td3":
+        body = nn.Sequential(
+            MLP(in_features=OBS_DIM, out_features=ACTION_DIM, num_cells=hidden), nn.Tanh()
+        )
+        actor = Actor(body, in_keys=["observation"], spec=spec)
+    else:
+        body = nn.Sequential(
+            MLP(in_features=OBS_DIM, out_features=2 * ACTION_DIM, num_cells=hidden),
+            NormalParamExtractor(),
+        )
+        actor = ProbabilisticActor(
+            TensorDictModule(body, in_keys=["observation"], out_keys=["loc", "scale"]),
+            in_keys=["loc", "scale"],
+            spec=spec,
+            distribution_class=TanhNormal,
+            return_log_prob=True,
+        )
+    qvalue = ValueOperator(
+        MLP(in_features=OBS_DIM + ACTION_DIM, out_features=1, num_cells=hidden),
+        in_keys=["observation", "action"],
+    )
+    return actor.to(device), qvalue.to(device)
+
+
+def make_exploration_policy(cfg: dict, actor: TensorDictModule, env: EnvBase, device: torch.device):
+    """TD3: the actor plus N(0, exploration_noise^2) action noise; SAC samples by itself."""
+    if cfg["loss"]["algorithm"] == "sac":
+        return actor
+    sigma = cfg["loss"]["exploration_noise"]
+    noise = AdditiveGaussianModule(
+        spec=env.action_spec_unbatched.to(device),
+        sigma_init=sigma,
+        sigma_end=sigma,
+        annealing_num_steps=1,
+        device=device,
+    )
+    return TensorDictSequential(actor, noise)
+
+
+def make_loss(
+    cfg: dict, actor: TensorDictModule, qvalue: TensorDictModule, env: EnvBase, device: torch.device
+):
+    """The variant's FRM loss and its target updater (``cat``: FRM off, equal to TorchRL's loss)."""
+    loss_cfg = cfg["loss"]
+    frm = {
+        "frm_side": VARIANTS[loss_cfg["variant"]],
+        "eps": float(loss_cfg["eps"]),
+        "step_size": float(loss_cfg["step_size"]),
+        "num_steps": int(loss_cfg["num_steps"]),
+        "kappa": float(loss_cfg["kappa"]),
+    }
+    if loss_cfg["algorithm"] == "td3":
+        loss = FRMTD3Loss(
+            actor,
+            qvalue,
+            action_spec=env.action_spec_unbatched.to(device),
+            num_qvalue_nets=2,
+            policy_noise=loss_cfg["policy_noise"],
+            noise_clip=loss_cfg["noise_clip"],
+            **frm,
+        )
+    else:
+        loss = FRMSACLoss(actor, qvalue, num_qvalue_nets=2, **frm)
+    loss.make_value_estimator(gamma=cfg["optim"]["gamma"])
+    return loss.to(device), SoftUpdate(loss, tau=cfg["optim"]["tau"])
+
+
+def make_optimizers(cfg: dict, loss) -> dict[str, torch.optim.Optimizer]:
+    """Separate Adam optimisers for the actor and the critic (and SAC's temperature)."""
+    lr = cfg["optim"]["lr"]
+    optimizers = {
+        "actor": torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=lr),
+        "critic": torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=lr),
+    }
+    if cfg["loss"]["algorithm"] == "sac":
+        optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], lr=lr)
+    return optimizers
+
+
+def make_replay_buffer(cfg: dict, device: torch.device) -> TensorDictReplayBuffer:
+    """Uniform replay, stored on ``device`` (capacity capped at the frame budget)."""
+    size = min(cfg["replay_buffer"]["size"], cfg["collector"]["total_frames"])
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(size, device=device),
+        batch_size=cfg["replay_buffer"]["batch_size"],
+    )
+
+
+def make_collector(
+    cfg: dict, env: EnvBase, policy, frames_done: int, device: torch.device
+) -> Collector:
+    """A Collector for the frames still to collect (random actions until the warm-up is done)."""
+    col = cfg["collector"]
+    per_batch = col["frames_per_batch"] - col["frames_per_batch"] % env.batch_size.numel()
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=per_batch,
+        total_frames=col["total_frames"] - frames_done,
+        init_random_frames=max(0, col["init_random_frames"] - frames_done),
+        device=device,
+        storing_device=device,
+        auto_register_policy_transforms=False,
+    )
+
+
+def make_logger(cfg: dict, run_dir: Path):
+    """TorchRL's W&B logger, offline unless W&B is configured (``WANDB_MODE`` wins); or None."""
+    if cfg["logger"]["backend"] == "none" or os.environ.get("WANDB_MODE") == "disabled":
+        return None
+    from torchrl.record.loggers.wandb import WandbLogger
+
+    mode = os.environ.get("WANDB_MODE") or ("online" if _wandb_configured() else "offline")
+    return WandbLogger(
+        exp_name=run_dir.name,
+        offline=mode != "online",
+        save_dir=str(run_dir),
+        id=run_dir.name,
+        project=cfg["logger"]["project"],
+        config=cfg,
+        resume="allow",
+        log_env_packages=False,
+    )
+
+
+def _wandb_configured() -> bool:
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    netrc = Path.home() / ".netrc"
+    return netrc.exists() and "api.wandb.ai" in netrc.read_text()
+
+
+def eps_at(cfg: dict, frames: int) -> float:
+    """Eps under the optional linear warm-up."""
+    warmup = cfg["loss"]["eps_warmup_frames"]
+    scale = 1.0 if warmup == 0 else min(1.0, frames / warmup)
+    return float(cfg["loss"]["eps"]) * scale
+
+
+def adversary_probability_at(cfg: dict, frames: int) -> float:
+    """CAT's schedule at ``frames`` collected."""
+    col = cfg["collector"]
+    return adversarial_probability(
+        frames, col["total_frames"], col["adversary_slope"], col["adversary_cap"]
+    )
+
+
+# ---------------------------------------------------------------------------- run bookkeeping
+def write_json(path: Path, payload: dict) -> None:
+    """Write JSON atomically (a crash leaves the old file or the new one, never half of one)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float))
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """``torch.save`` atomically."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+class RunRecord:
+    """A run's plain record on disk (``record.json``): config, metrics over time, final metrics."""
+
+    def __init__(self, path: Path, cfg: dict) -> None:
+        self.path = path
+        if path.exists():
+            self.data = json.loads(path.read_text())
+        else:
+            self.data = {
+                "config": cfg,
+                "history": [],
+                "final": None,
+                "finished": False,
+                "baselines": {},
+                "segments": [],
+            }
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run completed."""
+        return bool(self.data["finished"])
+
+    def start_segment(self, frames: int) -> None:
+        """Note that a (re)start began at ``frames``."""
+        self.data["segments"].append({"start_frames": frames, "started_at": time.time()})
+        self.save()
+
+    def log(self, frames: int, metrics: dict) -> None:
+        """Append one evaluation."""
+        self.data["history"].append({"frames": frames, **metrics})
+        self.save()
+
+    def save(self) -> None:
+        """Write it to disk."""
+        write_json(self.path, self.data)

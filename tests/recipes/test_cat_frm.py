@@ -1,0 +1,201 @@
+"""End-to-end checks of recipes/cat_frm.py, its config and the local sweep runner (tiny budgets)."""
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import sweeps
+import yaml
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+TINY = [
+    "env.num_envs=8",
+    "collector.total_frames=640",
+    "collector.init_random_frames=160",
+    "collector.frames_per_batch=80",
+    "optim.updates_per_batch=2",
+    "eval.interval_frames=320",
+    "eval.num_scenarios=4",
+    "eval.robustness_batch=16",
+    "output.checkpoint_interval_frames=160",
+    "logger.backend=none",
+]
+
+
+def load(name):
+    sys.path.insert(0, str(RECIPES))
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def recipe():
+    return load("cat_frm")
+
+
+@pytest.fixture(scope="module")
+def utils():
+    load("cat_frm")
+    import utils as recipe_utils
+
+    return recipe_utils
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("loss.variant=robust", "loss.variant"),
+        ("env.backend=metadrive", "env.backend"),
+        ("loss.eps=-0.1", "loss.eps"),
+        ("loss.algorithm=ppo", "loss.algorithm"),
+        ("collector.init_random_frames=5000", "must exceed the random warm-up"),
+        ("env.num_envs=0", "env.num_envs"),
+        ("loss.epsilon=0.1", "unknown config key"),
+        ("eps", "section.key=value"),
+        ("env.device=cuda:7", "env.device"),
+    ],
+)
+def test_bad_config_fails_before_training(utils, override, match):
+    overrides = ["collector.total_frames=1000", "collector.init_random_frames=100", override]
+    if "cuda" in override:
+        pytest.importorskip("torch").cuda.is_available() and pytest.skip("a GPU is present")
+    with pytest.raises(ValueError, match=match):
+        utils.load_config(overrides)
+
+
+def test_unwritable_output_folder(recipe, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(ValueError, match="not writable"):
+        recipe.main([*TINY, f"output.dir={blocker}"])
+
+
+def test_defaults_are_cat_td3_hyperparameters(utils):
+    cfg = utils.load_config([])
+    assert (
+        cfg["loss"]["algorithm"] == "td3"
+        and cfg["optim"]["lr"] == 3e-4
+        and cfg["replay_buffer"]["batch_size"] == 256
+    )
+    assert (
+        cfg["optim"]["gamma"] == 0.99
+        and cfg["optim"]["tau"] == 0.005
+        and cfg["optim"]["policy_delay"] == 2
+    )
+    assert cfg["loss"]["policy_noise"] == 0.2 and cfg["loss"]["noise_clip"] == 0.5
+    assert cfg["loss"]["exploration_noise"] == 0.1 and cfg["network"]["hidden"] == [256, 256]
+    assert utils.eps_at({"loss": {"eps": 0.05, "eps_warmup_frames": 100}}, 50) == pytest.approx(
+        0.025
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("algorithm", "variant"),
+    [
+        ("td3", "cat"),
+        ("td3", "actor"),
+        ("td3", "critic"),
+        ("td3", "joint"),
+        ("sac", "joint"),
+    ],
+)
+def test_tiny_run_of_each_variant(recipe, tmp_path, algorithm, variant):
+    run_dir = recipe.main(
+        [*TINY, f"loss.algorithm={algorithm}", f"loss.variant={variant}", f"output.dir={tmp_path}"]
+    )
+    record = json.loads((run_dir / "record.json").read_text())
+    assert record["finished"] and record["final"]["frames"] == 640
+    assert [row["frames"] for row in record["history"]] == [320, 640]
+    final = record["final"]
+    for key in (
+        "eval/normal/crash_rate",
+        "eval/adversarial/route_completion",
+        "robust/value_deviation_mean",
+        "robust/policy_kl_mean",
+        "train/loss_qvalue",
+    ):
+        assert key in final, key
+    assert 0 <= final["eval/adversarial/route_completion"] <= 1
+    assert set(record["baselines"]["random"]) >= {"normal/crash_rate", "adversarial/crash_rate"}
+    assert (run_dir / "policy.pt").exists()
+    gaps = [key for key in final if key.startswith("train/frm_gap")]
+    assert bool(gaps) == (variant != "cat")
+
+
+@pytest.mark.slow
+def test_kill_and_resume_reaches_the_same_total(tmp_path):
+    frames = [
+        "collector.total_frames=2400",
+        "eval.interval_frames=1200",
+        "output.checkpoint_interval_frames=320",
+    ]
+    command = [
+        sys.executable,
+        str(RECIPES / "cat_frm.py"),
+        *TINY,
+        *frames,
+        f"output.dir={tmp_path}",
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while (
+        not list(tmp_path.glob("*/checkpoint.pt"))
+        and time.time() < deadline
+        and process.poll() is None
+    ):
+        time.sleep(0.2)
+    assert process.poll() is None, "the run ended before it could be interrupted"
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    (run_dir,) = tmp_path.iterdir()
+    assert not json.loads((run_dir / "record.json").read_text())["finished"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "resuming" in done.stdout
+    record = json.loads((run_dir / "record.json").read_text())
+    assert record["finished"] and record["final"]["frames"] == 2400
+    assert len(record["segments"]) == 2 and record["segments"][1]["start_frames"] > 0
+    again = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert "already finished" in again.stdout
+
+
+def test_sweep_config_is_a_valid_wandb_sweep():
+    config = yaml.safe_load((RECIPES / "sweep_eps.yaml").read_text())
+    assert sweeps.schema_violations_from_proposed_config(config) == []
+    assert set(config["parameters"]) == {"loss.eps", "loss.variant"}
+    proposal = sweeps.next_run(config, [])
+    assert set(proposal.config) == {"loss.eps", "loss.variant"}
+
+
+@pytest.mark.slow
+def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
+    sweep = {
+        "program": "recipes/cat_frm.py",
+        "name": "two",
+        "method": "grid",
+        "metric": {"name": "eval/adversarial/crash_rate", "goal": "minimize"},
+        "parameters": {"loss.eps": {"values": [0.0, 0.05]}},
+    }
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    overrides = [o for o in TINY if not o.startswith("logger")] + [
+        f"output.dir={tmp_path / 'runs'}"
+    ]
+    summaries = load("sweep_local").run_sweep(path, overrides)
+    assert [s["exit_code"] for s in summaries] == [0, 0]
+    assert sorted(s["overrides"][0] for s in summaries) == ["loss.eps=0.0", "loss.eps=0.05"]
+    for summary in summaries:
+        run_dir = Path(summary["record"]).parent
+        assert summary["eval/adversarial/crash_rate"] is not None
+        assert list(run_dir.glob("wandb/offline-run-*")), "no offline W&B run"
+    assert (tmp_path / "runs" / "sweep_two.json").exists()
