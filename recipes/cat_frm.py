@@ -20,6 +20,7 @@ from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
 from torchrl_frm.envs import cat_evaluation
+from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.metrics import robustness_metrics
 
 from utils import (
@@ -161,7 +162,7 @@ def main(argv: list[str] | None = None) -> Path:
             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
             "rng": torch.get_rng_state(),
         }
-        if hasattr(env, "memory"):  # the batched env's ego memory (the adversary's targets)
+        if isinstance(env, BatchedDrivingEnv):  # its ego memory: the adversary's targets
             state["memory"] = env.memory.state_dict()
         save_checkpoint(checkpoint, state)
         if final:
@@ -170,7 +171,8 @@ def main(argv: list[str] | None = None) -> Path:
     for batch in collector:
         frames += batch.numel()
         buffer.extend(batch.reshape(-1))
-        env.set_adversarial_probability(adversary_probability_at(cfg, frames))
+        if frames < col["total_frames"]:  # the collector closes its env after the last batch
+            env.set_adversarial_probability(adversary_probability_at(cfg, frames))
         loss.eps = eps_at(cfg, frames)
         if frames >= col["init_random_frames"]:
             for _ in range(cfg["optim"]["updates_per_batch"]):

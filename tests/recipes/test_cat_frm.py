@@ -199,3 +199,22 @@ def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
         assert summary["eval/adversarial/crash_rate"] is not None
         assert list(run_dir.glob("wandb/offline-run-*")), "no offline W&B run"
     assert (tmp_path / "runs" / "sweep_two.json").exists()
+
+
+@pytest.mark.slow
+def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
+    command = [
+        sys.executable,
+        str(RECIPES / "cat_frm.py"),
+        *TINY,
+        "env.backend=highway",
+        "env.num_envs=2",
+        "collector.frames_per_batch=40",
+        "eval.num_scenarios=2",
+        f"output.dir={tmp_path}",
+    ]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (run_dir,) = tmp_path.iterdir()
+    record = json.loads((run_dir / "record.json").read_text())
+    assert record["finished"] and record["final"]["frames"] == 640
