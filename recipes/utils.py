@@ -117,9 +117,7 @@ def validate_config(cfg: dict) -> None:
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
-    resolve_device(env["device"])
-    if env["backend"] == "highway" and resolve_device(env["device"]).type != "cpu":
-        env["device"] = "cpu"  # highway-env is CPU-only; networks still use the configured device
+    resolve_device(env["device"])  # raises on an unavailable device
 
 
 def _number(value) -> bool:

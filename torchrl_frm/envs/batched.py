@@ -9,7 +9,7 @@ backend (:mod:`torchrl_frm.envs.highway`); traffic follows highway-env's models
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -28,7 +28,7 @@ from torchrl_frm.envs.observation import observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
 from torchrl_frm.envs.scenarios import MAX_BACKGROUND, TRAIN_IDS, ScenarioBatch, scenario_bank
 from torchrl_frm.envs.specs import ACCELERATION_RANGE, ACTION_DIM, STEERING_RANGE, set_driving_specs
-from torchrl_frm.envs.traffic import Traffic, closest_lane, simulate_frame
+from torchrl_frm.envs.traffic import RowState, Traffic, closest_lane, simulate_frame
 
 FRAMES_PER_STEP = round(SAMPLE_PERIOD / SIM_DT)
 NUM_SLOTS = 1 + MAX_BACKGROUND
@@ -36,7 +36,7 @@ PLAN_FRAMES = round(PLAN_HORIZON / SIM_DT) + 1
 
 
 @dataclass
-class Episode:
+class Episode(RowState):
     """Per-env episode bookkeeping, ``[B]`` unless stated."""
 
     scenario_id: torch.Tensor
@@ -52,11 +52,6 @@ class Episode:
     last_action: torch.Tensor  # [B, 2] in [-1, 1]
     executed: torch.Tensor  # [B, MAX_SAMPLES, 3]
     executed_valid: torch.Tensor  # [B, MAX_SAMPLES]
-
-    def assign(self, rows: torch.Tensor, other: Episode) -> None:
-        """Overwrite the envs at ``rows`` with ``other``'s (a partial reset)."""
-        for field in fields(self):
-            getattr(self, field.name)[rows] = getattr(other, field.name)
 
 
 class BatchedDrivingEnv(EnvBase):

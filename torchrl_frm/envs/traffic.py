@@ -34,8 +34,17 @@ ON_LANE_MARGIN = LANE_WIDTH / 2 + 1.0  # highway-env's lane.on_lane(..., margin=
 DIAGONAL = math.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)
 
 
+class RowState:
+    """Mixin of the batched simulator's state dataclasses: per-env rows of tensors."""
+
+    def assign(self, rows: torch.Tensor, other: RowState) -> None:
+        """Overwrite the envs at ``rows`` with ``other``'s (a partial reset)."""
+        for field in fields(self):
+            getattr(self, field.name)[rows] = getattr(other, field.name)
+
+
 @dataclass
-class Traffic:
+class Traffic(RowState):
     """The vehicles of ``B`` envs, ``N`` slots each (slot 0 = ego).
 
     Attributes:
@@ -66,11 +75,6 @@ class Traffic:
     lanes: torch.Tensor
     plan: torch.Tensor
     plan_frame: torch.Tensor
-
-    def assign(self, rows: torch.Tensor, other: Traffic) -> None:
-        """Overwrite the envs at ``rows`` with ``other``'s (a partial reset)."""
-        for field in fields(self):
-            getattr(self, field.name)[rows] = getattr(other, field.name)
 
 
 def not_zero(x: torch.Tensor, eps: float = 1e-2) -> torch.Tensor:
