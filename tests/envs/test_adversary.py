@@ -152,6 +152,21 @@ def test_generate_targets_the_stored_trajectory(bank):
     assert torch.equal(hits, plan.collides)
 
 
+def test_generate_with_kept_candidates_gives_the_same_plan(bank):
+    """Candidates kept from an earlier call (as the batched env does) change nothing; the plan is
+    the chosen row of the full candidate rollout."""
+    batch = bank.batch(range(400, 440), dtype=torch.float64)
+    ego, valid = reference_trajectory(batch)
+    adversary = CATAdversary()
+    candidates = adversary.candidates(batch)
+    fresh = adversary.generate(batch, ego[:, None], valid[:, None])
+    kept = adversary.generate(batch, ego[:, None], valid[:, None], candidates.sampled())
+    assert torch.equal(fresh.choice, kept.choice) and torch.equal(fresh.states, kept.states)
+    torch.testing.assert_close(
+        fresh.states, candidates.states[torch.arange(40), fresh.choice], rtol=0, atol=0
+    )
+
+
 def test_ego_memory_keeps_the_last_five():
     memory = EgoMemory(num_scenarios=3, capacity=5, num_samples=4)
     for n in range(7):

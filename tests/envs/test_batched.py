@@ -9,6 +9,7 @@ from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.evaluation import cat_evaluation, run_episodes
 from torchrl_frm.envs.factory import make_driving_env
 from torchrl_frm.envs.highway import HighwayDrivingEnv
+from torchrl_frm.envs.observation import observe
 from torchrl_frm.envs.scripted import IDMLaneKeeper
 
 
@@ -49,7 +50,20 @@ def test_partial_reset_touches_only_masked_envs(keeper):
     )
     assert (env.episode.time[[0, 2]] == 0).all()
     assert not torch.equal(env.traffic.state[0], before[0])
-    assert out["observation"].shape == (3, 101)
+    # The reset envs' observations describe their new state (TorchRL keeps the others' own).
+    traffic, episode = env.traffic, env.episode
+    now = observe(
+        traffic.state[:, 0],
+        episode.last_action,
+        traffic.state[:, 1:],
+        traffic.present[:, 1:],
+        traffic.lanes,
+        episode.start_x,
+        episode.route_length,
+        episode.time,
+        episode.time_budget,
+    )
+    assert torch.equal(out["observation"][[0, 2]], now[[0, 2]])
 
 
 def test_seeded_runs_repeat(keeper):

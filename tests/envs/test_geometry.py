@@ -72,6 +72,44 @@ def test_ray_to_boxes_distances():
     torch.testing.assert_close(inside, torch.zeros(1, 3, dtype=torch.float64))
 
 
+def _ray_to_box_dense(origin, angle, box, max_range, steps=20001):
+    # Brute force: march along the ray and test the box at every point.
+    t = torch.linspace(0, max_range, steps, dtype=torch.float64)
+    points = origin + t[:, None] * torch.tensor([math.cos(angle), math.sin(angle)])
+    rel = points - box[:2]
+    c, s = math.cos(box[2]), math.sin(box[2])
+    inside = ((rel[:, 0] * c + rel[:, 1] * s).abs() <= 2.5) & (
+        (-rel[:, 0] * s + rel[:, 1] * c).abs() <= 1.0
+    )
+    return t[inside][0].item() if inside.any() else max_range
+
+
+def test_ray_to_boxes_matches_ray_marching_near_the_range_limit():
+    """Boxes whose centre lies beyond the range but whose near face is within it are still seen."""
+    rng = np.random.default_rng(1)
+    count = 60
+    boxes = torch.as_tensor(
+        np.column_stack(
+            [rng.uniform(-55, 55, count), rng.uniform(-55, 55, count), rng.uniform(-3, 3, count)]
+        )
+    )
+    boxes[0] = torch.tensor([52.0, 0.0, 0.0], dtype=torch.float64)  # centre out, face at 49.5 m
+    boxes[1] = torch.tensor([0.0, -53.0, 0.0], dtype=torch.float64)  # face at 52 m: not seen
+    origin = torch.zeros(1, 2, dtype=torch.float64)
+    angles = torch.tensor([[0.0, -math.pi / 2]], dtype=torch.float64)
+    for index in range(count):
+        box = boxes[index]
+        ours = ray_to_boxes(
+            origin, angles, box.view(1, 1, 3), torch.ones(1, 1, dtype=torch.bool), 50.0
+        )
+        for r, angle in enumerate(angles[0].tolist()):
+            expected = _ray_to_box_dense(origin[0], angle, box, 50.0)
+            assert ours[0, r].item() == pytest.approx(expected, abs=5e-3), (index, r)
+    assert ray_to_boxes(
+        origin, angles, boxes[:2].unsqueeze(0), torch.ones(1, 2, dtype=torch.bool), 50.0
+    ).tolist() == [[49.5, 50.0]]
+
+
 def test_ray_to_lines_distances():
     angles = torch.tensor([[math.pi / 2, math.pi / 6, -math.pi / 2, 0.0]], dtype=torch.float64)
     lines = torch.tensor([[6.0, torch.nan]], dtype=torch.float64)

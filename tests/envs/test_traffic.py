@@ -122,3 +122,41 @@ def test_scenes_with_lane_changes_and_adversary_track_highway_env():
             exact += worst < 1e-6
             worst_all = max(worst_all, worst)
     assert exact >= 36 and worst_all < 0.05
+
+
+def test_collision_precheck_pairs_equal_the_dense_all_pairs_check():
+    """The sorted-window search finds exactly highway-env's pre-check pairs.
+
+    Those are i < j with centre distance <= diagonal + speed_i dt; the scene has clusters of
+    touching vehicles, reversing ones and empty slots.
+    """
+    from torchrl_frm.envs.geometry import VEHICLE_DIAGONAL
+    from torchrl_frm.envs.traffic import _precheck_pairs
+
+    env = BatchedDrivingEnv(64, dtype=torch.float64)
+    env.reset()
+    traffic = env.traffic
+    generator = torch.Generator().manual_seed(0)
+    shape = traffic.present.shape
+    x = torch.rand(shape, generator=generator, dtype=torch.float64) * 60  # dense: many pairs
+    x[:8, :9] = 30 + torch.rand(8, 9, generator=generator, dtype=torch.float64)  # 9-car clusters
+    y = torch.randint(0, 4, shape, generator=generator).double() * 4.0
+    speed = torch.rand(shape, generator=generator, dtype=torch.float64) * 50 - 10
+    speed[:4] = -80.0  # reach < 0: no pair passes
+    traffic.state = torch.stack([x, y, torch.zeros_like(x), speed], -1)
+    traffic.present = torch.rand(shape, generator=generator) < 0.8
+    dt = 0.1
+    b, i, j = _precheck_pairs(traffic, dt)
+    found = {(int(p), int(q), int(r)) for p, q, r in zip(b, i, j, strict=True)}
+    assert len(found) == len(b)  # no pair twice
+    distance = (traffic.state[:, None, :, :2] - traffic.state[:, :, None, :2]).norm(dim=-1)
+    reach = VEHICLE_DIAGONAL + speed.unsqueeze(-1) * dt
+    dense = (
+        (distance <= reach)
+        & traffic.present.unsqueeze(2)
+        & traffic.present.unsqueeze(1)
+        & torch.ones(shape[1], shape[1], dtype=torch.bool).triu(diagonal=1)
+    )
+    expected = {tuple(map(int, pair)) for pair in dense.nonzero()}
+    assert found == expected and len(expected) > 300
+    assert not any(pair[0] < 4 for pair in found)

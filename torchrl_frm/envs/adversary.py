@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchrl_frm.envs.geometry import boxes_overlap
+from torchrl_frm.envs.geometry import VEHICLE_DIAGONAL, boxes_overlap
 from torchrl_frm.envs.scenarios import LANE_WIDTH, ScenarioBatch
 
 SAMPLE_PERIOD = 0.5
@@ -107,6 +107,28 @@ class Candidates:
         """``[B, J, K, 3]`` poses at the adversary's sample times ``0.5 (k + 1)`` s."""
         return self.states[:, :, FRAMES_PER_SAMPLE::FRAMES_PER_SAMPLE, :3]
 
+    def sampled(self) -> CandidateSamples:
+        """What the scoring reads (:class:`CandidateSamples`), without the per-frame states."""
+        return CandidateSamples(self.samples(), self.prior, self.feasible)
+
+
+@dataclass
+class CandidateSamples:
+    """The candidates as the scoring sees them.
+
+    They depend on the scenario only, so a simulator may keep them per scenario and pass them to
+    :meth:`CATAdversary.generate`.
+
+    Attributes:
+        poses: ``[B, J, K, 3]`` poses at the sample times ``0.5 (k + 1)`` s.
+        prior: ``[B, J]`` ``P1``.
+        feasible: ``[B, J]`` bool.
+    """
+
+    poses: torch.Tensor
+    prior: torch.Tensor
+    feasible: torch.Tensor
+
 
 def _smoothstep(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Quintic 0->1 ramp on [0, 1] (flat at both ends) and its first two derivatives."""
@@ -116,6 +138,58 @@ def _smoothstep(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
     ds = torch.where(inside, 30 * u**2 * (1 - u) ** 2, torch.zeros_like(u))
     dds = torch.where(inside, 60 * u * (1 - u) * (1 - 2 * u), torch.zeros_like(u))
     return s, ds, dds
+
+
+def maneuver_parameters(
+    library: list[Maneuver], dtype: torch.dtype = torch.float32, device=None
+) -> torch.Tensor:
+    """``[J, 5]`` (lane shift, shift start, accel, accel start, accel duration) per manoeuvre."""
+    return torch.tensor(
+        [[m.lane_shift, m.shift_start, m.accel, m.accel_start, m.accel_duration] for m in library],
+        dtype=dtype,
+        device=device,
+    )
+
+
+def rollout_maneuvers(
+    start: torch.Tensor, params: torch.Tensor, horizon: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Roll out manoeuvres from each opponent's start, every 0.1 s frame.
+
+    Args:
+        start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``; heading is taken as 0 (along
+            the road), as the bank spawns every vehicle.
+        params: ``[J, 5]`` (the same manoeuvres for every row) or ``[B, J, 5]``, see
+            :func:`maneuver_parameters`.
+        horizon: seconds to roll out.
+
+    Returns:
+        ``(states [B, J, T + 1, 4], lateral_accel [B or 1, J, T + 1], speed [B, J, T + 1])``.
+    """
+    dtype, device = start.dtype, start.device
+    steps = math.ceil(horizon / SIM_DT - 1e-9)
+    t = torch.arange(steps + 1, dtype=dtype, device=device) * SIM_DT  # [T + 1]
+    shift, shift_start, accel, accel_start, accel_duration = (
+        p.unsqueeze(-1) for p in params.to(dtype).unbind(-1)
+    )  # [(B,) J, 1]
+    # Longitudinal: one constant-acceleration phase, integrated exactly (trapezoid of a ramp).
+    active = (t >= accel_start) & (t < accel_start + accel_duration)
+    a = torch.where(active, accel, torch.zeros_like(active, dtype=dtype))  # [(B,) J, T + 1]
+    dv = torch.cat([torch.zeros_like(a[..., :1]), a[..., :-1] * SIM_DT], -1).cumsum(-1)
+    speed = (start[:, 3, None, None] + dv).clamp(0.0, MAX_SPEED)  # [B, J, T + 1]
+    step_dx = (speed[..., 1:] + speed[..., :-1]) * (SIM_DT / 2)
+    x = start[:, 0, None, None] + torch.cat(
+        [torch.zeros_like(step_dx[..., :1]), step_dx.cumsum(-1)], -1
+    )
+    # Lateral: a quintic lane change of one lane width.
+    u = (t - shift_start) / LANE_CHANGE_DURATION
+    s, ds, dds = _smoothstep(u)
+    y = start[:, 1, None, None] + (shift * LANE_WIDTH * s)
+    y_rate = shift * LANE_WIDTH * ds / LANE_CHANGE_DURATION
+    heading = torch.atan2(y_rate.expand_as(speed), speed.clamp(min=0.1))
+    states = torch.stack([x, y.expand_as(x), heading, speed], -1)
+    lateral_accel = shift * LANE_WIDTH * dds / LANE_CHANGE_DURATION**2
+    return states, lateral_accel, speed
 
 
 def opponent_candidates(
@@ -128,45 +202,21 @@ def opponent_candidates(
     """Roll out every manoeuvre of ``library`` from each opponent's start.
 
     Args:
-        start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``; heading is taken as 0 (along
-            the road), as the bank spawns every vehicle.
+        start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``, see :func:`rollout_maneuvers`.
         lanes: ``[B]`` lane counts (to mark lane changes off the road infeasible).
         horizon: seconds to roll out.
         library: the manoeuvres.
         temperature: prior softness: ``P1 = softmax(-cost / temperature)``, cost = mean squared
             longitudinal plus lateral acceleration [m^2/s^4] over the horizon.
     """
-    dtype, device = start.dtype, start.device
-    steps = math.ceil(horizon / SIM_DT - 1e-9)
-    t = torch.arange(steps + 1, dtype=dtype, device=device) * SIM_DT  # [T + 1]
-    params = torch.tensor(
-        [[m.lane_shift, m.shift_start, m.accel, m.accel_start, m.accel_duration] for m in library],
-        dtype=dtype,
-        device=device,
-    )  # [J, 5]
-    shift, shift_start, accel, accel_start, accel_duration = params.unbind(-1)
-    # Longitudinal: one constant-acceleration phase, integrated exactly (trapezoid of a ramp).
-    active = (t >= accel_start[:, None]) & (t < (accel_start + accel_duration)[:, None])
-    a = torch.where(active, accel[:, None], torch.zeros_like(active, dtype=dtype))  # [J, T + 1]
-    dv = torch.cat([torch.zeros_like(a[:, :1]), a[:, :-1] * SIM_DT], -1).cumsum(-1)
-    speed = (start[:, 3, None, None] + dv).clamp(0.0, MAX_SPEED)  # [B, J, T + 1]
-    step_dx = (speed[..., 1:] + speed[..., :-1]) * (SIM_DT / 2)
-    x = start[:, 0, None, None] + torch.cat(
-        [torch.zeros_like(step_dx[..., :1]), step_dx.cumsum(-1)], -1
-    )
-    # Lateral: a quintic lane change of one lane width.
-    u = (t - shift_start[:, None]) / LANE_CHANGE_DURATION
-    s, ds, dds = _smoothstep(u)
-    y = start[:, 1, None, None] + (shift[:, None] * LANE_WIDTH * s)
-    y_rate = shift[:, None] * LANE_WIDTH * ds / LANE_CHANGE_DURATION
-    heading = torch.atan2(y_rate.expand_as(speed), speed.clamp(min=0.1))
-    states = torch.stack([x, y.expand_as(x), heading, speed], -1)
+    dtype = start.dtype
+    params = maneuver_parameters(library, dtype, start.device)
+    states, lateral_accel, speed = rollout_maneuvers(start, params, horizon)
     # Prior: comfort cost; feasibility: the target lane exists.
-    lateral_accel = shift[:, None] * LANE_WIDTH * dds / LANE_CHANGE_DURATION**2
     longitudinal_accel = torch.diff(speed, dim=-1) / SIM_DT
     cost = longitudinal_accel.pow(2).mean(-1) + lateral_accel.pow(2).mean(-1)  # [B, J]
     lane = torch.round(start[:, 1] / LANE_WIDTH)
-    target_lane = lane[:, None] + shift[None, :]
+    target_lane = lane[:, None] + params[:, 0]
     feasible = (target_lane >= 0) & (target_lane < lanes[:, None].to(dtype))
     logits = torch.where(feasible, -cost / temperature, torch.full_like(cost, -torch.inf))
     return Candidates(states=states, prior=torch.softmax(logits, -1), feasible=feasible)
@@ -209,9 +259,15 @@ def score_candidates(
         ego[:, :, :samples],
         ego_valid[:, :, :samples],
     )
-    overlap = boxes_overlap(opponent.unsqueeze(2), ego.unsqueeze(1)) & ego_valid.unsqueeze(
-        1
-    )  # [B, J, M, K]
+    delta = opponent[..., :2].unsqueeze(2) - ego[..., :2].unsqueeze(1)  # [B, J, M, K, 2]
+    squared = (delta * delta).sum(-1)
+    squared = torch.where(ego_valid.unsqueeze(1), squared, torch.full_like(squared, torch.inf))
+    # Boxes further apart than their diagonal cannot overlap: only the near pairs (a few percent)
+    # go through the box test. The margin only admits more pairs, so the result is exact.
+    near = (squared <= (VEHICLE_DIAGONAL + 1e-3) ** 2).nonzero(as_tuple=True)
+    overlap = torch.zeros_like(squared, dtype=torch.bool)
+    b, j, m, k = near
+    overlap[near] = boxes_overlap(opponent[b, j, k], ego[b, m, k])  # [B, J, M, K]
     hit = overlap.any(-1)
     first = torch.where(hit, overlap.int().argmax(-1), torch.full_like(hit, -1, dtype=torch.int64))
     p3 = torch.where(
@@ -221,11 +277,7 @@ def score_candidates(
     )
     p2 = ego_valid.any(-1).to(opponent.dtype)  # [B, M]
     score = (prior.unsqueeze(-1) * p2.unsqueeze(1) * p3).sum(-1)
-    distance = (opponent[..., :2].unsqueeze(2) - ego[..., :2].unsqueeze(1)).norm(
-        dim=-1
-    )  # [B, J, M, K]
-    distance = torch.where(ego_valid.unsqueeze(1), distance, torch.full_like(distance, torch.inf))
-    closest = distance.flatten(2).amin(-1)
+    closest = squared.flatten(2).amin(-1).sqrt()
     return CandidateScores(
         score=torch.where(feasible, score, torch.full_like(score, -torch.inf)),
         first_overlap=first,
@@ -377,7 +429,11 @@ class CATAdversary:
         return opponent_candidates(start, batch.lanes, horizon, self.library, self.temperature)
 
     def generate(
-        self, batch: ScenarioBatch, ego_poses: torch.Tensor, ego_valid: torch.Tensor
+        self,
+        batch: ScenarioBatch,
+        ego_poses: torch.Tensor,
+        ego_valid: torch.Tensor,
+        candidates: CandidateSamples | None = None,
     ) -> OpponentPlan:
         """Choose each scenario's opponent plan against its stored ego trajectories.
 
@@ -385,19 +441,24 @@ class CATAdversary:
             batch: the scenarios.
             ego_poses: ``[B, M, K, 3]`` stored ego trajectories (e.g. :meth:`EgoMemory.get`).
             ego_valid: ``[B, M, K]``.
+            candidates: ``batch``'s candidates as ``self.candidates(batch).sampled()`` gives them
+                (kept from an earlier call); computed here when ``None``.
         """
-        candidates = self.candidates(batch)
+        if candidates is None:
+            candidates = self.candidates(batch).sampled()
         scores = score_candidates(
-            candidates.samples(),
+            candidates.poses,
             candidates.prior,
             candidates.feasible,
-            ego_poses.to(candidates.states),
-            ego_valid.to(candidates.states.device),
+            ego_poses.to(candidates.poses),
+            ego_valid.to(candidates.poses.device),
         )
         choice, collides = select_candidate(scores)
         rows = torch.arange(len(choice), device=choice.device)
+        start = batch.vehicles[rows, batch.opponent]
+        params = maneuver_parameters(self.library, start.dtype, start.device)[choice]
         return OpponentPlan(
-            states=candidates.states[rows, choice],
+            states=rollout_maneuvers(start, params.unsqueeze(1), PLAN_HORIZON)[0][:, 0],
             choice=choice,
             score=scores.score[rows, choice].clamp(min=0.0),
             collides=collides,

@@ -20,11 +20,12 @@ from torchrl_frm.envs.adversary import (
     PLAN_HORIZON,
     SAMPLE_PERIOD,
     SIM_DT,
+    CandidateSamples,
     CATAdversary,
     EgoMemory,
     reference_trajectory,
 )
-from torchrl_frm.envs.observation import observe
+from torchrl_frm.envs.observation import OBS_DIM, observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
 from torchrl_frm.envs.scenarios import MAX_BACKGROUND, TRAIN_IDS, ScenarioBatch, scenario_bank
 from torchrl_frm.envs.specs import ACCELERATION_RANGE, ACTION_DIM, STEERING_RANGE, set_driving_specs
@@ -112,6 +113,9 @@ class BatchedDrivingEnv(EnvBase):
         self._cycle = 0
         self.traffic: Traffic | None = None
         self.episode: Episode | None = None
+        self._observation: torch.Tensor | None = None  # [N, OBS_DIM], the last one returned
+        self._candidate_cache: CandidateSamples | None = None  # per bank scenario, filled lazily
+        self._cached: torch.Tensor | None = None
         set_driving_specs(self, self.batch_size, self.device)
 
     @property
@@ -155,7 +159,7 @@ class BatchedDrivingEnv(EnvBase):
             else:
                 self.traffic.assign(rows, traffic)
                 self.episode.assign(rows, episode)
-        out = self._output()
+        out = self._output(rows=rows)
         out.update(self.full_done_spec.zero())
         return out
 
@@ -264,7 +268,28 @@ class BatchedDrivingEnv(EnvBase):
             poses, valid = self.memory.get(ids)
         else:
             poses, valid = targets[0][adversarial], targets[1][adversarial]
-        return self.adversary.generate(batch, poses.to(self.dtype), valid).states
+        return self.adversary.generate(
+            batch, poses.to(self.dtype), valid, self._candidates(ids)
+        ).states
+
+    def _candidates(self, ids: torch.Tensor) -> CandidateSamples:
+        """The adversary's candidates of scenarios ``ids``, rolled out once per scenario."""
+        if self._candidate_cache is None:
+            everything = self.adversary.candidates(self._all.index(ids[:1])).sampled()
+            self._candidate_cache = CandidateSamples(
+                *(
+                    t.new_zeros(len(self.bank), *t.shape[1:])
+                    for t in (everything.poses, everything.prior, everything.feasible)
+                )
+            )
+            self._cached = torch.zeros(len(self.bank), dtype=torch.bool, device=self.device)
+        cache, missing = self._candidate_cache, ids[~self._cached[ids]].unique()
+        if len(missing):
+            fresh = self.adversary.candidates(self._all.index(missing)).sampled()
+            cache.poses[missing], cache.prior[missing] = fresh.poses, fresh.prior
+            cache.feasible[missing] = fresh.feasible
+            self._cached[missing] = True
+        return CandidateSamples(cache.poses[ids], cache.prior[ids], cache.feasible[ids])
 
     # ------------------------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -329,20 +354,28 @@ class BatchedDrivingEnv(EnvBase):
             )
         episode.over = episode.over | ends
 
-    def _output(self, outcome=None) -> TensorDict:
+    def _output(self, outcome=None, rows: torch.Tensor | None = None) -> TensorDict:
+        """The output TensorDict of every env.
+
+        With ``rows``, only those envs' observations are recomputed: the others have not moved
+        since the last output.
+        """
         traffic, episode = self.traffic, self.episode
         ego = traffic.state[:, 0]
-        obs = observe(
-            ego,
-            episode.last_action,
-            traffic.state[:, 1:],
-            traffic.present[:, 1:],
-            traffic.lanes,
-            episode.start_x,
-            episode.route_length,
-            episode.time,
-            episode.time_budget,
-        )
+        if rows is None or self._observation is None:
+            rows = slice(None)
+            self._observation = torch.empty(self.num_envs, OBS_DIM, device=self.device)
+        self._observation[rows] = observe(
+            ego[rows],
+            episode.last_action[rows],
+            traffic.state[rows, 1:],
+            traffic.present[rows, 1:],
+            traffic.lanes[rows],
+            episode.start_x[rows],
+            episode.route_length[rows],
+            episode.time[rows],
+            episode.time_budget[rows],
+        ).float()
         n = self.num_envs
         false = torch.zeros(n, dtype=torch.bool, device=self.device)
         completion = (
@@ -351,7 +384,7 @@ class BatchedDrivingEnv(EnvBase):
             else torch.zeros(n, dtype=self.dtype, device=self.device)
         )
         return TensorDict(
-            observation=obs.float(),
+            observation=self._observation.clone(),
             crashed=traffic.crashed[:, 0].unsqueeze(-1),
             out_of_road=(outcome.off_road if outcome is not None else false).unsqueeze(-1),
             arrived=(outcome.arrived if outcome is not None else false).unsqueeze(-1),

@@ -7,12 +7,16 @@ radians, world frame (x along the road, y across it, lane ``i`` centred at ``y =
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 VEHICLE_LENGTH = 5.0
 """Vehicle length [m] (highway-env's ``Vehicle.LENGTH``)."""
 VEHICLE_WIDTH = 2.0
 """Vehicle width [m] (highway-env's ``Vehicle.WIDTH``)."""
+VEHICLE_DIAGONAL = math.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)
+"""Two vehicle boxes can only overlap when their centres are at most this far apart [m]."""
 
 
 def _box_axes(pose: torch.Tensor) -> torch.Tensor:
@@ -21,17 +25,24 @@ def _box_axes(pose: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.stack([cos, sin], -1), torch.stack([-sin, cos], -1)], -2)
 
 
+def _dot(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    # Two-component dot product without a reduction kernel (much faster on small trailing dims).
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
 def _projections(
     delta: torch.Tensor,
     axes_a: torch.Tensor,
     axes_b: torch.Tensor,
     normals: torch.Tensor,
-    half: torch.Tensor,
+    half: tuple[float, float],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Both boxes projected on ``normals [..., K, 2]``: a's radius, b's interval, centred on a."""
-    radius_a = (half * (axes_a.unsqueeze(-3) * normals.unsqueeze(-2)).sum(-1).abs()).sum(-1)
-    radius_b = (half * (axes_b.unsqueeze(-3) * normals.unsqueeze(-2)).sum(-1).abs()).sum(-1)
-    centre_b = (delta.unsqueeze(-2) * normals).sum(-1)
+    x_a, y_a = axes_a[..., 0, :].unsqueeze(-2), axes_a[..., 1, :].unsqueeze(-2)
+    x_b, y_b = axes_b[..., 0, :].unsqueeze(-2), axes_b[..., 1, :].unsqueeze(-2)
+    radius_a = half[0] * _dot(x_a, normals).abs() + half[1] * _dot(y_a, normals).abs()
+    radius_b = half[0] * _dot(x_b, normals).abs() + half[1] * _dot(y_b, normals).abs()
+    centre_b = _dot(delta.unsqueeze(-2), normals)
     return radius_a, centre_b - radius_b, centre_b + radius_b
 
 
@@ -74,17 +85,17 @@ def box_collisions(
     # highway-env's outward edge normals, in its order: the interval distance of overlapping
     # intervals depends on the normal's sign, and so does the chosen translation.
     normals = torch.stack([-x_a, y_a, x_a, -y_a, -x_b, y_b, x_b, -y_b], -2)  # [..., 8, 2]
-    half = torch.tensor([length / 2, width / 2], dtype=pose_a.dtype, device=pose_a.device)
+    half = (length / 2, width / 2)
     radius_a, lo_b, hi_b = _projections(delta, axes_a, axes_b, normals, half)
     intersecting = ~(_interval_distance(-radius_a, radius_a, lo_b, hi_b) > 0).any(-1)
-    sweep = ((displacement_a - displacement_b).unsqueeze(-2) * normals).sum(-1)
+    sweep = _dot((displacement_a - displacement_b).unsqueeze(-2), normals)
     distance = _interval_distance(
         -radius_a + sweep.clamp(max=0), radius_a + sweep.clamp(min=0), lo_b, hi_b
     )
     will = ~(distance > 0).any(-1)
     smallest = distance.abs().argmin(-1, keepdim=True)  # first minimum, as highway-env's strict <
     axis = normals.gather(-2, smallest.unsqueeze(-1).expand(*smallest.shape, 2)).squeeze(-2)
-    away = torch.where(((-delta) * axis).sum(-1, keepdim=True) > 0, axis, -axis)
+    away = torch.where((_dot(-delta, axis) > 0).unsqueeze(-1), axis, -axis)
     translation = distance.abs().gather(-1, smallest) * away
     return (
         intersecting,
@@ -112,7 +123,7 @@ def boxes_overlap(
     """
     delta = pose_b[..., :2] - pose_a[..., :2]
     axes_a, axes_b = _box_axes(pose_a), _box_axes(pose_b)
-    half = torch.tensor([length / 2, width / 2], dtype=pose_a.dtype, device=pose_a.device)
+    half = (length / 2, width / 2)
     separated = None
     for axis in (*axes_a.unbind(-2), *axes_b.unbind(-2)):
         radius_a, lo_b, hi_b = _projections(delta, axes_a, axes_b, axis.unsqueeze(-2), half)
@@ -165,12 +176,16 @@ def ray_to_boxes(
     Returns:
         ``[B, R]`` distances in ``[0, max_range]`` (0 if the origin lies inside a box).
     """
-    c, s = torch.cos(poses[..., 2]), torch.sin(poses[..., 2])  # [B, V]
+    # Only boxes that can reach into the range are cast against (a compacted list of pairs).
     rel = origin.unsqueeze(1) - poses[..., :2]  # [B, V, 2]
-    # Ray origin and direction in each box frame: [B, R, V].
-    ox = (rel[..., 0] * c + rel[..., 1] * s).unsqueeze(1)
-    oy = (-rel[..., 0] * s + rel[..., 1] * c).unsqueeze(1)
-    rel_angle = angles.unsqueeze(-1) - poses[..., 2].unsqueeze(1)
+    reach = max_range + math.hypot(length, width) / 2
+    b, v = (present & (_dot(rel, rel) <= reach * reach)).nonzero(as_tuple=True)
+    rel, heading, angles_b = rel[b, v], poses[b, v, 2], angles[b]  # [P, 2], [P], [P, R]
+    c, s = torch.cos(heading).unsqueeze(-1), torch.sin(heading).unsqueeze(-1)
+    # Ray origin and direction in each box frame: [P, R].
+    ox = rel[:, :1] * c + rel[:, 1:] * s
+    oy = -rel[:, :1] * s + rel[:, 1:] * c
+    rel_angle = angles_b - heading.unsqueeze(-1)
     dx, dy = torch.cos(rel_angle), torch.sin(rel_angle)
     t_near = torch.zeros_like(dx)
     t_far = torch.full_like(dx, max_range)
@@ -189,6 +204,7 @@ def ray_to_boxes(
             parallel, torch.where(inside, torch.full_like(hi, max_range), -torch.ones_like(hi)), hi
         )
         t_near, t_far = torch.maximum(t_near, lo), torch.minimum(t_far, hi)
-    hit = (t_near <= t_far) & present.unsqueeze(1)
-    distance = torch.where(hit, t_near, torch.full_like(t_near, max_range))
-    return distance.amin(-1).clamp(max=max_range)
+    distance = torch.where(t_near <= t_far, t_near, torch.full_like(t_near, max_range))
+    nearest = torch.full_like(angles, max_range)
+    nearest = nearest.scatter_reduce(0, b.unsqueeze(-1).expand_as(distance), distance, "amin")
+    return nearest.clamp(max=max_range)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from torchrl_frm.envs.geometry import VEHICLE_LENGTH, VEHICLE_WIDTH, box_collisions
+from torchrl_frm.envs.geometry import VEHICLE_DIAGONAL, VEHICLE_LENGTH, box_collisions
 from torchrl_frm.envs.scenarios import LANE_WIDTH, MAX_LANES, SPEED_LIMIT
 
 # highway-env 1.12.1 constants (IDMVehicle, ControlledVehicle, Vehicle).
@@ -31,7 +31,6 @@ KP_HEADING = 1 / 0.2
 MAX_STEERING_ANGLE = math.pi / 3
 MAX_SPEED = 40.0
 ON_LANE_MARGIN = LANE_WIDTH / 2 + 1.0  # highway-env's lane.on_lane(..., margin=1)
-DIAGONAL = math.hypot(VEHICLE_LENGTH, VEHICLE_WIDTH)
 
 
 class RowState:
@@ -140,10 +139,10 @@ class LaneNeighbours:
     """Preceding and following vehicle of every vehicle in every lane (``Road.neighbour_vehicles``).
 
     Attributes:
-        front, rear: ``[B, N, L]`` slot index of the nearest vehicle ahead (``x_j >= x_i``) and
-            behind in lane ``l``; a vehicle is in a lane when its centre is within 3 m of the
-            lane's centre line (highway-env's ``on_lane`` with margin 1).
-        has_front, has_rear: ``[B, N, L]`` whether they exist.
+        front, rear: ``[B, L, N]`` slot index of the nearest vehicle ahead (``x_j >= x_i``) and
+            behind, in lane ``l``, of the vehicle in slot ``i``; a vehicle is in a lane when its
+            centre is within 3 m of the lane's centre line (highway-env's ``on_lane``, margin 1).
+        has_front, has_rear: ``[B, L, N]`` whether they exist.
     """
 
     front: torch.Tensor
@@ -151,14 +150,25 @@ class LaneNeighbours:
     has_front: torch.Tensor
     has_rear: torch.Tensor
 
-    def query(
-        self, lane: torch.Tensor
+    def ahead(self, lane: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(front, has_front)`` ``[B, N]`` of every vehicle in ``lane [B, N]`` (a valid lane)."""
+        index = lane.unsqueeze(1)
+        return self.front.gather(1, index).squeeze(1), self.has_front.gather(1, index).squeeze(1)
+
+    def at(
+        self, rows: torch.Tensor, slots: torch.Tensor, lane: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(front, has_front, rear, has_rear)`` of each vehicle in ``lane [B, N]``."""
-        index = lane.clamp(0, self.front.shape[-1] - 1).unsqueeze(-1)
-        return tuple(
-            t.gather(-1, index).squeeze(-1)
-            for t in (self.front, self.has_front, self.rear, self.has_rear)
+        """``(front, has_front, rear, has_rear)`` of vehicles ``(rows, slots)`` in ``lane``.
+
+        All arguments and outputs are ``[P]``; lanes outside the table have neither.
+        """
+        inside = (lane >= 0) & (lane < self.front.shape[1])
+        lane = lane.clamp(0, self.front.shape[1] - 1)
+        return (
+            self.front[rows, lane, slots],
+            self.has_front[rows, lane, slots] & inside,
+            self.rear[rows, lane, slots],
+            self.has_rear[rows, lane, slots] & inside,
         )
 
 
@@ -170,30 +180,29 @@ def lane_neighbours(traffic: Traffic) -> LaneNeighbours:
     """
     x, y = traffic.state[..., 0], traffic.state[..., 1]
     batch, n = x.shape
-    lane_y = torch.arange(MAX_LANES, dtype=y.dtype, device=y.device) * LANE_WIDTH
-    in_lane = traffic.present.unsqueeze(-1) & (
-        (y.unsqueeze(-1) - lane_y).abs() <= ON_LANE_MARGIN
-    )  # [B, N, L]
-    order = torch.where(traffic.present, x, torch.inf).argsort(-1)  # sorted slot indices
-    rank = order.argsort(-1)  # sorted position of each slot
-    member = in_lane.gather(1, order.unsqueeze(-1).expand_as(in_lane))  # [B, position, L]
-    position = torch.arange(n, device=x.device).view(1, n, 1)
-    nxt = torch.where(member, position, n).flip(1).cummin(1).values.flip(1)
-    prv = torch.where(member, position, -1).cummax(1).values
-    edge_n = torch.full_like(nxt[:, :1], n)
-    edge_p = torch.full_like(prv[:, :1], -1)
-    nxt = torch.cat([nxt[:, 1:], edge_n], 1)  # strictly after each position
-    prv = torch.cat([edge_p, prv[:, :-1]], 1)  # strictly before
-    index = rank.unsqueeze(-1).expand_as(nxt)
-    front_pos, rear_pos = nxt.gather(1, index), prv.gather(1, index)  # [B, slot, L]
-    has_front, has_rear = front_pos < n, rear_pos >= 0
+    lane_y = torch.arange(MAX_LANES, dtype=y.dtype, device=y.device).view(1, -1, 1) * LANE_WIDTH
+    in_lane = traffic.present.unsqueeze(1) & (
+        (y.unsqueeze(1) - lane_y).abs() <= ON_LANE_MARGIN
+    )  # [B, L, N]
+    order = torch.where(traffic.present, x, torch.inf).argsort(-1)  # slot at each sorted position
+    position = torch.arange(n, device=x.device).expand(batch, n)
+    rank = torch.empty_like(order).scatter_(1, order, position)  # sorted position of each slot
+    member = in_lane.gather(2, order.unsqueeze(1).expand_as(in_lane))  # [B, L, position]
+    nxt = torch.where(member, position.unsqueeze(1), n).flip(-1).cummin(-1).values.flip(-1)
+    prv = torch.where(member, position.unsqueeze(1), -1).cummax(-1).values
+    nxt = torch.cat([nxt[..., 1:], torch.full_like(nxt[..., :1], n)], -1)  # strictly after
+    prv = torch.cat([torch.full_like(prv[..., :1], -1), prv[..., :-1]], -1)  # strictly before
+    index = rank.unsqueeze(1).expand_as(nxt)
+    front_pos, rear_pos = nxt.gather(2, index), prv.gather(2, index)  # [B, L, slot]
 
     def slot_of(pos: torch.Tensor) -> torch.Tensor:
-        flat = pos.clamp(0, n - 1).reshape(batch, -1)
-        return order.gather(1, flat).reshape(pos.shape)
+        return order.gather(1, pos.clamp(0, n - 1).flatten(1)).view(pos.shape)
 
     return LaneNeighbours(
-        front=slot_of(front_pos), rear=slot_of(rear_pos), has_front=has_front, has_rear=has_rear
+        front=slot_of(front_pos),
+        rear=slot_of(rear_pos),
+        has_front=front_pos < n,
+        has_rear=rear_pos >= 0,
     )
 
 
@@ -213,39 +222,23 @@ def steering_control(state: torch.Tensor, target_lane: torch.Tensor) -> torch.Te
 def act(traffic: Traffic, lane_changes: bool = True) -> None:
     """Decisions of the IDM vehicles for one frame (``IDMVehicle.act``), in place.
 
-    The IDM accelerations that MOBIL and car following need are evaluated in one stacked call.
+    Car following is evaluated for every vehicle; lane-change decisions and the braking towards a
+    target lane only for the few vehicles that make or follow one this frame (compacted rows).
     """
     active = traffic.is_idm & traffic.present & ~traffic.crashed
-    state, lane, speed_target = traffic.state, traffic.lane, traffic.target_speed
+    state, speed_target = traffic.state, traffic.target_speed
     table = lane_neighbours(traffic)
-    front, has_front, _, _ = table.query(lane)
-    followers, targets, leaders, has_leader = (
-        [state],
-        [speed_target],
-        [take(state, front)],
-        [has_front],
-    )
-    sides = (-1, 1) if lane_changes else ()
-    for side in sides:
-        new_front, has_new_front, new_rear, has_new_rear = table.query(lane + side)
-        # What the new follower would brake behind us, and what we would get behind the new leader.
-        followers += [take(state, new_rear), state]
-        targets += [take(speed_target, new_rear), speed_target]
-        leaders += [state, take(state, new_front)]
-        has_leader += [torch.ones_like(has_front), has_new_front]
-    accels = idm_acceleration(
-        torch.stack(followers), torch.stack(targets), torch.stack(leaders), torch.stack(has_leader)
-    )
-    accel = accels[0]
+    front, has_front = table.ahead(traffic.lane)
+    accel = idm_acceleration(state, speed_target, take(state, front), has_front)
     if lane_changes:
-        _change_lane_policy(traffic, active, table, accel, accels[1:])
-    changing = lane != traffic.target_lane
-    if changing.any():
-        target_front, has_target_front, _, _ = table.query(traffic.target_lane)
-        target_accel = idm_acceleration(
-            state, speed_target, take(state, target_front), has_target_front
+        _change_lane_policy(traffic, active, table, accel)
+    rows, slots = (active & (traffic.lane != traffic.target_lane)).nonzero(as_tuple=True)
+    if len(rows):
+        lane_front, has_lane_front, _, _ = table.at(rows, slots, traffic.target_lane[rows, slots])
+        toward = idm_acceleration(
+            state[rows, slots], speed_target[rows, slots], state[rows, lane_front], has_lane_front
         )
-        accel = torch.where(changing, torch.minimum(accel, target_accel), accel)
+        accel = accel.index_put((rows, slots), torch.minimum(accel[rows, slots], toward))
     steering = steering_control(state, traffic.target_lane)
     traffic.action = torch.where(
         active.unsqueeze(-1),
@@ -255,13 +248,9 @@ def act(traffic: Traffic, lane_changes: bool = True) -> None:
 
 
 def _change_lane_policy(
-    traffic: Traffic,
-    active: torch.Tensor,
-    table: LaneNeighbours,
-    self_accel: torch.Tensor,
-    side_accels: torch.Tensor,
+    traffic: Traffic, active: torch.Tensor, table: LaneNeighbours, accel: torch.Tensor
 ) -> None:
-    """MOBIL (``IDMVehicle.change_lane_policy``); ``side_accels`` = per side (imposed, predicted).
+    """MOBIL (``IDMVehicle.change_lane_policy``) with politeness 0; ``accel`` = car following.
 
     highway-env runs the vehicles one after another: an ongoing change is aborted when another IDM
     vehicle just ahead targets the same lane, where vehicles earlier in the list already carry this
@@ -270,83 +259,132 @@ def _change_lane_policy(
     """
     state, lane, target = traffic.state, traffic.lane, traffic.target_lane
     changing = lane != target
-    decided = target
     decide = active & ~changing & (traffic.timer > LANE_CHANGE_DELAY)
-    if decide.any():
-        traffic.timer = torch.where(decide, torch.zeros_like(traffic.timer), traffic.timer)
-        for k, side in enumerate((-1, 1)):  # the right lane wins if both pass
-            candidate = lane + side
-            valid = (
-                (candidate >= 0)
-                & (candidate < traffic.lanes.unsqueeze(-1))
-                & (state[..., 3].abs() >= 1)
-            )
-            _, _, _, has_new_rear = table.query(candidate)
-            imposed = torch.where(has_new_rear, side_accels[2 * k], torch.zeros_like(self_accel))
-            safe = ~(imposed < -LANE_CHANGE_MAX_BRAKING_IMPOSED)
-            gain = ~(side_accels[2 * k + 1] - self_accel < LANE_CHANGE_MIN_ACC_GAIN)
-            decided = torch.where(decide & valid & safe & gain, candidate, decided)
+    traffic.timer = torch.where(decide, torch.zeros_like(traffic.timer), traffic.timer)
+    decided = target
+    rows, slots = decide.nonzero(as_tuple=True)
+    if len(rows):
+        # Both side lanes at once: [2, D] (left = lane - 1, right = lane + 1).
+        my_lane = lane[rows, slots]
+        candidate = torch.stack([my_lane - 1, my_lane + 1])
+        rows2, slots2 = rows.expand(2, -1), slots.expand(2, -1)
+        new_front, has_new_front, new_rear, has_new_rear = table.at(rows2, slots2, candidate)
+        me = state[rows2, slots2]
+        # What the new follower would brake behind us; what we would get behind the new leader.
+        imposed, predicted = idm_acceleration(
+            torch.stack([state[rows2, new_rear], me]),
+            torch.stack(
+                [traffic.target_speed[rows2, new_rear], traffic.target_speed[rows2, slots2]]
+            ),
+            torch.stack([me, state[rows2, new_front]]),
+            torch.stack([torch.ones_like(has_new_front), has_new_front]),
+        )
+        passes = (
+            (candidate >= 0)
+            & (candidate < traffic.lanes[rows2])
+            & (me[..., 3].abs() >= 1)
+            & ~(has_new_rear & (imposed < -LANE_CHANGE_MAX_BRAKING_IMPOSED))
+            & ~(predicted - accel[rows, slots] < LANE_CHANGE_MIN_ACC_GAIN)
+        )
+        # highway-env tries the left lane, then the right one: the right one wins if both pass.
+        choice = torch.where(passes[1], candidate[1], torch.where(passes[0], candidate[0], my_lane))
+        decided = target.index_put((rows, slots), choice)
     final = decided
-    if (changing & active).any():
-        x = state[..., 0]
-        n = x.shape[-1]
-        gap = x.unsqueeze(1) - x.unsqueeze(-1)  # [B, i, j] = x_j - x_i
-        near = (gap > 0) & (gap < desired_gap(state.unsqueeze(2), state.unsqueeze(1)))
+    rows, slots = (changing & active).nonzero(as_tuple=True)
+    if len(rows):
+        me, my_target, others = (
+            state[rows, slots],
+            target[rows, slots],
+            state[rows],
+        )  # others [P, N]
+        gap = others[..., 0] - me[:, None, 0]
+        near = (gap > 0) & (gap < desired_gap(me.unsqueeze(1), others))
+        index = torch.arange(state.shape[1], device=state.device)
         rival = (
-            traffic.is_idm.unsqueeze(1)
-            & traffic.present.unsqueeze(1)
-            & ~torch.eye(n, dtype=torch.bool, device=x.device)
-            & (lane.unsqueeze(1) != target.unsqueeze(-1))
+            traffic.is_idm[rows]
+            & traffic.present[rows]
+            & (index != slots[:, None])
+            & (lane[rows] != my_target[:, None])
             & near
         )
-        earlier = torch.ones(n, n, dtype=torch.bool, device=x.device).tril(diagonal=-1)  # j < i
+        earlier = index < slots[:, None]
         for _ in range(2):
-            seen = torch.where(
-                earlier, final.unsqueeze(1), target.unsqueeze(1)
-            )  # target of j seen by i
-            abort = changing & active & (rival & (seen == target.unsqueeze(-1))).any(-1)
-            final = torch.where(abort, lane, decided)
+            seen = torch.where(earlier, final[rows], target[rows])  # targets as i sees them
+            abort = (rival & (seen == my_target[:, None])).any(-1)
+            final = decided.index_put(
+                (rows, slots), torch.where(abort, lane[rows, slots], my_target)
+            )
     traffic.target_lane = final
 
 
 def move(traffic: Traffic, dt: float) -> None:
     """One frame of motion: ``Vehicle.step`` for the ego and IDM vehicles; the opponent replays."""
     state = traffic.state
-    driven = traffic.present & ~traffic.is_replay
     accel, steering = traffic.action.unbind(-1)
-    speed = state[..., 3]
-    # clip_actions, kept in the stored action as highway-env does.
-    steering = torch.where(traffic.crashed, torch.zeros_like(steering), steering)
-    accel = torch.where(traffic.crashed, -speed, accel)
-    accel = torch.where(speed > MAX_SPEED, torch.minimum(accel, MAX_SPEED - speed), accel)
-    accel = torch.where(speed < -MAX_SPEED, torch.maximum(accel, -MAX_SPEED - speed), accel)
-    traffic.action = torch.where(
-        driven.unsqueeze(-1), torch.stack([accel, steering], -1), traffic.action
-    )
-    x, y, heading = state[..., 0], state[..., 1], state[..., 2]
+    x, y, heading, speed = state.unbind(-1)
+    # clip_actions, kept in the stored action as highway-env does (the replayed opponent's and
+    # absent slots' actions are never read).
+    crashed = traffic.crashed
+    steering = torch.where(crashed, 0.0, steering)
+    accel = torch.where(crashed, -speed, accel)
+    accel = torch.minimum(accel, MAX_SPEED - speed).where(speed > MAX_SPEED, accel)
+    accel = torch.maximum(accel, -MAX_SPEED - speed).where(speed < -MAX_SPEED, accel)
+    traffic.action = torch.stack([accel, steering], -1)
     beta = torch.atan(0.5 * torch.tan(steering))
-    impact = torch.where(
-        traffic.has_impact.unsqueeze(-1), traffic.impact, torch.zeros_like(traffic.impact)
-    )
-    driven_state = torch.stack(
+    course = heading + beta
+    # The impact is zero wherever has_impact is False (collide sets both, move clears both).
+    driven = torch.stack(
         [
-            x + speed * torch.cos(heading + beta) * dt + impact[..., 0],
-            y + speed * torch.sin(heading + beta) * dt + impact[..., 1],
+            x + speed * torch.cos(course) * dt + traffic.impact[..., 0],
+            y + speed * torch.sin(course) * dt + traffic.impact[..., 1],
             heading + speed * torch.sin(beta) / (VEHICLE_LENGTH / 2) * dt,
             speed + accel * dt,
         ],
         -1,
     )
+    new_state = torch.where((traffic.present & ~traffic.is_replay).unsqueeze(-1), driven, state)
     traffic.plan_frame = (traffic.plan_frame + 1).clamp(max=traffic.plan.shape[1] - 1)
-    rows = torch.arange(len(traffic.plan_frame), device=state.device)
-    replayed = traffic.plan[rows, traffic.plan_frame].unsqueeze(1).expand_as(state)
-    new_state = torch.where(traffic.is_replay.unsqueeze(-1), replayed, state)
-    traffic.state = torch.where(driven.unsqueeze(-1), driven_state, new_state)
-    traffic.crashed = traffic.crashed | (traffic.has_impact & traffic.present)
+    rows, slots = traffic.is_replay.nonzero(as_tuple=True)
+    new_state[rows, slots] = traffic.plan[rows, traffic.plan_frame[rows]]
+    traffic.state = new_state
+    traffic.crashed = crashed | (traffic.has_impact & traffic.present)
     traffic.has_impact = torch.zeros_like(traffic.has_impact)
     traffic.impact = torch.zeros_like(traffic.impact)
     traffic.timer = torch.where(traffic.is_idm, traffic.timer + dt, traffic.timer)
-    traffic.lane = closest_lane(traffic.state[..., 1], traffic.lanes)
+    traffic.lane = closest_lane(new_state[..., 1], traffic.lanes)
+
+
+def _precheck_pairs(traffic: Traffic, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(env, i, j)`` of the pairs ``i < j`` that pass highway-env's spherical pre-check.
+
+    A pair passes when the centres are at most ``VEHICLE_DIAGONAL + speed_i dt`` apart. Vehicles
+    are sorted by x and compared with the vehicle ``k`` places further, ``k = 1, 2, ...``, until
+    no such pair is within the largest reach in x: the x gap only grows with ``k``.
+    """
+    state, present = traffic.state, traffic.present
+    x, order = torch.where(present, state[..., 0], torch.inf).sort(-1)  # absent last, at inf
+    ranked = state.gather(1, order.unsqueeze(-1).expand_as(state))
+    ranked_present = present.gather(1, order)
+    reach = VEHICLE_DIAGONAL + ranked[..., 3] * dt
+    farthest = torch.where(ranked_present, reach, -torch.inf).max()
+    found = []
+    for k in range(1, state.shape[1]):
+        dx = x[:, k:] - x[:, :-k]  # >= 0; inf or NaN next to absent vehicles
+        if not (dx <= farthest).any():
+            break
+        low, high = order[:, :-k], order[:, k:]
+        # The pre-check uses the speed of the pair's earlier vehicle in highway-env's list.
+        pair_reach = torch.where(low < high, reach[:, :-k], reach[:, k:])
+        dy = ranked[:, k:, 1] - ranked[:, :-k, 1]
+        near = ranked_present[:, :-k] & ranked_present[:, k:] & (pair_reach >= 0)
+        near = near & (dx * dx + dy * dy <= pair_reach * pair_reach)
+        rows, position = near.nonzero(as_tuple=True)
+        low, high = low[rows, position], high[rows, position]
+        found.append((rows, torch.minimum(low, high), torch.maximum(low, high)))
+    if not found:
+        empty = order.new_zeros(0)
+        return empty, empty, empty
+    return tuple(torch.cat(parts) for parts in zip(*found, strict=True))
 
 
 def collide(traffic: Traffic, dt: float) -> None:
@@ -358,11 +396,7 @@ def collide(traffic: Traffic, dt: float) -> None:
     """
     state = traffic.state
     n = state.shape[1]
-    pair = traffic.present.unsqueeze(2) & traffic.present.unsqueeze(1)
-    pair = pair & torch.ones(n, n, dtype=torch.bool, device=state.device).triu(diagonal=1)  # i < j
-    centre_distance = (state[:, None, :, :2] - state[:, :, None, :2]).norm(dim=-1)
-    pair = pair & ~(centre_distance > DIAGONAL + state[..., 3].unsqueeze(-1) * dt)
-    b, i, j = pair.nonzero(as_tuple=True)
+    b, i, j = _precheck_pairs(traffic, dt)
     if len(b) == 0:
         return
     first, second = state[b, i], state[b, j]
