@@ -136,24 +136,27 @@ def desired_gap(follower: torch.Tensor, leader: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class LaneNeighbours:
-    """Preceding and following vehicle of every vehicle in every lane (``Road.neighbour_vehicles``).
+    """Preceding and following vehicles in each lane (``Road.neighbour_vehicles``), as bit sets.
+
+    A vehicle is in lane ``l`` when its centre is within 3 m of the lane's centre line
+    (highway-env's ``on_lane`` with margin 1); the vehicle ahead of ``i`` in a lane is the lane
+    member next after ``i`` in x order (``x_j >= x_i``), the one behind the member just before it.
 
     Attributes:
-        front, rear: ``[B, L, N]`` slot index of the nearest vehicle ahead (``x_j >= x_i``) and
-            behind, in lane ``l``, of the vehicle in slot ``i``; a vehicle is in a lane when its
-            centre is within 3 m of the lane's centre line (highway-env's ``on_lane``, margin 1).
-        has_front, has_rear: ``[B, L, N]`` whether they exist.
+        members: ``[B, L]`` int64 bit sets: bit ``r`` of lane ``l`` is set when the vehicle at
+            sorted position ``r`` is in lane ``l``.
+        order: ``[B, N]`` slot at each sorted position (by x, absent slots last).
+        rank: ``[B, N]`` sorted position of each slot.
     """
 
-    front: torch.Tensor
-    rear: torch.Tensor
-    has_front: torch.Tensor
-    has_rear: torch.Tensor
+    members: torch.Tensor
+    order: torch.Tensor
+    rank: torch.Tensor
 
     def ahead(self, lane: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(front, has_front)`` ``[B, N]`` of every vehicle in ``lane [B, N]`` (a valid lane)."""
-        index = lane.unsqueeze(1)
-        return self.front.gather(1, index).squeeze(1), self.has_front.gather(1, index).squeeze(1)
+        after = self.members.gather(1, lane) & ~_low_bits(self.rank + 1)
+        return self.order.gather(1, _lowest_bit(after)), after != 0
 
     def at(
         self, rows: torch.Tensor, slots: torch.Tensor, lane: torch.Tensor
@@ -162,48 +165,48 @@ class LaneNeighbours:
 
         All arguments and outputs are ``[P]``; lanes outside the table have neither.
         """
-        inside = (lane >= 0) & (lane < self.front.shape[1])
-        lane = lane.clamp(0, self.front.shape[1] - 1)
+        lanes = self.members.shape[1]
+        inside = (lane >= 0) & (lane < lanes)
+        members = torch.where(inside, self.members[rows, lane.clamp(0, lanes - 1)], 0)
+        rank = self.rank[rows, slots]
+        after = members & ~_low_bits(rank + 1)
+        before = members & _low_bits(rank)
         return (
-            self.front[rows, lane, slots],
-            self.has_front[rows, lane, slots] & inside,
-            self.rear[rows, lane, slots],
-            self.has_rear[rows, lane, slots] & inside,
+            self.order[rows, _lowest_bit(after)],
+            after != 0,
+            self.order[rows, _highest_bit(before)],
+            before != 0,
         )
 
 
-def lane_neighbours(traffic: Traffic) -> LaneNeighbours:
-    """The :class:`LaneNeighbours` table of the current positions.
+def _low_bits(count: torch.Tensor) -> torch.Tensor:
+    """The bit set ``{0, ..., count - 1}``."""
+    return torch.bitwise_left_shift(torch.ones_like(count), count) - 1
 
-    Vehicles are sorted by x once; in sorted order, the next (previous) vehicle in lane ``l`` is a
-    reversed cumulative minimum (a cumulative maximum) of the lane members' positions.
-    """
+
+def _highest_bit(bits: torch.Tensor) -> torch.Tensor:
+    """Index of the highest set bit (0 where none): ``frexp``'s exponent, exact below 2^53."""
+    return (torch.frexp(bits.double()).exponent.long() - 1).clamp(min=0)
+
+
+def _lowest_bit(bits: torch.Tensor) -> torch.Tensor:
+    """Index of the lowest set bit (0 where none)."""
+    return _highest_bit(bits & -bits)
+
+
+def lane_neighbours(traffic: Traffic) -> LaneNeighbours:
+    """The :class:`LaneNeighbours` of the current positions (one sort by x)."""
     x, y = traffic.state[..., 0], traffic.state[..., 1]
     batch, n = x.shape
+    order = torch.where(traffic.present, x, torch.inf).argsort(-1)
+    position = torch.arange(n, device=x.device)
+    rank = torch.empty_like(order).scatter_(1, order, position.expand(batch, n))
     lane_y = torch.arange(MAX_LANES, dtype=y.dtype, device=y.device).view(1, -1, 1) * LANE_WIDTH
-    in_lane = traffic.present.unsqueeze(1) & (
-        (y.unsqueeze(1) - lane_y).abs() <= ON_LANE_MARGIN
-    )  # [B, L, N]
-    order = torch.where(traffic.present, x, torch.inf).argsort(-1)  # slot at each sorted position
-    position = torch.arange(n, device=x.device).expand(batch, n)
-    rank = torch.empty_like(order).scatter_(1, order, position)  # sorted position of each slot
-    member = in_lane.gather(2, order.unsqueeze(1).expand_as(in_lane))  # [B, L, position]
-    nxt = torch.where(member, position.unsqueeze(1), n).flip(-1).cummin(-1).values.flip(-1)
-    prv = torch.where(member, position.unsqueeze(1), -1).cummax(-1).values
-    nxt = torch.cat([nxt[..., 1:], torch.full_like(nxt[..., :1], n)], -1)  # strictly after
-    prv = torch.cat([torch.full_like(prv[..., :1], -1), prv[..., :-1]], -1)  # strictly before
-    index = rank.unsqueeze(1).expand_as(nxt)
-    front_pos, rear_pos = nxt.gather(2, index), prv.gather(2, index)  # [B, L, slot]
-
-    def slot_of(pos: torch.Tensor) -> torch.Tensor:
-        return order.gather(1, pos.clamp(0, n - 1).flatten(1)).view(pos.shape)
-
-    return LaneNeighbours(
-        front=slot_of(front_pos),
-        rear=slot_of(rear_pos),
-        has_front=front_pos < n,
-        has_rear=rear_pos >= 0,
-    )
+    member = traffic.present.gather(1, order).unsqueeze(1) & (
+        (y.gather(1, order).unsqueeze(1) - lane_y).abs() <= ON_LANE_MARGIN
+    )  # [B, L, sorted position]
+    members = (member * torch.bitwise_left_shift(torch.ones_like(position), position)).sum(-1)
+    return LaneNeighbours(members=members, order=order, rank=rank)
 
 
 def steering_control(state: torch.Tensor, target_lane: torch.Tensor) -> torch.Tensor:
