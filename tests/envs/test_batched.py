@@ -90,7 +90,7 @@ def test_batch_equals_envs_run_one_by_one(keeper):
         td = together.step(keeper(td))["next"]
         tds = [env.step(keeper(t))["next"] for env, t in zip(singles, tds, strict=True)]
         stacked = torch.cat([t["observation"] for t in tds])
-        torch.testing.assert_close(td["observation"], stacked, rtol=0, atol=1e-5)
+        assert torch.equal(td["observation"], stacked)  # bit for bit: no layout-dependent op
         assert torch.equal(td["done"], torch.cat([t["done"] for t in tds]))
 
 

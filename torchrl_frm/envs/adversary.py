@@ -186,7 +186,8 @@ def rollout_maneuvers(
     s, ds, dds = _smoothstep(u)
     y = start[:, 1, None, None] + (shift * LANE_WIDTH * s)
     y_rate = shift * LANE_WIDTH * ds / LANE_CHANGE_DURATION
-    heading = torch.atan2(y_rate.expand_as(speed), speed.clamp(min=0.1))
+    # atan(y / x) for x > 0: atan2's rounding depends on the tensor layout, atan's does not.
+    heading = torch.atan(y_rate.expand_as(speed) / speed.clamp(min=0.1))
     states = torch.stack([x, y.expand_as(x), heading, speed], -1)
     lateral_accel = shift * LANE_WIDTH * dds / LANE_CHANGE_DURATION**2
     return states, lateral_accel, speed
@@ -259,25 +260,24 @@ def score_candidates(
         ego[:, :, :samples],
         ego_valid[:, :, :samples],
     )
-    delta = opponent[..., :2].unsqueeze(2) - ego[..., :2].unsqueeze(1)  # [B, J, M, K, 2]
-    squared = (delta * delta).sum(-1)
-    squared = torch.where(ego_valid.unsqueeze(1), squared, torch.full_like(squared, torch.inf))
+    distance = (opponent[..., :2].unsqueeze(2) - ego[..., :2].unsqueeze(1)).norm(dim=-1)
+    distance = torch.where(ego_valid.unsqueeze(1), distance, torch.full_like(distance, torch.inf))
     # Boxes further apart than their diagonal cannot overlap: only the near pairs (a few percent)
     # go through the box test. The margin only admits more pairs, so the result is exact.
-    near = (squared <= (VEHICLE_DIAGONAL + 1e-3) ** 2).nonzero(as_tuple=True)
-    overlap = torch.zeros_like(squared, dtype=torch.bool)
+    near = (distance <= VEHICLE_DIAGONAL + 1e-3).nonzero(as_tuple=True)
+    overlap = torch.zeros_like(distance, dtype=torch.bool)
     b, j, m, k = near
     overlap[near] = boxes_overlap(opponent[b, j, k], ego[b, m, k])  # [B, J, M, K]
     hit = overlap.any(-1)
     first = torch.where(hit, overlap.int().argmax(-1), torch.full_like(hit, -1, dtype=torch.int64))
-    p3 = torch.where(
-        hit,
-        COLLISION_DISCOUNT ** (first + 1).to(opponent.dtype),
-        torch.zeros_like(prior[..., None]),
+    # 0.99 ** (k + 1) from a fixed table: a tensor power's rounding depends on the layout.
+    discount = COLLISION_DISCOUNT ** torch.arange(
+        1, samples + 1, dtype=opponent.dtype, device=opponent.device
     )
+    p3 = torch.where(hit, discount[first.clamp(min=0)], torch.zeros_like(prior[..., None]))
     p2 = ego_valid.any(-1).to(opponent.dtype)  # [B, M]
     score = (prior.unsqueeze(-1) * p2.unsqueeze(1) * p3).sum(-1)
-    closest = squared.flatten(2).amin(-1).sqrt()
+    closest = distance.flatten(2).amin(-1)  # [B, J]
     return CandidateScores(
         score=torch.where(feasible, score, torch.full_like(score, -torch.inf)),
         first_overlap=first,

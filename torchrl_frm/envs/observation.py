@@ -137,7 +137,7 @@ def _nearest_vehicles(
         ],
         -1,
     )  # [B, V, 4]
-    distance = torch.hypot(dx_w, dy_w)
+    distance = (dx_w * dx_w + dy_w * dy_w).sqrt()  # not hypot: its rounding depends on layout
     distance = torch.where(
         present & (distance <= NEAR_RANGE), distance, torch.full_like(distance, torch.inf)
     )

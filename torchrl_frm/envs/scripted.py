@@ -70,7 +70,8 @@ class IDMLaneKeeper(nn.Module):
         interaction = torch.where(
             gap.isfinite(), (desired.clamp(min=0) / gap) ** 2, torch.zeros_like(gap)
         )
-        accel = self.max_accel * (1 - (speed.clamp(min=0) / self.target_speed) ** 4 - interaction)
+        squared = (speed.clamp(min=0) / self.target_speed) ** 2  # squares round the same anywhere
+        accel = self.max_accel * (1 - squared * squared - interaction)
         heading_ref = torch.atan(-self.lateral_gain * lane_offset / speed.clamp(min=1.0))
         heading_rate = self.heading_gain * (heading_ref - heading)
         # Kinematic bicycle: heading rate = v sin(beta) / (L/2), tan(beta) = tan(steer) / 2.

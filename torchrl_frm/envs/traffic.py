@@ -22,7 +22,6 @@ COMFORT_ACC_MAX = 3.0
 COMFORT_ACC_MIN = -5.0
 DISTANCE_WANTED = 5.0 + VEHICLE_LENGTH
 TIME_WANTED = 1.5
-DELTA = 4.0
 LANE_CHANGE_MIN_ACC_GAIN = 0.2
 LANE_CHANGE_MAX_BRAKING_IMPOSED = 2.0
 LANE_CHANGE_DELAY = 1.0
@@ -31,6 +30,13 @@ KP_HEADING = 1 / 0.2
 MAX_STEERING_ANGLE = math.pi / 3
 MAX_SPEED = 40.0
 ON_LANE_MARGIN = LANE_WIDTH / 2 + 1.0  # highway-env's lane.on_lane(..., margin=1)
+
+
+# torch's CPU kernels for a general ``pow``, ``atan2`` and ``hypot`` round differently in their
+# vectorised body and their scalar tail, so their last bit depends on where an element sits in a
+# tensor. Everything here uses ops that round the same anywhere (products, squares, ``atan`` of a
+# ratio, ``sqrt``), so an env's trajectory does not depend on the batch size or on which rows an
+# operation was compacted to.
 
 
 class RowState:
@@ -104,7 +110,8 @@ def idm_acceleration(
     """IDM acceleration (``IDMVehicle.acceleration``) of ``follower [..., 4]`` behind ``leader``."""
     x, _, heading, speed = follower.unbind(-1)
     desired = target_speed.clamp(0.0, SPEED_LIMIT)
-    accel = COMFORT_ACC_MAX * (1 - (speed.clamp(min=0) / not_zero(desired).abs()) ** DELTA)
+    squared = (speed.clamp(min=0) / not_zero(desired).abs()) ** 2
+    accel = COMFORT_ACC_MAX * (1 - squared * squared)  # highway-env's DELTA = 4, as two squares
     gap = leader[..., 0] - x
     cos, sin = torch.cos(heading), torch.sin(heading)
     leader_cos, leader_sin = torch.cos(leader[..., 2]), torch.sin(leader[..., 2])
@@ -379,8 +386,8 @@ def _precheck_pairs(traffic: Traffic, dt: float) -> tuple[torch.Tensor, torch.Te
         # The pre-check uses the speed of the pair's earlier vehicle in highway-env's list.
         pair_reach = torch.where(low < high, reach[:, :-k], reach[:, k:])
         dy = ranked[:, k:, 1] - ranked[:, :-k, 1]
-        near = ranked_present[:, :-k] & ranked_present[:, k:] & (pair_reach >= 0)
-        near = near & (dx * dx + dy * dy <= pair_reach * pair_reach)
+        distance = torch.stack([dx, dy], -1).norm(dim=-1)  # as highway-env: norm vs reach
+        near = ranked_present[:, :-k] & ranked_present[:, k:] & (distance <= pair_reach)
         rows, position = near.nonzero(as_tuple=True)
         low, high = low[rows, position], high[rows, position]
         found.append((rows, torch.minimum(low, high), torch.maximum(low, high)))
