@@ -100,8 +100,8 @@ def test_single_lane_idm_following_matches_over_10_s():
 def test_scenes_with_lane_changes_and_adversary_track_highway_env():
     """Every vehicle, every step, scripted ego, 20 test scenes x 2 modes.
 
-    Measured (ids 400-439): 78 of 80 episodes agree to < 1e-6 m throughout; two diverge by up to
-    7 mm after multi-vehicle crashes (float64 round-off amplified by the crash dynamics).
+    Measured (ids 400-439): 77 of 80 episodes agree to < 1e-6 m throughout; three drift apart
+    only after three-vehicle pile-ups (float64 round-off amplified by the crash dynamics).
     """
     keeper = IDMLaneKeeper()
     exact, worst_all = 0, 0.0
