@@ -1,4 +1,4 @@
-"""Driving envs: frames/s per backend, the adversary's cost, the scripted ego's crash rates.
+"""Driving envs: frames/s per backend, a batched frame's parts, the adversary's cost, crash rates.
 
 Prints one JSON object. Frames are decision steps (0.5 s of driving each). All timings of one
 run come from the same process on the same machine; medians over repeats.
@@ -16,14 +16,15 @@ import platform
 import resource
 import statistics
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import torch
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_frm.envs.adversary import MEMORY_SIZE, CATAdversary
+from torchrl_frm.envs import traffic
+from torchrl_frm.envs.adversary import MEMORY_SIZE, SIM_DT, CATAdversary
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.factory import make_driving_env
@@ -113,6 +114,67 @@ def batched_frames_per_second(num_envs: int, keeper, steps: int, repeats: int) -
     return statistics.median(rates), state_bytes // num_envs
 
 
+VIEW_OPS = {
+    "aten::" + name
+    for name in (
+        "select slice unsqueeze squeeze expand expand_as view view_as as_strided unbind alias t "
+        "transpose permute reshape _reshape_alias flatten detach lift_fresh empty empty_like "
+        "empty_strided result_type item _local_scalar_dense resolve_conj resolve_neg contiguous "
+        "broadcast_tensors"
+    ).split()
+}
+
+
+def frame_breakdown(num_envs: int, keeper, repeats: int) -> dict:
+    """Median milliseconds of each part of one simulation frame, and its tensor-op count.
+
+    Parts run on copies of the same mid-episode traffic (after 20 decision steps).
+    """
+    env = BatchedDrivingEnv(num_envs, adversarial_probability=0.5)
+    with torch.no_grad():
+        env.rollout(20, keeper.as_policy(), break_when_any_done=False)
+    scene = env.traffic
+    active = scene.is_idm & scene.present & ~scene.crashed
+    table = traffic.lane_neighbours(scene)
+    accel = traffic.idm_acceleration(scene.state, scene.target_speed, *_leaders(table, scene))
+    parts = {
+        "frame": lambda t: traffic.simulate_frame(t, SIM_DT),
+        "decisions (act)": lambda t: traffic.act(t),
+        "lane_neighbours": traffic.lane_neighbours,
+        "mobil": lambda t: traffic.change_lane_policy(t, active, table, accel),
+        "motion (move)": lambda t: traffic.move(t, SIM_DT),
+        "collisions (collide)": lambda t: traffic.collide(t, SIM_DT),
+        "collision_precheck": lambda t: traffic.precheck_pairs(t, SIM_DT),
+    }
+    times = {name: [] for name in parts}
+    for _ in range(repeats):
+        for name, part in parts.items():
+            copy = replace(scene)
+            start = time.perf_counter()
+            part(copy)
+            times[name].append(time.perf_counter() - start)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        for _ in range(10):
+            traffic.simulate_frame(replace(scene), SIM_DT)
+    top = [
+        e
+        for e in prof.events()
+        if e.name.startswith("aten::")
+        and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))
+    ]
+    return {
+        "num_envs": num_envs,
+        "ms_median": {name: round(1e3 * statistics.median(t), 3) for name, t in times.items()},
+        "tensor_ops_per_frame": sum(e.name not in VIEW_OPS for e in top) / 10,
+        "view_ops_per_frame": sum(e.name in VIEW_OPS for e in top) / 10,
+    }
+
+
+def _leaders(table, scene) -> tuple[torch.Tensor, torch.Tensor]:
+    front, has_front = table.ahead(scene.lane)
+    return traffic.take(scene.state, front), has_front
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
@@ -145,6 +207,8 @@ def main() -> None:
         make_driving_env("batched", num_envs=256), keeper, 256 * (20 if args.quick else 60), buffer
     )
 
+    breakdown = frame_breakdown(256, keeper, repeats=20 if args.quick else 200)
+
     protocol = {}
     for backend in ("highway", "batched"):
         width = 1 if backend == "highway" else 100
@@ -172,6 +236,7 @@ def main() -> None:
             "buffer_frames": len(buffer),
         },
         "target_N=256_over_highway_single_process": 300,
+        "batched_frame_breakdown": breakdown,
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "adversary": {
             "generation_ms_median": round(1e3 * median_generation, 2),

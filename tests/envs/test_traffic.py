@@ -131,7 +131,7 @@ def test_collision_precheck_pairs_equal_the_dense_all_pairs_check():
     touching vehicles, reversing ones and empty slots.
     """
     from torchrl_frm.envs.geometry import VEHICLE_DIAGONAL
-    from torchrl_frm.envs.traffic import _precheck_pairs
+    from torchrl_frm.envs.traffic import precheck_pairs
 
     env = BatchedDrivingEnv(64, dtype=torch.float64)
     env.reset()
@@ -146,7 +146,7 @@ def test_collision_precheck_pairs_equal_the_dense_all_pairs_check():
     traffic.state = torch.stack([x, y, torch.zeros_like(x), speed], -1)
     traffic.present = torch.rand(shape, generator=generator) < 0.8
     dt = 0.1
-    b, i, j = _precheck_pairs(traffic, dt)
+    b, i, j = precheck_pairs(traffic, dt)
     found = {(int(p), int(q), int(r)) for p, q, r in zip(b, i, j, strict=True)}
     assert len(found) == len(b)  # no pair twice
     distance = (traffic.state[:, None, :, :2] - traffic.state[:, :, None, :2]).norm(dim=-1)

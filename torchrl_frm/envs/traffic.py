@@ -241,7 +241,7 @@ def act(traffic: Traffic, lane_changes: bool = True) -> None:
     front, has_front = table.ahead(traffic.lane)
     accel = idm_acceleration(state, speed_target, take(state, front), has_front)
     if lane_changes:
-        _change_lane_policy(traffic, active, table, accel)
+        change_lane_policy(traffic, active, table, accel)
     rows, slots = (active & (traffic.lane != traffic.target_lane)).nonzero(as_tuple=True)
     if len(rows):
         lane_front, has_lane_front, _, _ = table.at(rows, slots, traffic.target_lane[rows, slots])
@@ -257,7 +257,7 @@ def act(traffic: Traffic, lane_changes: bool = True) -> None:
     )
 
 
-def _change_lane_policy(
+def change_lane_policy(
     traffic: Traffic, active: torch.Tensor, table: LaneNeighbours, accel: torch.Tensor
 ) -> None:
     """MOBIL (``IDMVehicle.change_lane_policy``) with politeness 0; ``accel`` = car following.
@@ -364,7 +364,7 @@ def move(traffic: Traffic, dt: float) -> None:
     traffic.lane = closest_lane(new_state[..., 1], traffic.lanes)
 
 
-def _precheck_pairs(traffic: Traffic, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def precheck_pairs(traffic: Traffic, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(env, i, j)`` of the pairs ``i < j`` that pass highway-env's spherical pre-check.
 
     A pair passes when the centres are at most ``VEHICLE_DIAGONAL + speed_i dt`` apart. Vehicles
@@ -406,7 +406,7 @@ def collide(traffic: Traffic, dt: float) -> None:
     """
     state = traffic.state
     n = state.shape[1]
-    b, i, j = _precheck_pairs(traffic, dt)
+    b, i, j = precheck_pairs(traffic, dt)
     if len(b) == 0:
         return
     first, second = state[b, i], state[b, j]
