@@ -5,6 +5,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_frm.envs.adversary import CATAdversary
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.evaluation import cat_evaluation, run_episodes
 from torchrl_frm.envs.factory import make_driving_env
@@ -101,6 +102,16 @@ def test_adversarial_reset_replays_the_plan():
     assert env.traffic.is_replay[0, slot] and not env.traffic.is_replay[1].any()
     env.step(TensorDict(action=torch.zeros(2, 2), batch_size=[2]))
     torch.testing.assert_close(env.traffic.state[0, slot], env.traffic.plan[0, 5])
+
+
+def test_adversarial_plans_from_kept_candidates_equal_fresh_ones():
+    """The env rolls out each scene's candidates once; later resets must get the same plans."""
+    env = BatchedDrivingEnv(3)
+    env.reset(request([404, 405, 404], [1, 1, 1]))  # fills the cache, one scene twice
+    env.reset(request([405, 404, 406], [1, 1, 1]))  # reads it back, plus a new scene
+    batch = env.bank.batch([405, 404, 406], dtype=torch.float32)
+    poses, valid = env.memory.get(batch.ids)
+    assert torch.equal(env.traffic.plan, CATAdversary().generate(batch, poses, valid).states)
 
 
 def test_finished_episodes_update_the_memory(keeper):

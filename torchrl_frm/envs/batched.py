@@ -9,7 +9,7 @@ backend (:mod:`torchrl_frm.envs.highway`); traffic follows highway-env's models
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -53,6 +53,11 @@ class Episode(RowState):
     last_action: torch.Tensor  # [B, 2] in [-1, 1]
     executed: torch.Tensor  # [B, MAX_SAMPLES, 3]
     executed_valid: torch.Tensor  # [B, MAX_SAMPLES]
+
+
+def _tensors(samples: CandidateSamples) -> list[torch.Tensor]:
+    # The fields themselves (dataclasses.astuple would copy them).
+    return [getattr(samples, field.name) for field in fields(samples)]
 
 
 class BatchedDrivingEnv(EnvBase):
@@ -274,22 +279,19 @@ class BatchedDrivingEnv(EnvBase):
 
     def _candidates(self, ids: torch.Tensor) -> CandidateSamples:
         """The adversary's candidates of scenarios ``ids``, rolled out once per scenario."""
-        if self._candidate_cache is None:
-            everything = self.adversary.candidates(self._all.index(ids[:1])).sampled()
-            self._candidate_cache = CandidateSamples(
-                *(
-                    t.new_zeros(len(self.bank), *t.shape[1:])
-                    for t in (everything.poses, everything.prior, everything.feasible)
-                )
-            )
+        if self._cached is None:
             self._cached = torch.zeros(len(self.bank), dtype=torch.bool, device=self.device)
-        cache, missing = self._candidate_cache, ids[~self._cached[ids]].unique()
+        missing = ids[~self._cached[ids]].unique()
         if len(missing):
             fresh = self.adversary.candidates(self._all.index(missing)).sampled()
-            cache.poses[missing], cache.prior[missing] = fresh.poses, fresh.prior
-            cache.feasible[missing] = fresh.feasible
+            if self._candidate_cache is None:
+                self._candidate_cache = CandidateSamples(
+                    *(t.new_zeros(len(self.bank), *t.shape[1:]) for t in _tensors(fresh))
+                )
+            for kept, new in zip(_tensors(self._candidate_cache), _tensors(fresh), strict=True):
+                kept[missing] = new
             self._cached[missing] = True
-        return CandidateSamples(cache.poses[ids], cache.prior[ids], cache.feasible[ids])
+        return CandidateSamples(*(t[ids] for t in _tensors(self._candidate_cache)))
 
     # ------------------------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
