@@ -302,11 +302,8 @@ def change_lane_policy(
     final = decided
     rows, slots = (changing & active).nonzero(as_tuple=True)
     if len(rows):
-        me, my_target, others = (
-            state[rows, slots],
-            target[rows, slots],
-            state[rows],
-        )  # others [P, N]
+        me, my_target = state[rows, slots], target[rows, slots]
+        others = state[rows]  # [P, N, 4]: every vehicle of each changing vehicle's env
         gap = others[..., 0] - me[:, None, 0]
         near = (gap > 0) & (gap < desired_gap(me.unsqueeze(1), others))
         index = torch.arange(state.shape[1], device=state.device)
