@@ -141,7 +141,9 @@ def _smoothstep(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
 
 
 def maneuver_parameters(
-    library: list[Maneuver], dtype: torch.dtype = torch.float32, device=None
+    library: list[Maneuver],
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
 ) -> torch.Tensor:
     """``[J, 5]`` (lane shift, shift start, accel, accel start, accel duration) per manoeuvre."""
     return torch.tensor(
