@@ -2,10 +2,17 @@
 
 One step = loss forward, actor and critic backward, two Adam steps, a soft target update.
 Batch 256, 101-dim features, 256x256 MLPs (CAT's sizes), torch on ``--threads`` CPU threads.
-Variants are interleaved round by round so machine noise hits them alike; prints JSON with the
-median milliseconds per step and the ratio to the plain TorchRL loss of the same algorithm.
+Modes: ``eager`` (torch's default Adam: a loop of small ops per tensor on a CPU), ``fused``
+(fused Adam kernels, the recipe's default), ``compiled`` (fused, and the loss + backward + Adam
+step under ``torch.compile``; compiled for ``--compile-variants`` only, tens of seconds each).
+Variants and modes are interleaved round by round so machine noise hits them alike; prints JSON
+with the median milliseconds per step, the ratio to the plain TorchRL loss of the same algorithm
+and mode, the ratio to the eager plain loss, and the matmul GFLOP of one step (forward and
+backward, counted by the torch profiler) with its ratio to the plain loss: the floor that no
+removal of overhead gets under.
 
     python benchmarks/frm_update.py [--rounds 30] [--threads 2] [--device cpu]
+        [--modes eager fused compiled] [--compile-variants td3_plain td3_frm_both]
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
+from torch.profiler import ProfilerActivity, profile
 from torchrl.data import Bounded
 from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate, TD3Loss
@@ -67,7 +75,7 @@ def make_nets(algorithm: str):
     return actor, critic
 
 
-def make_step(algorithm: str, side: str | None, device: torch.device):
+def make_step(algorithm: str, side: str | None, device: torch.device, mode: str = "eager"):
     actor, critic = make_nets(algorithm)
     if algorithm == "td3":
         kwargs = dict(action_spec=spec(), loss_function="l2")
@@ -83,22 +91,33 @@ def make_step(algorithm: str, side: str | None, device: torch.device):
     loss = loss.to(device)
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
-    actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-4)
-    critic_opt = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=3e-4)
-    alpha_opt = torch.optim.Adam([loss.log_alpha], lr=3e-4) if algorithm == "sac" else None
+    fused = mode != "eager"
+    actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-4, fused=fused)
+    critic_opt = torch.optim.Adam(
+        loss.qvalue_network_params.values(True, True), lr=3e-4, fused=fused
+    )
+    alpha_opt = (
+        torch.optim.Adam([loss.log_alpha], lr=3e-4, fused=fused) if algorithm == "sac" else None
+    )
 
     optimizers = [actor_opt, critic_opt] + ([alpha_opt] if alpha_opt else [])
 
-    def step(batch: TensorDict) -> None:
+    def optimise(batch: TensorDict) -> None:
         out = loss(batch)
         total = out["loss_actor"] + out[critic_key]
         if alpha_opt:
             total = total + out["loss_alpha"]
-        for opt in optimizers:
-            opt.zero_grad(set_to_none=True)
         total.backward()
         for opt in optimizers:
             opt.step()
+
+    if mode == "compiled":
+        optimise = torch.compile(optimise)
+
+    def step(batch: TensorDict) -> None:
+        for opt in optimizers:
+            opt.zero_grad(set_to_none=True)
+        optimise(batch)
         updater.step()
 
     return step
@@ -121,21 +140,38 @@ def make_batch(device: torch.device) -> TensorDict:
     )
 
 
+def matmul_gflop(step, batch: TensorDict) -> float:
+    """GFLOP of one step's matmuls (forward and backward) counted by the torch profiler."""
+    with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+        step(batch)
+    return sum(event.flops for event in prof.key_averages()) / 1e9
+
+
+def variant_name(algorithm: str, side: str | None) -> str:
+    return f"{algorithm}_{'plain' if side is None else 'frm_' + side}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=30)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--modes", nargs="+", default=["eager", "fused"], choices=["eager", "fused", "compiled"]
+    )
+    parser.add_argument("--compile-variants", nargs="+", default=["td3_plain", "td3_frm_both"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     variants = {
-        (algo, side): make_step(algo, side, device)
+        (mode, algo, side): make_step(algo, side, device, mode)
+        for mode in args.modes
         for algo in ("td3", "sac")
         for side in (None, "actor", "critic", "both")
+        if mode != "compiled" or variant_name(algo, side) in args.compile_variants
     }
     batches = [make_batch(device) for _ in range(4)]
     times: dict = {key: [] for key in variants}
@@ -149,6 +185,11 @@ def main() -> None:
             if round_ >= args.warmup:
                 times[key].append(time.perf_counter() - start)
     medians = {key: statistics.median(values) * 1e3 for key, values in times.items()}
+    flops = {
+        (algo, side): matmul_gflop(step, batches[0].clone())
+        for (mode, algo, side), step in variants.items()
+        if mode == args.modes[0]
+    }
     report = {
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "device": str(device),
@@ -160,12 +201,23 @@ def main() -> None:
         "pgd_steps": 3,
         "median_ms": {},
         "ratio_to_plain": {},
+        "ratio_to_eager_plain": {},
+        "matmul_gflop": {variant_name(*key): round(value, 3) for key, value in flops.items()},
+        "matmul_ratio_to_plain": {
+            variant_name(algo, side): round(value / flops[(algo, None)], 3)
+            for (algo, side), value in flops.items()
+            if side is not None
+        },
     }
-    for (algo, side), ms in medians.items():
-        name = f"{algo}_{'plain' if side is None else 'frm_' + side}"
-        report["median_ms"][name] = round(ms, 2)
-        if side is not None:
-            report["ratio_to_plain"][name] = round(ms / medians[(algo, None)], 3)
+    for (mode, algo, side), ms in medians.items():
+        name = variant_name(algo, side)
+        report["median_ms"].setdefault(mode, {})[name] = round(ms, 2)
+        plain = medians.get((mode, algo, None))
+        if side is not None and plain is not None:
+            report["ratio_to_plain"].setdefault(mode, {})[name] = round(ms / plain, 3)
+        eager = medians.get(("eager", algo, None))
+        if eager is not None:
+            report["ratio_to_eager_plain"].setdefault(mode, {})[name] = round(ms / eager, 3)
     print(json.dumps(report, indent=2))
 
 

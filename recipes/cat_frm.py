@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torchrl._utils import timeit
 from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
@@ -24,7 +25,10 @@ from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.metrics import robustness_metrics
 
 from utils import (
+    NonFiniteError,
+    NonFiniteGuard,
     RunRecord,
+    UpdateStep,
     adversary_probability_at,
     eps_at,
     eval_scenarios,
@@ -42,41 +46,6 @@ from utils import (
     resolve_device,
     save_checkpoint,
 )
-
-
-def update(cfg: dict, loss, optimizers: dict, updater, batch, step: int) -> dict[str, float]:
-    """One gradient step: the critic every step, the actor (and targets) every ``policy_delay``."""
-    if cfg["loss"]["algorithm"] == "sac":
-        out = loss(batch)
-        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-        for optimizer in optimizers.values():
-            optimizer.zero_grad()
-        total.backward()
-        for optimizer in optimizers.values():
-            optimizer.step()
-        updater.step()
-        return {key: value.item() for key, value in out.items() if value.numel() == 1}
-    q_loss, metadata = loss.value_loss(batch)
-    optimizers["critic"].zero_grad()
-    q_loss.backward()
-    optimizers["critic"].step()
-    metrics = {"loss_qvalue": q_loss.item(), **_scalars(metadata)}
-    if step % cfg["optim"]["policy_delay"] == 0:
-        actor_loss, metadata = loss.actor_loss(batch)
-        optimizers["actor"].zero_grad()
-        actor_loss.backward()
-        optimizers["actor"].step()
-        updater.step()
-        metrics.update({"loss_actor": actor_loss.item(), **_scalars(metadata)})
-    return metrics
-
-
-def _scalars(metadata: dict) -> dict[str, float]:
-    return {
-        key: float(value)
-        for key, value in metadata.items()
-        if torch.is_tensor(value) and value.numel() == 1
-    }
 
 
 def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
@@ -108,6 +77,7 @@ def main(argv: list[str] | None = None) -> Path:
     if record.finished:
         print(f"already finished: {run_dir}")
         return run_dir
+    timeit.erase()
     torch.manual_seed(cfg["seed"])
     np.random.seed(cfg["seed"])
     env, eval_env = make_env(cfg, device), make_eval_env(cfg, device)
@@ -132,10 +102,10 @@ def main(argv: list[str] | None = None) -> Path:
     record.start_segment(frames)
     logger = make_logger(cfg, run_dir)
     if "random" not in record.data["baselines"]:
-        random_policy = RandomPolicy(eval_env.action_spec)
-        record.data["baselines"]["random"] = cat_evaluation(
-            eval_env, random_policy, eval_scenarios(cfg)
-        ).summary()
+        with timeit("eval"):
+            record.data["baselines"]["random"] = cat_evaluation(
+                eval_env, RandomPolicy(eval_env.action_spec), eval_scenarios(cfg)
+            ).summary()
         record.save()
 
     col, interval = cfg["collector"], cfg["eval"]["interval_frames"]
@@ -148,10 +118,12 @@ def main(argv: list[str] | None = None) -> Path:
     collector = make_collector(
         cfg, env, make_exploration_policy(cfg, actor, env, device), frames, device
     )
+    step, guard = UpdateStep(cfg, loss, optimizers, updater), NonFiniteGuard()
     bar = tqdm(
         total=col["total_frames"], initial=frames, desc=run_dir.name, unit="frame", mininterval=2.0
     )
     start, start_frames, latest = time.perf_counter(), frames, {}
+    saved_frames = frames if checkpoint.exists() else None
 
     def save(final: bool = False) -> None:
         state = {
@@ -168,47 +140,75 @@ def main(argv: list[str] | None = None) -> Path:
         if final:
             torch.save(actor.state_dict(), run_dir / "policy.pt")
 
-    for batch in collector:
-        frames += batch.numel()
-        buffer.extend(batch.reshape(-1))
-        if frames < col["total_frames"]:  # the collector closes its env after the last batch
-            env.set_adversarial_probability(adversary_probability_at(cfg, frames))
-        loss.eps = eps_at(cfg, frames)
-        if frames >= col["init_random_frames"]:
-            for _ in range(cfg["optim"]["updates_per_batch"]):
-                updates += 1
-                sample = buffer.sample().to(device)
-                latest.update(update(cfg, loss, optimizers, updater, sample, updates))
-        if frames >= next_eval or frames >= col["total_frames"]:
-            metrics = {
-                **evaluate(cfg, eval_env, actor, loss),
-                **{f"train/{k}": v for k, v in latest.items()},
-            }
-            metrics.update(
-                {
-                    "train/adversarial_probability": adversary_probability_at(cfg, frames),
-                    "train/eps": eps_at(cfg, frames),
-                    "train/updates": updates,
-                }
-            )
-            record.log(frames, metrics)
-            if logger is not None:
-                for key, value in metrics.items():
-                    logger.log_scalar(key, value, step=frames)
-            next_eval += interval
-            bar.set_postfix(
-                fps=f"{(frames - start_frames) / (time.perf_counter() - start):.0f}",
-                completion=f"{metrics['eval/normal/route_completion']:.2f}",
-                crash_adv=f"{metrics['eval/adversarial/crash_rate']:.2f}",
-            )
-        if frames >= next_ckpt:
-            save()
-            next_ckpt += ckpt_interval
-        bar.update(batch.numel())
+    batches = iter(collector)
+    try:
+        while True:
+            with timeit("collect"):
+                batch = next(batches, None)
+            if batch is None:
+                break
+            frames += batch.numel()
+            guard.check_batch(batch, frames)
+            with timeit("buffer/extend"):
+                buffer.extend(batch.reshape(-1))
+            if frames < col["total_frames"]:  # the collector closes its env after the last batch
+                env.set_adversarial_probability(adversary_probability_at(cfg, frames))
+            loss.eps = eps_at(cfg, frames)
+            if frames >= col["init_random_frames"]:
+                for _ in range(cfg["optim"]["updates_per_batch"]):
+                    updates += 1
+                    with timeit("buffer/sample"):
+                        sample = buffer.sample().to(device)
+                    metrics = step(sample, updates)
+                    guard.watch(metrics, updates)
+                    latest.update(metrics)
+                guard.check(frames)  # the one host read of the batch's updates
+            if frames >= next_eval or frames >= col["total_frames"]:
+                with timeit("eval"):
+                    metrics = evaluate(cfg, eval_env, actor, loss)
+                with timeit("logging"):
+                    metrics.update({f"train/{k}": float(v) for k, v in latest.items()})
+                    metrics.update(
+                        {
+                            "train/adversarial_probability": adversary_probability_at(cfg, frames),
+                            "train/eps": eps_at(cfg, frames),
+                            "train/updates": updates,
+                            **timeit.todict(percall=False, prefix="time"),
+                        }
+                    )
+                    record.log(frames, metrics)
+                    if logger is not None:
+                        for key, value in metrics.items():
+                            logger.log_scalar(key, value, step=frames)
+                next_eval += interval
+                bar.set_postfix(
+                    fps=f"{(frames - start_frames) / (time.perf_counter() - start):.0f}",
+                    completion=f"{metrics['eval/normal/route_completion']:.2f}",
+                    crash_adv=f"{metrics['eval/adversarial/crash_rate']:.2f}",
+                )
+            if frames >= next_ckpt:
+                with timeit("checkpoint"):
+                    save()
+                saved_frames, next_ckpt = frames, next_ckpt + ckpt_interval
+            bar.update(batch.numel())
+    except NonFiniteError as error:
+        kept = (
+            f"the last good checkpoint ({saved_frames} frames) is kept: {checkpoint}"
+            if saved_frames is not None
+            else "no checkpoint had been written"
+        )
+        message = f"{error}; training stopped, {kept}"
+        record.data["stopped"] = message
+        record.save()
+        collector.shutdown()
+        bar.close()
+        raise NonFiniteError(message) from None
     collector.shutdown()
     bar.close()
-    save(final=True)
+    with timeit("checkpoint"):
+        save(final=True)
     record.data["final"] = {"frames": frames, "updates": updates, **record.data["history"][-1]}
+    record.data["wall_s"] = time.perf_counter() - start
     record.data["finished"] = True
     record.save()
     if logger is not None:
@@ -234,4 +234,7 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except NonFiniteError as error:
+        sys.exit(f"error: {error}")

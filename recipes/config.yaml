@@ -28,6 +28,7 @@ optim:
   gamma: 0.99
   tau: 0.005
   policy_delay: 2
+  fused: true               # fused Adam kernels: the same update rule, fewer small ops
 
 network:
   hidden: [256, 256]
@@ -49,6 +50,10 @@ eval:
   num_scenarios: 100        # test ids 400..400+n-1
   robustness_eps: 0.05
   robustness_batch: 256
+
+compile:                    # as TorchRL's sota recipes
+  compile: false            # torch.compile each optimiser's loss + backward + step
+  compile_mode: null        # null (torch's default) | reduce-overhead | max-autotune | ...
 
 logger:
   backend: wandb            # wandb | none; wandb runs offline unless W&B is configured

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import torch
 import yaml
+from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
-from torch import nn
+from torch import Tensor, nn
+from torchrl._utils import timeit
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
@@ -38,6 +40,7 @@ CONFIG_PATH = Path(__file__).with_name("config.yaml")
 VARIANTS = {"cat": "none", "actor": "actor", "critic": "critic", "joint": "both"}
 """Recipe variant -> ``frm_side`` of the FRM losses (``cat``: plain CAT, no FRM)."""
 ALGORITHMS = ("td3", "sac")
+COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 # ------------------------------------------------------------------------------------- config
@@ -103,6 +106,13 @@ def validate_config(cfg: dict) -> None:
         (cfg["replay_buffer"]["batch_size"] >= 1, "replay_buffer.batch_size must be >= 1"),
         (cfg["optim"]["updates_per_batch"] >= 1, "optim.updates_per_batch must be >= 1"),
         (cfg["optim"]["policy_delay"] >= 1, "optim.policy_delay must be >= 1"),
+        (isinstance(cfg["optim"]["fused"], bool), "optim.fused must be true or false"),
+        (isinstance(cfg["compile"]["compile"], bool), "compile.compile must be true or false"),
+        (
+            cfg["compile"]["compile_mode"] in COMPILE_MODES,
+            f"compile.compile_mode must be one of {COMPILE_MODES}, "
+            f"got {cfg['compile']['compile_mode']!r}",
+        ),
         (
             1 <= cfg["eval"]["num_scenarios"] <= len(TEST_IDS),
             f"eval.num_scenarios must be in [1, {len(TEST_IDS)}]",
@@ -267,15 +277,159 @@ def make_loss(
 
 
 def make_optimizers(cfg: dict, loss) -> dict[str, torch.optim.Optimizer]:
-    """Separate Adam optimisers for the actor and the critic (and SAC's temperature)."""
-    lr = cfg["optim"]["lr"]
+    """Separate Adam optimisers for the actor and the critic (and SAC's temperature).
+
+    ``optim.fused``: one fused kernel per step instead of a loop of small ops per tensor (the
+    same update rule; on a CPU it is most of an Adam step's cost).
+    """
+    kwargs = {"lr": cfg["optim"]["lr"], "fused": cfg["optim"]["fused"]}
     optimizers = {
-        "actor": torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=lr),
-        "critic": torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=lr),
+        "actor": torch.optim.Adam(
+            list(loss.actor_network_params.flatten_keys().values()), **kwargs
+        ),
+        "critic": torch.optim.Adam(
+            list(loss.qvalue_network_params.flatten_keys().values()), **kwargs
+        ),
     }
     if cfg["loss"]["algorithm"] == "sac":
-        optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], lr=lr)
+        optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], **kwargs)
     return optimizers
+
+
+class UpdateStep:
+    """The recipe's gradient step: ``step(batch, update) -> {name: 0-dim detached tensor}``.
+
+    TD3: the critic every update, the actor and the target networks every ``optim.policy_delay``
+    updates (``update`` counts from 1). SAC: actor, critic and temperature every update, then the
+    targets. Each optimiser's loss, backward and step form one function, compiled with
+    ``torch.compile`` when ``compile.compile`` (the target update stays eager: an in-place lerp).
+    Nothing here reads a value back to the host; the outputs include each optimiser's gradient
+    norm (``grad_norm_<name>``) for :class:`NonFiniteGuard`.
+    """
+
+    def __init__(self, cfg: dict, loss, optimizers: dict, target_updater) -> None:
+        self.loss, self.optimizers, self.target_updater = loss, optimizers, target_updater
+        self.algorithm = cfg["loss"]["algorithm"]
+        self.policy_delay = cfg["optim"]["policy_delay"]
+        steps = (
+            {"sac": self._sac_step}
+            if self.algorithm == "sac"
+            else {
+                "critic": self._critic_step,
+                "actor": self._actor_step,
+            }
+        )
+        if cfg["compile"]["compile"]:
+            # draw random numbers as eager torch does (TD3's target noise, SAC's samples), so
+            # a compiled run computes the eager run's losses up to rounding
+            torch._inductor.config.fallback_random = True
+            mode = cfg["compile"]["compile_mode"]
+            steps = {name: torch.compile(fn, mode=mode) for name, fn in steps.items()}
+        self._steps = steps
+
+    def __call__(self, batch: TensorDictBase, update: int) -> dict[str, Tensor]:
+        """One update on ``batch``; the targets move when the actor does."""
+        with timeit("update/loss"):
+            if self.algorithm == "sac":
+                metrics = self._run("sac", batch, *self.optimizers)
+            else:
+                metrics = self._run("critic", batch, "critic")
+                if update % self.policy_delay == 0:
+                    metrics.update(self._run("actor", batch, "actor"))
+        if self.algorithm == "sac" or update % self.policy_delay == 0:
+            with timeit("update/target"):
+                self.target_updater.step()
+        return metrics
+
+    def _run(self, name: str, batch: TensorDictBase, *optimizers: str) -> dict[str, Tensor]:
+        for key in optimizers:  # outside the compiled function: dynamo skips zero_grad
+            self.optimizers[key].zero_grad(set_to_none=True)
+        return self._steps[name](batch)
+
+    def _backward_and_step(self, value: Tensor, *names: str) -> dict[str, Tensor]:
+        value.backward()
+        norms = {}
+        for name in names:
+            optimizer = self.optimizers[name]
+            grads = [p.grad for group in optimizer.param_groups for p in group["params"]]
+            norms[f"grad_norm_{name}"] = torch.nn.utils.get_total_norm(
+                [g for g in grads if g is not None]
+            )
+            optimizer.step()
+        return norms
+
+    def _critic_step(self, batch: TensorDictBase) -> dict[str, Tensor]:
+        value, metadata = self.loss.value_loss(batch)
+        norms = self._backward_and_step(value, "critic")
+        return {"loss_qvalue": value.detach(), **_scalars(metadata), **norms}
+
+    def _actor_step(self, batch: TensorDictBase) -> dict[str, Tensor]:
+        value, metadata = self.loss.actor_loss(batch)
+        norms = self._backward_and_step(value, "actor")
+        return {"loss_actor": value.detach(), **_scalars(metadata), **norms}
+
+    def _sac_step(self, batch: TensorDictBase) -> dict[str, Tensor]:
+        out = self.loss(batch)
+        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        norms = self._backward_and_step(total, *self.optimizers)
+        scalars = {key: value.detach() for key, value in out.items() if value.numel() == 1}
+        return {**scalars, **norms}
+
+
+def _scalars(metadata: dict) -> dict[str, Tensor]:
+    return {
+        key: value.detach()
+        for key, value in metadata.items()
+        if torch.is_tensor(value) and value.numel() == 1
+    }
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, gradient or observation became NaN or infinite: the run stops."""
+
+
+class NonFiniteGuard:
+    """Stops a diverging run, at the cost of one host read per collected batch (not per update).
+
+    :meth:`watch` notes, on the values' device, the first update at which any watched scalar
+    (losses, gradient norms) was not finite; :meth:`check` reads that back and raises
+    :class:`NonFiniteError` naming the quantity and the update. :meth:`check_batch` raises at
+    once on a collected batch with a non-finite observation or reward.
+    """
+
+    def __init__(self) -> None:
+        self._first: dict[tuple[str, ...], Tensor] = {}
+
+    def watch(self, values: dict[str, Tensor], update: int) -> None:
+        """Record which of ``values`` (0-dim tensors) are non-finite at ``update``."""
+        names = tuple(values)
+        bad = ~torch.isfinite(torch.stack([v.reshape(()).float() for v in values.values()]))
+        first = self._first.get(names)
+        if first is None:
+            first = torch.full_like(bad, -1, dtype=torch.long)
+        self._first[names] = torch.where(bad & (first < 0), update, first)
+
+    def check(self, frames: int) -> None:
+        """Raise :class:`NonFiniteError` if any watched value was non-finite so far."""
+        found = []
+        for names, first in self._first.items():
+            found += [(u, n) for u, n in zip(first.tolist(), names, strict=True) if u >= 0]
+        if found:
+            update, name = min(found)
+            raise NonFiniteError(
+                f"non-finite {name} at update {update} (checked at {frames} frames)"
+            )
+
+    @staticmethod
+    def check_batch(batch: TensorDictBase, frames: int) -> None:
+        """Raise :class:`NonFiniteError` if a float entry of a collected batch is non-finite."""
+        for key in ("observation", ("next", "observation"), ("next", "reward")):
+            value = batch.get(key, None)
+            if value is not None and not bool(torch.isfinite(value).all()):
+                name = key if isinstance(key, str) else "/".join(key)
+                raise NonFiniteError(
+                    f"non-finite {name} in the batch collected up to {frames} frames"
+                )
 
 
 def make_replay_buffer(cfg: dict, device: torch.device) -> TensorDictReplayBuffer:

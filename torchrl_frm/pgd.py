@@ -71,14 +71,14 @@ def check_pgd_args(
         raise ValueError(f"start must be one of {_STARTS}, got {start!r}.")
 
 
-def _check_features(features: Tensor) -> None:
+def _check_features(features: Tensor, check_finite: bool) -> None:
     if not isinstance(features, Tensor):
         raise ValueError(f"features must be a torch.Tensor, got {type(features).__name__}.")
     if not features.is_floating_point():
         raise ValueError(f"features must have a floating dtype, got {features.dtype}.")
     if features.ndim == 0:
         raise ValueError("features must have at least one dimension (the feature dimension).")
-    if not bool(torch.isfinite(features).all()):
+    if check_finite and not bool(torch.isfinite(features).all()):
         raise ValueError("features contain NaN or infinite values.")
 
 
@@ -121,6 +121,7 @@ def feature_pgd(
     start: Start = "zero",
     restarts: int = 0,
     generator: torch.Generator | None = None,
+    check_finite: bool = True,
 ) -> PGDResult:
     """Approximately maximise ``objective(features + delta)`` over ``|delta|_inf <= eps``.
 
@@ -145,6 +146,9 @@ def feature_pgd(
         restarts: extra runs from random starts; the per-sample best run is kept. Needs a
             per-sample objective.
         generator: optional random generator for the random starts.
+        check_finite: raise on NaN or infinite features. The check reads a value back to the
+            host (a device sync); the FRM losses turn it off inside a training step, where a
+            non-finite feature shows as a non-finite loss.
 
     Returns:
         A :class:`PGDResult` ``(delta, objective_at_start, objective_at_end)``.
@@ -154,7 +158,7 @@ def feature_pgd(
             with an objective that is not per-sample.
     """
     check_pgd_args(eps, step_size, num_steps, step_rule, start, restarts)
-    _check_features(features)
+    _check_features(features, check_finite)
     features = features.detach()
     if eps == 0:
         return PGDResult(torch.zeros_like(features), None, None)
@@ -233,6 +237,9 @@ class PGDConfig:
         objective: Callable[[Tensor], Tensor],
         features: Tensor,
         generator: torch.Generator | None = None,
+        check_finite: bool = True,
     ) -> PGDResult:
         """Run :func:`feature_pgd` with these settings."""
-        return feature_pgd(objective, features, generator=generator, **asdict(self))
+        return feature_pgd(
+            objective, features, generator=generator, check_finite=check_finite, **asdict(self)
+        )

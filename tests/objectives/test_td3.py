@@ -129,6 +129,42 @@ def test_gradients_reach_the_right_parameters(batch, side):
     assert _grad_owners(loss, "critic") == (False, True)
 
 
+def test_critic_side_target_is_td3loss_target_from_the_same_draw(batch):
+    # The Pendulum check (docs/index.md): the adversarial critic regresses onto the clean TD3
+    # target, drawn as TD3Loss draws it, and the RNG ends where TD3Loss leaves it.
+    nets = make_td3_nets()
+    plain, frm = build(TD3Loss, nets), build(FRMTD3Loss, nets, frm_side="critic", eps=0.1)
+    torch.manual_seed(7)
+    _, meta_plain = plain.value_loss(batch.clone())
+    state_plain = torch.get_rng_state()
+    torch.manual_seed(7)
+    _, meta_frm = frm.value_loss(batch.clone())
+    assert torch.equal(torch.get_rng_state(), state_plain)
+    assert torch.equal(meta_frm["target_value"], meta_plain["target_value"])
+    assert torch.equal(meta_frm["next_state_value"], meta_plain["next_state_value"])
+    assert not torch.equal(meta_frm["pred_value"], meta_plain["pred_value"])
+
+
+def test_actor_side_perturbation_lowers_q_of_every_sample(batch):
+    loss = build(frm_side="actor", eps=0.05)
+    features = batch["observation"]
+    clean = loss._frozen_actor_loss(batch, features)
+    result = loss._run_pgd(lambda f: loss._frozen_actor_loss(batch, f), features)
+    adversarial = loss._frozen_actor_loss(batch, features + result.delta)
+    # the objective is -Q_0(f, pi(f)): PGD raises it, i.e. lowers Q, sample by sample
+    assert (adversarial > clean).float().mean() > 0.95
+    assert result.delta.abs().max() <= 0.05 + 1e-7
+
+
+@pytest.mark.parametrize("side", ["actor", "critic", "both"])
+def test_no_gradient_reaches_target_networks(batch, side):
+    loss = build(frm_side=side)
+    out = run(loss, batch)
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    for name in ("target_actor_network_params", "target_qvalue_network_params"):
+        assert all(p.grad is None for p in getattr(loss, name).values(True, True)), name
+
+
 def test_separate_entry_points_for_two_optimizers(batch):
     loss = build()
     actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)

@@ -192,7 +192,7 @@ class FRMMixin:
                 generator = torch.Generator(features.device)
                 generator.manual_seed(int(torch.randint(2**62, ())))
                 self._start_generators[features.device] = generator
-        return self.pgd_config.run(objective, features, generator=generator)
+        return self.pgd_config.run(objective, features, generator=generator, check_finite=False)
 
     def _mix_with_clean(
         self,

@@ -1,0 +1,186 @@
+"""The recipe's update step (eager, fused, compiled) and its non-finite guard."""
+
+import copy
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+from test_cat_frm import TINY  # noqa: E402
+
+import utils  # noqa: E402
+
+
+class FakeEnv:
+    """The two attributes ``make_networks`` / ``make_loss`` read from an env."""
+
+    def __init__(self) -> None:
+        from torchrl.data import Bounded
+
+        self.action_spec_unbatched = Bounded(-torch.ones(2), torch.ones(2), (2,))
+
+
+def build(overrides, seed=0):
+    cfg = utils.load_config(["network.hidden=[32,32]", *overrides])
+    torch.manual_seed(seed)
+    env, device = FakeEnv(), torch.device("cpu")
+    actor, qvalue = utils.make_networks(cfg, env, device)
+    loss, target_updater = utils.make_loss(cfg, actor, qvalue, env, device)
+    optimizers = utils.make_optimizers(cfg, loss)
+    return loss, utils.UpdateStep(cfg, loss, optimizers, target_updater)
+
+
+def batch(seed, size=64):
+    generator = torch.Generator().manual_seed(seed)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=generator)
+
+    return TensorDict(
+        {
+            "observation": rand(size, 101),
+            "action": rand(size, 2) * 2 - 1,
+            "next": {
+                "observation": rand(size, 101),
+                "reward": rand(size, 1) - 0.5,
+                "done": torch.zeros(size, 1, dtype=torch.bool),
+                "terminated": torch.zeros(size, 1, dtype=torch.bool),
+            },
+        },
+        [size],
+    )
+
+
+def run(overrides, updates=4):
+    loss, step = build(overrides)
+    torch.manual_seed(1)
+    outputs = [step(batch(i), i + 1) for i in range(updates)]
+    return loss, outputs
+
+
+def close_params(a, b, **tol):
+    for (key, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        if torch.is_tensor(x) and x.is_floating_point():
+            torch.testing.assert_close(x, y, msg=key, **tol)
+
+
+@pytest.mark.parametrize("algorithm", ["td3", "sac"])
+def test_fused_adam_is_the_same_update(algorithm):
+    base = [f"loss.algorithm={algorithm}", "loss.variant=joint"]
+    fused, out_fused = run([*base, "optim.fused=true"])
+    plain, out_plain = run([*base, "optim.fused=false"])
+    close_params(fused, plain, rtol=1e-4, atol=1e-6)
+    for a, b in zip(out_fused, out_plain, strict=True):
+        assert a.keys() == b.keys()
+        torch.testing.assert_close(a["loss_qvalue"], b["loss_qvalue"], rtol=1e-4, atol=1e-6)
+
+
+def test_td3_policy_delay_and_outputs_are_tensors():
+    _, outputs = run(["loss.variant=joint", "optim.policy_delay=2"])
+    assert "loss_actor" not in outputs[0] and "loss_actor" in outputs[1]
+    assert {"loss_qvalue", "grad_norm_critic", "frm_gap_qvalue"} <= outputs[0].keys()
+    assert {"grad_norm_actor", "frm_gap_actor"} <= outputs[1].keys()
+    for out in outputs:
+        assert all(torch.is_tensor(v) and v.ndim == 0 and not v.requires_grad for v in out.values())
+
+
+def test_gradient_norm_is_the_norm_of_the_step_gradient():
+    loss, step = build(["loss.variant=cat", "optim.policy_delay=1"])
+    data = batch(0)
+    reference = copy.deepcopy(loss)
+    torch.manual_seed(3)
+    out = step(data, 1)
+    torch.manual_seed(3)
+    value, _ = reference.value_loss(data)
+    params = list(reference.qvalue_network_params.flatten_keys().values())
+    grads = torch.autograd.grad(value, params)
+    expected = torch.linalg.vector_norm(torch.cat([g.flatten() for g in grads]))
+    torch.testing.assert_close(out["grad_norm_critic"], expected)
+
+
+@pytest.mark.slow
+def test_compiled_update_matches_eager():
+    base = ["loss.variant=joint", "optim.fused=false"]
+    compiled, out_compiled = run([*base, "compile.compile=true"])
+    eager, out_eager = run(base)
+    for a, b in zip(out_compiled, out_eager, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
+    close_params(compiled, eager, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("compile.compile=2", "compile.compile"),
+        ("compile.compile_mode=fastest", "compile.compile_mode"),
+        ("optim.fused=1", "optim.fused"),
+    ],
+)
+def test_bad_update_settings_fail_before_training(override, match):
+    with pytest.raises(ValueError, match=match):
+        utils.load_config([override])
+
+
+def test_guard_names_the_first_non_finite_quantity_without_reading_back_per_update():
+    guard = utils.NonFiniteGuard()
+    finite = {"loss_qvalue": torch.tensor(1.0), "grad_norm_critic": torch.tensor(2.0)}
+    for update in (1, 2):
+        guard.watch(finite, update)
+    guard.check(frames=100)
+    guard.watch({"loss_qvalue": torch.tensor(1.0), "grad_norm_critic": torch.tensor(math.inf)}, 3)
+    guard.watch({"loss_actor": torch.tensor(math.nan)}, 4)
+    guard.watch({"loss_qvalue": torch.tensor(math.nan), "grad_norm_critic": torch.tensor(1.0)}, 5)
+    with pytest.raises(utils.NonFiniteError, match="non-finite grad_norm_critic at update 3"):
+        guard.check(frames=200)
+
+
+def test_guard_rejects_a_non_finite_batch():
+    data = batch(0)
+    utils.NonFiniteGuard.check_batch(data, 64)
+    data["next", "observation"][5, 7] = math.nan
+    with pytest.raises(utils.NonFiniteError, match="non-finite next/observation"):
+        utils.NonFiniteGuard.check_batch(data, 64)
+
+
+@pytest.mark.slow
+def test_nan_observation_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("recipe_nan", RECIPES / "cat_frm.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    make_env = recipe.make_env
+
+    def make_env_with_a_nan(cfg, device):
+        env = make_env(cfg, device)
+        step, calls = env._step, [0]
+
+        def poisoned(tensordict):
+            out = step(tensordict)
+            calls[0] += 1
+            if calls[0] == 30:  # the last step of the batch at 240 frames (10 steps of 8 envs)
+                out["observation"][3, 10] = math.nan
+            return out
+
+        env._step = poisoned
+        return env
+
+    monkeypatch.setattr(recipe, "make_env", make_env_with_a_nan)
+    with pytest.raises(recipe.NonFiniteError, match="non-finite next/observation") as error:
+        recipe.main([*TINY, f"output.dir={tmp_path}"])
+    (run_dir,) = tmp_path.iterdir()
+    assert "last good checkpoint (160 frames)" in str(error.value)
+    record = json.loads((run_dir / "record.json").read_text())
+    assert not record["finished"] and "up to 240 frames" in record["stopped"]
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["frames"] == 160
+    assert all(torch.isfinite(v).all() for v in state["loss"].values() if torch.is_tensor(v))
+    assert not (run_dir / "policy.pt").exists()
