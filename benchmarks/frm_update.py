@@ -75,7 +75,13 @@ def make_nets(algorithm: str):
     return actor, critic
 
 
-def make_step(algorithm: str, side: str | None, device: torch.device, mode: str = "eager"):
+def make_step(
+    algorithm: str,
+    side: str | None,
+    device: torch.device,
+    mode: str = "eager",
+    compile_mode: str | None = None,
+):
     actor, critic = make_nets(algorithm)
     if algorithm == "td3":
         kwargs = dict(action_spec=spec(), loss_function="l2")
@@ -112,7 +118,8 @@ def make_step(algorithm: str, side: str | None, device: torch.device, mode: str 
             opt.step()
 
     if mode == "compiled":
-        optimise = torch.compile(optimise)
+        torch._inductor.config.fallback_random = True  # as the recipe: eager's random draws
+        optimise = torch.compile(optimise, mode=compile_mode)
 
     def step(batch: TensorDict) -> None:
         for opt in optimizers:
@@ -161,13 +168,14 @@ def main() -> None:
         "--modes", nargs="+", default=["eager", "fused"], choices=["eager", "fused", "compiled"]
     )
     parser.add_argument("--compile-variants", nargs="+", default=["td3_plain", "td3_frm_both"])
+    parser.add_argument("--compile-mode", default=None, help="torch.compile mode (default: none)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     variants = {
-        (mode, algo, side): make_step(algo, side, device, mode)
+        (mode, algo, side): make_step(algo, side, device, mode, args.compile_mode)
         for mode in args.modes
         for algo in ("td3", "sac")
         for side in (None, "actor", "critic", "both")
@@ -199,6 +207,7 @@ def main() -> None:
         "features": FEATURES,
         "hidden": HIDDEN,
         "pgd_steps": 3,
+        "compile_mode": args.compile_mode,
         "median_ms": {},
         "ratio_to_plain": {},
         "ratio_to_eager_plain": {},

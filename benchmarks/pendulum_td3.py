@@ -2,10 +2,12 @@
 
 A plain TorchRL pipeline written here (``GymEnv``, ``Collector``, a uniform replay buffer,
 ``TD3Loss`` or ``FRMTD3Loss``, ``SoftUpdate``) with CAT's TD3 settings (256-256 MLPs, Adam 3e-4,
-batch 256, gamma 0.99, tau 0.005, policy delay 2, one update per frame; the noise scales are
-Fujimoto's, relative to Pendulum's max torque 2: exploration 0.1, target smoothing 0.2 clipped at
-0.5). Each run: ``--frames`` frames, ``--warmup`` random ones, a deterministic evaluation every
-``--eval-every`` frames over 5 fixed initial states.
+batch 256, gamma 0.99, tau 0.005, policy delay 2, one update per frame, l2 TD loss) and, by
+default, the driving recipe's tanh hidden layers and Fujimoto's noise scales relative to
+Pendulum's max torque 2 (exploration 0.1, target smoothing 0.2 clipped at 0.5);
+``--activation relu --noise-unit 1`` gives TorchRL's sota TD3 recipe's ReLU layers and absolute
+noises instead. Each run: ``--frames`` frames, ``--warmup`` random ones, a deterministic
+evaluation every ``--eval-every`` frames over 5 fixed initial states.
 
 Every evaluation also measures the critic on the visited states: ``q_bias`` (Q_0(s_t, a_t) minus
 the discounted return-to-go of the first 100 steps, truncated at the episode's end),
@@ -13,8 +15,9 @@ the discounted return-to-go of the first 100 steps, truncated at the episode's e
 l_inf size r moves Q by ``r * grad_l1``) and ``action_gap`` (``Q_0(s, pi(s))`` minus the mean Q
 of 8 uniform random actions: the signal the actor climbs).
 
-    python benchmarks/pendulum_td3.py [--configs none actor critic both critic@0.01 both@0.01]
-        [--seeds 0 1 2] [--frames 15000] [--workers 2] [--out results/pendulum]
+    python benchmarks/pendulum_td3.py [--configs none actor critic both critic@0.01 both@0.01
+        critic:k0.5] [--seeds 0 1 2] [--frames 15000] [--workers 2] [--out results/pendulum]
+        [--activation tanh|relu] [--noise-unit 2]
 
 Runs go to worker processes with one torch thread each; each finished run is written to
 ``<out>/<config>_seed<k>.json`` at once (finished runs are skipped on a rerun), and the summary
@@ -50,45 +53,75 @@ EVAL_SEEDS = (1000, 1001, 1002, 1003, 1004)
 DEFAULT_CONFIGS = ("none", "actor", "critic", "both", "critic@0.01", "both@0.01")
 
 
-def parse_config(name: str) -> tuple[str, float]:
-    """``"critic@0.01"`` -> ``("critic", 0.01)``; no ``@``: eps 0.05 (the paper)."""
-    side, _, eps = name.partition("@")
+def parse_config(name: str) -> tuple[str, float, float]:
+    """``"critic@0.01"`` -> ``("critic", 0.01, 1.0)``, ``"critic:k0.5"`` -> kappa 0.5.
+
+    ``side[@eps][:k<kappa>]``; no ``@``: eps 0.05 (the paper); no ``:k``: kappa 1 (the paper).
+    """
+    head, _, kappa = name.partition(":k")
+    side, _, eps = head.partition("@")
     if side not in ("none", "actor", "critic", "both"):
         raise SystemExit(f"unknown side {side!r} in config {name!r}: none | actor | critic | both")
-    return side, float(eps) if eps else 0.05
+    try:
+        return side, float(eps) if eps else 0.05, float(kappa) if kappa else 1.0
+    except ValueError:
+        raise SystemExit(f"config {name!r} is not side[@eps][:k<kappa>]") from None
 
 
-def make_agent(env: GymEnv, side: str, eps: float):
-    """Actor (tanh onto the torque range), critic, loss, target updater, exploration policy."""
+def make_agent(
+    env: GymEnv,
+    side: str,
+    eps: float,
+    kappa: float = 1.0,
+    activation: str = "tanh",
+    noise_unit: float = MAX_TORQUE,
+):
+    """Actor (tanh onto the torque range), critic, loss, target updater, exploration policy.
+
+    ``activation``: the hidden layers' (``tanh``: TorchRL's MLP default, the driving recipe's;
+    ``relu``: CAT's and TorchRL's sota TD3 recipe's). Noise scales are multiples of
+    ``noise_unit`` (the max torque: Fujimoto's convention; 1: TorchRL's sota recipe's).
+    """
+    act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[activation]
     spec = env.action_spec_unbatched
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_dim = spec.shape[-1]
     actor = TensorDictSequential(
         TensorDictModule(
-            MLP(in_features=obs_dim, out_features=act_dim, num_cells=[256, 256]),
+            MLP(
+                in_features=obs_dim,
+                out_features=act_dim,
+                num_cells=[256, 256],
+                activation_class=act,
+            ),
             in_keys=["observation"],
             out_keys=["param"],
         ),
         TanhModule(in_keys=["param"], out_keys=["action"], spec=spec),
     )
     qvalue = ValueOperator(
-        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=[256, 256]),
+        MLP(
+            in_features=obs_dim + act_dim,
+            out_features=1,
+            num_cells=[256, 256],
+            activation_class=act,
+        ),
         in_keys=["observation", "action"],
     )
     kwargs = dict(
         action_spec=spec,
         num_qvalue_nets=2,
-        policy_noise=0.2 * MAX_TORQUE,
-        noise_clip=0.5 * MAX_TORQUE,
+        policy_noise=0.2 * noise_unit,
+        noise_clip=0.5 * noise_unit,
         loss_function="l2",
     )
     if side == "none":
         loss = TD3Loss(actor, qvalue, **kwargs)
     else:
-        loss = FRMTD3Loss(actor, qvalue, frm_side=side, eps=eps, **kwargs)
+        loss = FRMTD3Loss(actor, qvalue, frm_side=side, eps=eps, kappa=kappa, **kwargs)
     loss.make_value_estimator(gamma=0.99)
     noise = AdditiveGaussianModule(
-        spec=spec, sigma_init=0.1 * MAX_TORQUE, sigma_end=0.1 * MAX_TORQUE, annealing_num_steps=1
+        spec=spec, sigma_init=0.1 * noise_unit, sigma_end=0.1 * noise_unit, annealing_num_steps=1
     )
     return actor, loss, SoftUpdate(loss, tau=0.005), TensorDictSequential(actor, noise)
 
@@ -149,14 +182,22 @@ def evaluate(actor, loss, env: GymEnv) -> dict[str, float]:
     return {"return": statistics.mean(returns), **probe}
 
 
-def train(config: str, seed: int, frames: int, warmup: int, eval_every: int) -> dict:
+def train(
+    config: str,
+    seed: int,
+    frames: int,
+    warmup: int,
+    eval_every: int,
+    activation: str = "tanh",
+    noise_unit: float = MAX_TORQUE,
+) -> dict:
     """One run; returns its record (config, seed, evaluations, wall seconds)."""
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    side, eps = parse_config(config)
+    side, eps, kappa = parse_config(config)
     env, eval_env = GymEnv("Pendulum-v1"), GymEnv("Pendulum-v1")
     env.set_seed(seed)
-    actor, loss, updater, policy = make_agent(env, side, eps)
+    actor, loss, updater, policy = make_agent(env, side, eps, kappa, activation, noise_unit)
     critic_opt = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=3e-4)
     actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-4)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(frames), batch_size=256)
@@ -188,6 +229,9 @@ def train(config: str, seed: int, frames: int, warmup: int, eval_every: int) -> 
         "config": config,
         "frm_side": side,
         "eps": eps,
+        "kappa": kappa,
+        "activation": activation,
+        "noise_unit": noise_unit,
         "seed": seed,
         "history": history,
         "wall_s": time.perf_counter() - start,
@@ -231,6 +275,13 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=1000)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--activation", choices=["tanh", "relu"], default="tanh")
+    parser.add_argument(
+        "--noise-unit",
+        type=float,
+        default=MAX_TORQUE,
+        help="noise scales in this unit (2: Fujimoto's, the max torque; 1: TorchRL's sota recipe)",
+    )
     parser.add_argument("--out", type=Path, default=Path("results/pendulum"))
     args = parser.parse_args()
     for config in args.configs:
@@ -239,7 +290,7 @@ def main() -> None:
         raise SystemExit("--eval-every must be a multiple of 200 dividing --frames")
     args.out.mkdir(parents=True, exist_ok=True)
     jobs = [
-        (config, seed, args.frames, args.warmup, args.eval_every)
+        (config, seed, args.frames, args.warmup, args.eval_every, args.activation, args.noise_unit)
         for config in args.configs
         for seed in args.seeds
         if not (args.out / f"{config}_seed{seed}.json").exists()
@@ -258,6 +309,8 @@ def main() -> None:
         "threads_per_run": 1,
         "workers": args.workers,
         "frames": args.frames,
+        "activation": args.activation,
+        "noise_unit": args.noise_unit,
         "configs": summarise(records),
     }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -20,8 +20,10 @@ after env steps and resets), ``frames_per_s``, ``updates_per_s``, ``loop_s_per_u
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
+import logging
 import os
 import platform
 import statistics
@@ -101,7 +103,8 @@ def run_variant(recipe, name: str, args, out_dir: Path) -> dict:
         f"compile.compile={str(args.compile).lower()}",
     ]
     start = time.perf_counter()
-    run_dir = recipe.main(overrides)
+    with contextlib.redirect_stdout(sys.stderr):  # stdout carries the JSON report alone
+        run_dir = recipe.main(overrides)
     wall = time.perf_counter() - start
     parts = timeit.todict(percall=False)
     record = json.loads((run_dir / "record.json").read_text())
@@ -189,6 +192,7 @@ def main() -> None:
     if args.num_envs is None:
         args.num_envs = utils.load_config([])["env"]["num_envs"]
     os.environ.setdefault("WANDB_MODE", "offline")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
     recipe = load_recipe()
     recipe.make_env = timed_env(recipe.make_env)
     report = {

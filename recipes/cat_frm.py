@@ -87,10 +87,12 @@ def main(argv: list[str] | None = None) -> Path:
     optimizers = make_optimizers(cfg, loss)
     buffer = make_replay_buffer(cfg, device)
     frames = updates = 0
+    wall_before = 0.0  # loop seconds of earlier segments, up to their last checkpoint
     checkpoint = run_dir / "checkpoint.pt"
     if checkpoint.exists():
         state = torch.load(checkpoint, map_location=device, weights_only=False)
         frames, updates = state["frames"], state["updates"]
+        wall_before = state.get("wall_s", 0.0)
         loss.load_state_dict(state["loss"])
         for name, optimizer in optimizers.items():
             optimizer.load_state_dict(state["optimizers"][name])
@@ -133,6 +135,7 @@ def main(argv: list[str] | None = None) -> Path:
             "buffer": buffer.state_dict(),
             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
             "rng": torch.get_rng_state(),
+            "wall_s": wall_before + time.perf_counter() - start,
         }
         if isinstance(env, BatchedDrivingEnv):  # its ego memory: the adversary's targets
             state["memory"] = env.memory.state_dict()
@@ -208,7 +211,7 @@ def main(argv: list[str] | None = None) -> Path:
     with timeit("checkpoint"):
         save(final=True)
     record.data["final"] = {"frames": frames, "updates": updates, **record.data["history"][-1]}
-    record.data["wall_s"] = time.perf_counter() - start
+    record.data["wall_s"] = wall_before + time.perf_counter() - start
     record.data["finished"] = True
     record.save()
     if logger is not None:

@@ -6,14 +6,14 @@ seed: 0
 
 env:
   backend: batched          # batched | highway
-  num_envs: 16              # paper: 1 (CAT)
+  num_envs: 80              # paper: 1 (CAT); 3.5x the frames/s of 16 (benchmarks/training_loop.py)
   device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
   terminate_on_crash: false # CAT: crashes do not end training episodes
   bank_seed: 0
 
 collector:
   total_frames: 60000       # paper: 1000000
-  frames_per_batch: 160     # 10 steps of 16 envs
+  frames_per_batch: 160     # 2 steps of 80 envs, 40 updates: 4 frames per update
   init_random_frames: 4000  # paper: 10000
   adversary_slope: 1.8      # CAT's schedule p_adv = min(slope * t / T, cap)
   adversary_cap: 0.9

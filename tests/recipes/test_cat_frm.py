@@ -122,8 +122,13 @@ def test_tiny_run_of_each_variant(recipe, tmp_path, algorithm, variant):
         "robust/value_deviation_mean",
         "robust/policy_kl_mean",
         "train/loss_qvalue",
+        "train/grad_norm_critic",
+        "train/grad_norm_actor",
+        "time/update/loss",
+        "time/collect",
     ):
         assert key in final, key
+    assert 0 < record["wall_s"] and final["time/update/loss"] < record["wall_s"]
     assert 0 <= final["eval/adversarial/route_completion"] <= 1
     assert set(record["baselines"]["random"]) >= {"normal/crash_rate", "adversarial/crash_rate"}
     assert (run_dir / "policy.pt").exists()
