@@ -49,20 +49,27 @@ def plot(summary: dict, out: Path) -> None:
 
 
 def table(summary: dict) -> str:
-    """Markdown: final return (mean of the last 3 evaluations) and the probes at the end."""
+    """Markdown: final return, frames to -200 per seed, critic probes at the last evaluation.
+
+    The final return is the mean of the last 3 evaluations.
+    """
     rows = [
-        "| config | final return | per seed | Q bias | abs(dQ/ds)_1 | action gap | wall s |",
-        "|---|---|---|---|---|---|---|",
+        "| config | final return | per seed | frames to >= -200 | Q bias | abs(dQ/ds)_1 "
+        "| action gap | wall s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for config, entry in summary["configs"].items():
         final = entry["final_return"]
         seeds = ", ".join(f"{v:.0f}" for v in final["per_seed"])
+        solved = ", ".join(
+            "never" if f is None else f"{f / 1000:g}k" for f in entry["frames_to_solve"]["per_seed"]
+        )
         probes = [
             f"{entry[key]['mean'][-1]:.1f} +- {entry[key]['std'][-1]:.1f}"
             for key in ("q_bias", "grad_l1", "action_gap")
         ]
         rows.append(
-            f"| {config} | {final['mean']:.0f} +- {final['std']:.0f} | {seeds} | "
+            f"| {config} | {final['mean']:.0f} +- {final['std']:.0f} | {seeds} | {solved} | "
             + " | ".join(probes)
             + f" | {entry['wall_s_median']:.0f} |"
         )

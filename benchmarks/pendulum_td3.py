@@ -50,6 +50,7 @@ from torchrl_frm import FRMTD3Loss
 
 MAX_TORQUE = 2.0
 EVAL_SEEDS = (1000, 1001, 1002, 1003, 1004)
+SOLVED_RETURN = -200.0  # "solved" once the mean evaluation return reaches it
 DEFAULT_CONFIGS = ("none", "actor", "critic", "both", "critic@0.01", "both@0.01")
 
 
@@ -262,6 +263,11 @@ def summarise(records: list[dict]) -> dict:
             "per_seed": last,
             "of": "mean of the last 3 evaluations",
         }
+        solved = [
+            next((h["frames"] for h in r["history"] if h["return"] >= SOLVED_RETURN), None)
+            for r in runs
+        ]
+        entry["frames_to_solve"] = {"per_seed": solved, "threshold": SOLVED_RETURN}
         entry["wall_s_median"] = statistics.median(r["wall_s"] for r in runs)
         out[config] = entry
     return out
