@@ -42,7 +42,14 @@ def plot(summary: dict, out: Path) -> None:
     axes[2].set_yscale("log")
     axes[0].legend(fontsize=8, title="frm side @ eps", title_fontsize=8)
     seeds = len(next(iter(summary["configs"].values()))["seeds"])
-    fig.suptitle(f"TD3 / FRMTD3Loss on Pendulum-v1, mean +- std over {seeds} seeds", fontsize=11)
+    settings = (
+        f", {summary['activation']} layers, noise unit {summary['noise_unit']:g}"
+        if "activation" in summary
+        else ""
+    )
+    fig.suptitle(
+        f"TD3 / FRMTD3Loss on Pendulum-v1, mean +- std over {seeds} seeds{settings}", fontsize=11
+    )
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
