@@ -203,11 +203,10 @@ def main(argv: list[str] | None = None) -> Path:
         message = f"{error}; training stopped, {kept}"
         record.data["stopped"] = message
         record.save()
+        raise NonFiniteError(message) from None
+    finally:
         collector.shutdown()
         bar.close()
-        raise NonFiniteError(message) from None
-    collector.shutdown()
-    bar.close()
     with timeit("checkpoint"):
         save(final=True)
     record.data["final"] = {"frames": frames, "updates": updates, **record.data["history"][-1]}

@@ -329,14 +329,16 @@ class UpdateStep:
 
     def __call__(self, batch: TensorDictBase, update: int) -> dict[str, Tensor]:
         """One update on ``batch``; the targets move when the actor does."""
+        sac = self.algorithm == "sac"
+        moves_actor = sac or update % self.policy_delay == 0
         with timeit("update/loss"):
-            if self.algorithm == "sac":
+            if sac:
                 metrics = self._run("sac", batch, *self.optimizers)
             else:
                 metrics = self._run("critic", batch, "critic")
-                if update % self.policy_delay == 0:
+                if moves_actor:
                     metrics.update(self._run("actor", batch, "actor"))
-        if self.algorithm == "sac" or update % self.policy_delay == 0:
+        if moves_actor:
             with timeit("update/target"):
                 self.target_updater.step()
         return metrics
@@ -372,8 +374,7 @@ class UpdateStep:
         out = self.loss(batch)
         total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         norms = self._backward_and_step(total, *self.optimizers)
-        scalars = {key: value.detach() for key, value in out.items() if value.numel() == 1}
-        return {**scalars, **norms}
+        return {**_scalars(out), **norms}
 
 
 def _scalars(metadata: dict) -> dict[str, Tensor]:
@@ -394,7 +395,7 @@ class NonFiniteGuard:
     :meth:`watch` notes, on the values' device, the first update at which any watched scalar
     (losses, gradient norms) was not finite; :meth:`check` reads that back and raises
     :class:`NonFiniteError` naming the quantity and the update. :meth:`check_batch` raises at
-    once on a collected batch with a non-finite observation or reward.
+    once on a collected batch with a non-finite observation or reward (one host read too).
     """
 
     def __init__(self) -> None:
@@ -423,9 +424,14 @@ class NonFiniteGuard:
     @staticmethod
     def check_batch(batch: TensorDictBase, frames: int) -> None:
         """Raise :class:`NonFiniteError` if a float entry of a collected batch is non-finite."""
-        for key in ("observation", ("next", "observation"), ("next", "reward")):
-            value = batch.get(key, None)
-            if value is not None and not bool(torch.isfinite(value).all()):
+        keys = [
+            key
+            for key in ("observation", ("next", "observation"), ("next", "reward"))
+            if batch.get(key, None) is not None
+        ]
+        finite = torch.stack([torch.isfinite(batch.get(key)).all() for key in keys]).tolist()
+        for key, ok in zip(keys, finite, strict=True):
+            if not ok:
                 name = key if isinstance(key, str) else "/".join(key)
                 raise NonFiniteError(
                     f"non-finite {name} in the batch collected up to {frames} frames"
