@@ -20,7 +20,7 @@ from torchrl._utils import timeit
 from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
-from torchrl_frm.envs import cat_evaluation
+from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.metrics import robustness_metrics
 
@@ -32,6 +32,8 @@ from utils import (
     adversary_probability_at,
     eps_at,
     eval_scenarios,
+    evaluated_actor_state,
+    final_metrics,
     load_config,
     make_collector,
     make_env,
@@ -51,12 +53,17 @@ from utils import (
 def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
     """CAT's normal-then-adversarial protocol on the test scenes, and Table II's metrics.
 
-    The robustness metrics are measured on states the policy visits in the test scenes.
+    ``eval/*``: the online actor; TD3 also logs ``eval_target/*``, its target (Polyak-averaged)
+    actor. The robustness metrics are measured on states the online actor visits in the test
+    scenes.
     """
-    metrics = {
-        f"eval/{k}": v
-        for k, v in cat_evaluation(eval_env, actor, eval_scenarios(cfg)).summary().items()
-    }
+    scenarios = eval_scenarios(cfg)
+    online = cat_evaluation(eval_env, actor, scenarios).summary()
+    metrics = {f"eval/{k}": v for k, v in online.items()}
+    if cfg["loss"]["algorithm"] == "td3":
+        with loss.target_actor_network_params.to_module(actor):
+            target = cat_evaluation(eval_env, actor, scenarios).summary()
+        metrics.update({f"eval_target/{k}": v for k, v in target.items()})
     width = max(1, eval_env.batch_size.numel())
     steps = max(1, -(-cfg["eval"]["robustness_batch"] // width))
     with torch.no_grad():
@@ -71,6 +78,8 @@ def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> Path:
     """Train (or resume, or skip a finished run); returns the run folder."""
     cfg = load_config(sys.argv[1:] if argv is None else argv)
+    if cfg["threads"] is not None:
+        torch.set_num_threads(cfg["threads"])
     device = resolve_device(cfg["env"]["device"])
     run_dir = make_run_dir(cfg)
     record = RunRecord(run_dir / "record.json", cfg)
@@ -103,12 +112,14 @@ def main(argv: list[str] | None = None) -> Path:
         print(f"resuming {run_dir} at {frames} frames")
     record.start_segment(frames)
     logger = make_logger(cfg, run_dir)
-    if "random" not in record.data["baselines"]:
-        with timeit("eval"):
-            record.data["baselines"]["random"] = cat_evaluation(
-                eval_env, RandomPolicy(eval_env.action_spec), eval_scenarios(cfg)
-            ).summary()
-        record.save()
+    baselines = {"random": RandomPolicy(eval_env.action_spec), "idm": IDMLaneKeeper().as_policy()}
+    for name, policy in baselines.items():  # the reference lines of recipes/plot.py
+        if name not in record.data["baselines"]:
+            with timeit("eval"):
+                record.data["baselines"][name] = cat_evaluation(
+                    eval_env, policy, eval_scenarios(cfg)
+                ).summary()
+            record.save()
 
     col, interval = cfg["collector"], cfg["eval"]["interval_frames"]
     ckpt_interval = cfg["output"]["checkpoint_interval_frames"]
@@ -141,7 +152,7 @@ def main(argv: list[str] | None = None) -> Path:
             state["memory"] = env.memory.state_dict()
         save_checkpoint(checkpoint, state)
         if final:
-            torch.save(actor.state_dict(), run_dir / "policy.pt")
+            torch.save(evaluated_actor_state(cfg, actor, loss), run_dir / "policy.pt")
 
     batches = iter(collector)
     try:
@@ -209,7 +220,7 @@ def main(argv: list[str] | None = None) -> Path:
         bar.close()
     with timeit("checkpoint"):
         save(final=True)
-    record.data["final"] = {"frames": frames, "updates": updates, **record.data["history"][-1]}
+    record.data["final"] = final_metrics(cfg, record.data["history"], frames, updates)
     record.data["wall_s"] = wall_before + time.perf_counter() - start
     record.data["finished"] = True
     record.save()
@@ -219,17 +230,17 @@ def main(argv: list[str] | None = None) -> Path:
         wandb.finish()
     final, random = record.data["final"], record.data["baselines"]["random"]
 
-    def pair(source: dict, metric: str, prefix: str = "") -> str:
-        normal, adversarial = (
-            source[f"{prefix}normal/{metric}"],
-            source[f"{prefix}adversarial/{metric}"],
-        )
-        return f"{normal:.3f} / {adversarial:.3f}"
+    def pair(source: dict, metric: str) -> str:
+        return f"{source[f'normal/{metric}']:.3f} / {source[f'adversarial/{metric}']:.3f}"
 
-    print(f"done: {frames} frames, {updates} updates. Test scenes, normal / adversarial traffic:")
+    print(
+        f"done: {frames} frames, {updates} updates. Test scenes, normal / adversarial traffic, "
+        f"{cfg['eval']['policy']} actor, mean of the last {final['window']} evaluations:"
+    )
     for metric in ("route_completion", "crash_rate"):
         print(
-            f"  {metric:<17} {pair(final, metric, 'eval/')} (random policy: {pair(random, metric)})"
+            f"  {metric:<17} {pair(final, metric)} (last evaluation: "
+            f"{pair(final['last'], metric)}; random policy: {pair(random, metric)})"
         )
     print(f"results: {run_dir / 'record.json'} (metrics), {run_dir / 'policy.pt'} (actor weights)")
     return run_dir

@@ -3,6 +3,8 @@
 # to a 10-minute run on 2 CPU cores; the `paper` comments give CAT's value where it differs.
 
 seed: 0
+profile: null               # a named profile of recipes/profiles/ (profile=driver), applied first
+threads: null               # torch CPU threads (null: torch's default); 1 for two runs side by side
 
 env:
   backend: batched          # batched | highway
@@ -10,6 +12,12 @@ env:
   device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
   terminate_on_crash: false # CAT: crashes do not end training episodes
   bank_seed: 0
+  reward:                   # per decision step (CAT: 1 per metre, +10 arrival, -10 off road, -1 crash)
+    progress: 0.1           # per metre of route progress
+    arrival: 10.0
+    off_road: -10.0
+    crash: -5.0
+threads: null               # torch CPU threads (null: torch's default); 1 for two runs side by side
 
 collector:
   total_frames: 60000       # paper: 1000000
@@ -32,6 +40,7 @@ optim:
 
 network:
   hidden: [256, 256]
+  activation: tanh          # tanh (TorchRL's MLP default) | relu (CAT)
 
 loss:
   algorithm: td3            # td3 | sac
@@ -47,6 +56,9 @@ loss:
 
 eval:
   interval_frames: 10000    # paper: 25000
+  policy: online            # online | target: the actor evaluated and saved (TD3's target actor
+                            # is a Polyak average of the online one); TD3 logs both every time
+  final_window: 5           # record.json's final metrics: mean of the last n evaluations (CAT)
   num_scenarios: 100        # test ids 400..400+n-1
   robustness_eps: 0.05
   robustness_batch: 256

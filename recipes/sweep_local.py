@@ -51,7 +51,8 @@ def run_sweep(sweep_path: Path, extra: list[str], max_trials: int | None = None)
         code = subprocess.run([sys.executable, str(program), *overrides], env=env).returncode
         record_path = Path(cfg["output"]["dir"]) / run_name(cfg) / "record.json"
         record = json.loads(record_path.read_text()) if record_path.exists() else {}
-        value = (record.get("final") or {}).get(metric)
+        # the run's final figure: the mean of its last evaluations, keyed without "eval/"
+        value = (record.get("final") or {}).get(metric.removeprefix("eval/"))
         state = sweeps.RunState.finished if code == 0 else sweeps.RunState.failed
         finished.append(
             sweeps.SweepRun(

@@ -34,36 +34,75 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_frm import FRMSACLoss, FRMTD3Loss
 from torchrl_frm.envs import BACKENDS, OBS_DIM, TEST_IDS, adversarial_probability, make_driving_env
+from torchrl_frm.envs.rules import RewardConfig
 from torchrl_frm.envs.specs import ACTION_DIM
 
 CONFIG_PATH = Path(__file__).with_name("config.yaml")
 VARIANTS = {"cat": "none", "actor": "actor", "critic": "critic", "joint": "both"}
 """Recipe variant -> ``frm_side`` of the FRM losses (``cat``: plain CAT, no FRM)."""
 ALGORITHMS = ("td3", "sac")
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
+EVAL_POLICIES = ("online", "target")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 # ------------------------------------------------------------------------------------- config
-def load_config(overrides: list[str] = (), path: Path | str = CONFIG_PATH) -> dict:
-    """The YAML defaults updated by ``section.key=value`` overrides (values parsed as YAML).
+PROFILES_DIR = Path(__file__).with_name("profiles")
 
-    Raises ``ValueError`` for a malformed override or a key the defaults do not have.
+
+def profiles() -> list[str]:
+    """The named profiles (``recipes/profiles/<name>.yaml``)."""
+    return sorted(path.stem for path in PROFILES_DIR.glob("*.yaml"))
+
+
+def load_config(overrides: list[str] = (), path: Path | str = CONFIG_PATH) -> dict:
+    """The config: YAML defaults, then ``profile=<name>`` if given, then ``key=value`` overrides.
+
+    Overrides are ``section.key=value`` with values parsed as YAML, applied in that order.
+
+    Raises ``ValueError`` for a malformed override, a key the defaults do not have or an unknown
+    profile.
     """
     config = yaml.safe_load(Path(path).read_text())
+    pairs = []
     for override in overrides:
         key, sep, raw = override.lstrip("-").partition("=")
         if not sep or not key:
             raise ValueError(f"overrides look like section.key=value, got {override!r}")
-        target, parts = config, key.split(".")
-        for part in parts[:-1]:
-            if not isinstance(target.get(part), dict):
-                raise ValueError(f"unknown config key {key!r}")
-            target = target[part]
-        if parts[-1] not in target:
-            raise ValueError(f"unknown config key {key!r}")
-        target[parts[-1]] = yaml.safe_load(raw)
+        pairs.append((key, yaml.safe_load(raw)))
+    chosen = [value for key, value in pairs if key == "profile"]
+    if chosen and chosen[-1] is not None:
+        name = str(chosen[-1])
+        if name not in profiles():
+            raise ValueError(f"profile must be one of {profiles()}, got {name!r}")
+        profile = yaml.safe_load((PROFILES_DIR / f"{name}.yaml").read_text()) or {}
+        for key, value in _flatten(profile):
+            _set(config, key, value, f"profile {name!r}: ")
+        config["profile"] = name
+    for key, value in pairs:
+        if key != "profile":
+            _set(config, key, value)
     validate_config(config)
     return config
+
+
+def _flatten(tree: dict, prefix: str = ""):
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            yield from _flatten(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def _set(config: dict, key: str, value, where: str = "") -> None:
+    target, parts = config, key.split(".")
+    for part in parts[:-1]:
+        if not isinstance(target.get(part), dict):
+            raise ValueError(f"{where}unknown config key {key!r}")
+        target = target[part]
+    if parts[-1] not in target:
+        raise ValueError(f"{where}unknown config key {key!r}")
+    target[parts[-1]] = value
 
 
 def validate_config(cfg: dict) -> None:
@@ -103,6 +142,27 @@ def validate_config(cfg: dict) -> None:
             f"collector.total_frames ({col['total_frames']}) must exceed the random warm-up "
             f"collector.init_random_frames ({col['init_random_frames']})",
         ),
+        (
+            cfg["network"]["activation"] in ACTIVATIONS,
+            f"network.activation must be one of {sorted(ACTIVATIONS)}, "
+            f"got {cfg['network']['activation']!r}",
+        ),
+        (
+            cfg["eval"]["policy"] in EVAL_POLICIES,
+            f"eval.policy must be one of {EVAL_POLICIES}, got {cfg['eval']['policy']!r}",
+        ),
+        (
+            cfg["eval"]["policy"] == "online" or loss["algorithm"] == "td3",
+            "eval.policy=target needs loss.algorithm=td3 (SAC has no target actor)",
+        ),
+        (
+            isinstance(cfg["eval"]["final_window"], int) and cfg["eval"]["final_window"] >= 1,
+            "eval.final_window must be an int >= 1",
+        ),
+        (
+            cfg["threads"] is None or (isinstance(cfg["threads"], int) and cfg["threads"] >= 1),
+            f"threads must be null or an int >= 1, got {cfg['threads']!r}",
+        ),
         (cfg["replay_buffer"]["batch_size"] >= 1, "replay_buffer.batch_size must be >= 1"),
         (cfg["optim"]["updates_per_batch"] >= 1, "optim.updates_per_batch must be >= 1"),
         (cfg["optim"]["policy_delay"] >= 1, "optim.policy_delay must be >= 1"),
@@ -127,6 +187,7 @@ def validate_config(cfg: dict) -> None:
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
+    RewardConfig.from_dict(env["reward"])  # unknown reward terms raise, naming them
     resolve_device(env["device"])  # raises on an unavailable device
 
 
@@ -179,6 +240,7 @@ def make_env(cfg: dict, device: torch.device) -> EnvBase:
         env_cfg["backend"],
         env_cfg["num_envs"],
         terminate_on_crash=env_cfg["terminate_on_crash"],
+        reward=env_cfg["reward"],
         bank_seed=env_cfg["bank_seed"],
         device=device if env_cfg["backend"] == "batched" else "cpu",
     )
@@ -193,6 +255,7 @@ def make_eval_env(cfg: dict, device: torch.device) -> EnvBase:
         width,
         scenario_ids=TEST_IDS,
         terminate_on_crash=True,
+        reward=cfg["env"]["reward"],
         bank_seed=cfg["env"]["bank_seed"],
         device=device if backend == "batched" else "cpu",
     )
@@ -206,17 +269,19 @@ def eval_scenarios(cfg: dict) -> list[int]:
 def make_networks(
     cfg: dict, env: EnvBase, device: torch.device
 ) -> tuple[TensorDictModule, TensorDictModule]:
-    """CAT's networks: a 256-256 actor (tanh, or TanhNormal for SAC), a Q MLP on [obs, action]."""
+    """CAT's networks: a 256-256 actor (tanh, or TanhNormal for SAC), a Q MLP on [obs, action].
+
+    ``network.activation`` is the hidden layers' nonlinearity (CAT: ReLU; TorchRL's MLP: Tanh).
+    """
     hidden = list(cfg["network"]["hidden"])
+    mlp = {"num_cells": hidden, "activation_class": ACTIVATIONS[cfg["network"]["activation"]]}
     spec = env.action_spec_unbatched.to(device)
     if cfg["loss"]["algorithm"] == "td3":
-        body = nn.Sequential(
-            MLP(in_features=OBS_DIM, out_features=ACTION_DIM, num_cells=hidden), nn.Tanh()
-        )
+        body = nn.Sequential(MLP(in_features=OBS_DIM, out_features=ACTION_DIM, **mlp), nn.Tanh())
         actor = Actor(body, in_keys=["observation"], spec=spec)
     else:
         body = nn.Sequential(
-            MLP(in_features=OBS_DIM, out_features=2 * ACTION_DIM, num_cells=hidden),
+            MLP(in_features=OBS_DIM, out_features=2 * ACTION_DIM, **mlp),
             NormalParamExtractor(),
         )
         actor = ProbabilisticActor(
@@ -227,7 +292,7 @@ def make_networks(
             return_log_prob=True,
         )
     qvalue = ValueOperator(
-        MLP(in_features=OBS_DIM + ACTION_DIM, out_features=1, num_cells=hidden),
+        MLP(in_features=OBS_DIM + ACTION_DIM, out_features=1, **mlp),
         in_keys=["observation", "action"],
     )
     return actor.to(device), qvalue.to(device)
@@ -507,6 +572,42 @@ def adversary_probability_at(cfg: dict, frames: int) -> float:
 
 
 # ---------------------------------------------------------------------------- run bookkeeping
+def evaluated_actor_state(cfg: dict, actor: TensorDictModule, loss) -> dict[str, Tensor]:
+    """The state dict of the actor that ``eval.policy`` names (online, or TD3's target actor)."""
+    if cfg["eval"]["policy"] == "online":
+        return actor.state_dict()
+    with loss.target_actor_network_params.to_module(actor):
+        return {key: value.detach().clone() for key, value in actor.state_dict().items()}
+
+
+def final_metrics(cfg: dict, history: list[dict], frames: int, updates: int) -> dict:
+    """``record.json``'s ``final``: the mean of the last ``eval.final_window`` evaluations.
+
+    Keys ``normal/<metric>``, ``adversarial/<metric>`` (of the actor ``eval.policy`` names) and
+    ``robust/<metric>``; ``last`` holds the last evaluation's own numbers, ``window`` the number
+    of evaluations averaged (fewer when the run had fewer).
+    """
+    prefix = "eval/" if cfg["eval"]["policy"] == "online" else "eval_target/"
+    recent = history[-cfg["eval"]["final_window"] :]
+
+    def strip(entry: dict) -> dict[str, float]:
+        out = {k.removeprefix(prefix): v for k, v in entry.items() if k.startswith(prefix)}
+        out.update({k: v for k, v in entry.items() if k.startswith("robust/")})
+        return out
+
+    keys = strip(recent[-1])
+    mean = {k: sum(strip(entry)[k] for entry in recent) / len(recent) for k in keys}
+    last = {"frames": recent[-1]["frames"], **keys}
+    return {
+        "frames": frames,
+        "updates": updates,
+        "policy": cfg["eval"]["policy"],
+        "window": len(recent),
+        **mean,
+        "last": last,
+    }
+
+
 def write_json(path: Path, payload: dict) -> None:
     """Write JSON atomically (a crash leaves the old file or the new one, never half of one)."""
     tmp = path.with_suffix(path.suffix + ".tmp")

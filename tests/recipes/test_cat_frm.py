@@ -61,6 +61,11 @@ def utils():
         ("loss.epsilon=0.1", "unknown config key"),
         ("eps", "section.key=value"),
         ("env.device=cuda:7", "env.device"),
+        ("network.activation=gelu", "network.activation"),
+        ("eval.policy=best", "eval.policy"),
+        ("eval.final_window=0", "eval.final_window"),
+        ("threads=0", "threads"),
+        ("env.reward={speed: 1.0}", "unknown reward terms"),
     ],
 )
 def test_bad_config_fails_before_training(utils, override, match):
@@ -115,7 +120,15 @@ def test_tiny_run_of_each_variant(recipe, tmp_path, algorithm, variant):
     record = json.loads((run_dir / "record.json").read_text())
     assert record["finished"] and record["final"]["frames"] == 640
     assert [row["frames"] for row in record["history"]] == [320, 640]
-    final = record["final"]
+    final, last = record["final"], record["history"][-1]
+    assert final["window"] == 2 and final["last"]["frames"] == 640
+    for key, logged in (
+        ("normal/crash_rate", "eval/normal/crash_rate"),
+        ("adversarial/route_completion", "eval/adversarial/route_completion"),
+        ("robust/policy_kl_mean", "robust/policy_kl_mean"),
+    ):
+        assert final[key] == pytest.approx(sum(row[logged] for row in record["history"]) / 2)
+        assert final["last"][key] == last[logged]
     for key in (
         "eval/normal/crash_rate",
         "eval/adversarial/route_completion",
@@ -127,12 +140,14 @@ def test_tiny_run_of_each_variant(recipe, tmp_path, algorithm, variant):
         "time/update/loss",
         "time/collect",
     ):
-        assert key in final, key
-    assert 0 < record["wall_s"] and final["time/update/loss"] < record["wall_s"]
-    assert 0 <= final["eval/adversarial/route_completion"] <= 1
-    assert set(record["baselines"]["random"]) >= {"normal/crash_rate", "adversarial/crash_rate"}
+        assert key in last, key
+    assert ("eval_target/normal/crash_rate" in last) == (algorithm == "td3")
+    assert 0 < record["wall_s"] and last["time/update/loss"] < record["wall_s"]
+    assert 0 <= final["adversarial/route_completion"] <= 1
+    for baseline in ("random", "idm"):
+        assert set(record["baselines"][baseline]) >= {"normal/crash_rate", "adversarial/crash_rate"}
     assert (run_dir / "policy.pt").exists()
-    gaps = [key for key in final if key.startswith("train/frm_gap")]
+    gaps = [key for key in last if key.startswith("train/frm_gap")]
     assert bool(gaps) == (variant != "cat")
 
 

@@ -34,6 +34,11 @@ MAX_BACKGROUND = 16
 NUM_SCENARIOS = 500
 TRAIN_IDS = range(0, 400)
 TEST_IDS = range(400, 500)
+EGO_CLEARANCE = (25.0, 15.0)
+"""Free distance [m] along the road around the ego's start: in its own lane, in the other lanes.
+The second was 0 before: a vehicle could start beside the ego, and the adversary, which prefers
+early collisions (CAT's 0.99^k), then cut into it within 1.5 s, too soon to react (7.7% of the
+IDM keeper's adversarial test crashes, crash attribution in ``docs/driving.md``)."""
 OPPONENT_LOOKAHEAD = 8.0
 """Horizon [s] of the opponent-selection rule (CAT's futures are 8 s long)."""
 
@@ -95,7 +100,7 @@ def _draw_scenario(bank_seed: int, scenario_id: int) -> Scenario:
     for lane in range(lanes):
         x = EGO_START_X - 60.0 + rng.uniform(0.0, mean_gap)
         while x < EGO_START_X + 200.0:
-            clear_of_ego = lane != ego_lane or abs(x - EGO_START_X) > 25.0
+            clear_of_ego = abs(x - EGO_START_X) > EGO_CLEARANCE[int(lane != ego_lane)]
             if clear_of_ego:
                 speed = rng.uniform(17.0, 27.0)
                 target = min(speed + rng.uniform(-1.0, 3.0), SPEED_LIMIT)

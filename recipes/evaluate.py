@@ -1,0 +1,118 @@
+"""Re-evaluate a saved policy with CAT's protocol (normal pass, then adversarial pass).
+
+    python recipes/evaluate.py runs/<name>                      # the run's own test scenes
+    python recipes/evaluate.py runs/<name> --bank-seed 1        # an unseen scene bank
+    python recipes/evaluate.py runs/<name> --json               # one JSON object
+    python recipes/evaluate.py idm --attribution                # the scripted IDM keeper
+
+``RUN_DIR`` is a recipe run folder (``record.json`` + ``policy.pt``; the policy is the actor that
+``eval.policy`` saved, so evaluating with the run's own bank reproduces its last evaluation), or
+``idm`` for the scripted IDM lane keeper. The JSON keys are those of ``record.json``'s final
+metrics: ``normal/crash_rate``, ``adversarial/route_completion``, ...; with ``--attribution``
+also ``<pass>/crashes/<kind>`` (see :func:`torchrl_frm.envs.attribution.crash_attribution`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from torchrl_frm.envs import CATEvaluation, IDMLaneKeeper, cat_evaluation
+from torchrl_frm.envs.attribution import crash_attribution
+from torchrl_frm.envs.scenarios import TEST_IDS
+
+from utils import load_config, make_eval_env, make_networks
+
+SCRIPTED = "idm"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line; exits with status 2 and one line on bad input."""
+    parser = argparse.ArgumentParser(
+        description="Re-evaluate a saved policy with CAT's protocol on the test scenes."
+    )
+    parser.add_argument("run_dir", help="a run folder (record.json + policy.pt), or 'idm'")
+    parser.add_argument(
+        "--bank-seed", type=int, default=None, help="scene bank (default: the run's)"
+    )
+    parser.add_argument(
+        "--num-scenarios", type=int, default=None, help="first N test scenes (default: the run's)"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--attribution", action="store_true", help="classify every crash and test avoidability"
+    )
+    args = parser.parse_args(argv)
+    if args.num_scenarios is not None and not 1 <= args.num_scenarios <= len(TEST_IDS):
+        parser.error(f"--num-scenarios must be in [1, {len(TEST_IDS)}], got {args.num_scenarios}")
+    if args.bank_seed is not None and args.bank_seed < 0:
+        parser.error(f"--bank-seed must be >= 0, got {args.bank_seed}")
+    if args.run_dir != SCRIPTED:
+        run = Path(args.run_dir)
+        for name in ("record.json", "policy.pt"):
+            if not (run / name).is_file():
+                parser.error(f"{run} has no {name}: not a finished run folder (or use 'idm')")
+    return args
+
+
+def load_policy(args: argparse.Namespace) -> tuple[dict, torch.nn.Module]:
+    """The run's config (with the command line's bank and scene count) and its saved actor."""
+    if args.run_dir == SCRIPTED:
+        cfg = load_config(["logger.backend=none"])
+    else:
+        record = json.loads((Path(args.run_dir) / "record.json").read_text())
+        cfg = record["config"]
+    cfg["env"]["device"] = "cpu"
+    if args.bank_seed is not None:
+        cfg["env"]["bank_seed"] = args.bank_seed
+    if args.num_scenarios is not None:
+        cfg["eval"]["num_scenarios"] = args.num_scenarios
+    if args.run_dir == SCRIPTED:
+        return cfg, IDMLaneKeeper().as_policy()
+    env = make_eval_env(cfg, torch.device("cpu"))
+    actor, _ = make_networks(cfg, env, torch.device("cpu"))
+    state = torch.load(Path(args.run_dir) / "policy.pt", map_location="cpu", weights_only=True)
+    actor.load_state_dict(state)
+    return cfg, actor
+
+
+def evaluate(cfg: dict, policy) -> CATEvaluation:
+    """CAT's protocol on the first ``eval.num_scenarios`` test scenes of ``env.bank_seed``."""
+    env = make_eval_env(cfg, torch.device("cpu"))
+    return cat_evaluation(env, policy, list(TEST_IDS)[: cfg["eval"]["num_scenarios"]])
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    """Evaluate, print a table (or JSON), return the metrics."""
+    args = parse_args(argv)
+    cfg, policy = load_policy(args)
+    torch.manual_seed(0)
+    evaluation = evaluate(cfg, policy)
+    metrics = evaluation.summary()
+    if args.attribution:
+        if cfg["env"]["backend"] != "batched":
+            sys.exit("error: --attribution needs the batched backend (env.backend=batched)")
+        env = make_eval_env(cfg, torch.device("cpu"))
+        metrics.update(crash_attribution(env, policy, evaluation).summary())
+    if args.json:
+        print(json.dumps(metrics, sort_keys=True))
+    else:
+        print(
+            f"{args.run_dir}: bank {cfg['env']['bank_seed']}, "
+            f"{cfg['eval']['num_scenarios']} test scenes"
+        )
+        print(f"  {'metric':<28}{'normal':>10}{'adversarial':>13}")
+        names = sorted({key.split("/", 1)[1] for key in metrics})
+        for name in names:
+            normal, adversarial = metrics.get(f"normal/{name}"), metrics.get(f"adversarial/{name}")
+            cells = ["-" if v is None else f"{v:.3f}" for v in (normal, adversarial)]
+            print(f"  {name:<28}{cells[0]:>10}{cells[1]:>13}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
