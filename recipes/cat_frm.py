@@ -4,7 +4,8 @@
     python recipes/cat_frm.py loss.variant=critic loss.eps=0.02 seed=3
 
 Writes ``runs/<name>/``: ``record.json`` (config, metrics over time, final metrics), a checkpoint
-(a killed run restarted with the same command resumes from it), ``policy.pt`` and, unless
+(a killed run restarted with the same command resumes from it), ``policy.pt`` (the actor that
+``eval.policy`` names), ``critic.pt`` (the Q ensemble's parameters) and, unless
 ``logger.backend=none``, an offline W&B run (online when W&B is configured; ``WANDB_MODE`` wins).
 """
 
@@ -153,6 +154,8 @@ def main(argv: list[str] | None = None) -> Path:
         save_checkpoint(checkpoint, state)
         if final:
             torch.save(evaluated_actor_state(cfg, actor, loss), run_dir / "policy.pt")
+            # the Q ensemble, for robustness metrics of the saved run (recipes/study.py)
+            torch.save(loss.qvalue_network_params.state_dict(), run_dir / "critic.pt")
 
     batches = iter(collector)
     try:

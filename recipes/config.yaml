@@ -10,7 +10,8 @@ env:
   backend: batched          # batched | highway
   num_envs: 80              # paper: 1 (CAT); 3.5x the frames/s of 16 (benchmarks/training_loop.py)
   device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
-  terminate_on_crash: false # CAT: crashes do not end training episodes
+  terminate_on_crash: true  # CAT: false; here a crashed car stops, the rest of its episode is dead
+                            # time (docs/recipes.md, driver ablation)
   bank_seed: 0
   reward:                   # per decision step (CAT: 1 per metre, +10 arrival, -10 off road, -1 crash)
     progress: 0.1           # per metre of route progress
@@ -22,7 +23,7 @@ threads: null               # torch CPU threads (null: torch's default); 1 for t
 collector:
   total_frames: 60000       # paper: 1000000
   frames_per_batch: 160     # 2 steps of 80 envs, 40 updates: 4 frames per update
-  init_random_frames: 4000  # paper: 10000
+  init_random_frames: 10000 # CAT's
   adversary_slope: 1.8      # CAT's schedule p_adv = min(slope * t / T, cap)
   adversary_cap: 0.9
 
@@ -40,7 +41,7 @@ optim:
 
 network:
   hidden: [256, 256]
-  activation: tanh          # tanh (TorchRL's MLP default) | relu (CAT)
+  activation: relu          # relu (CAT) | tanh (TorchRL's MLP default)
 
 loss:
   algorithm: td3            # td3 | sac

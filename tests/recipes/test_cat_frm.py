@@ -238,3 +238,21 @@ def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
     (run_dir,) = tmp_path.iterdir()
     record = json.loads((run_dir / "record.json").read_text())
     assert record["finished"] and record["final"]["frames"] == 640
+
+
+def test_a_profile_applies_before_the_command_line(utils):
+    cfg = utils.load_config(["profile=driver", "collector.total_frames=30000"])
+    profile = yaml.safe_load((RECIPES / "profiles" / "driver.yaml").read_text())
+    assert cfg["profile"] == "driver" and cfg["loss"]["variant"] == profile["loss"]["variant"]
+    assert cfg["optim"]["updates_per_batch"] == profile["optim"]["updates_per_batch"]
+    assert cfg["collector"]["total_frames"] == 30000  # the command line wins
+    assert utils.load_config([])["loss"]["variant"] != profile["loss"]["variant"]
+
+
+def test_unknown_profiles_and_profile_keys_are_refused(utils, tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="profile must be one of"):
+        utils.load_config(["profile=fast"])
+    (tmp_path / "broken.yaml").write_text("loss:\n  epsilon: 0.1\n")
+    monkeypatch.setattr(utils, "PROFILES_DIR", tmp_path)
+    with pytest.raises(ValueError, match="profile 'broken': unknown config key 'loss.epsilon'"):
+        utils.load_config(["profile=broken"])

@@ -1,0 +1,9 @@
+# The driver profile: TD3 without FRM (variant cat) in CAT's adversarial traffic, on the budget
+# that met (or came nearest) the driver targets (docs/recipes.md, "A driver at CAT's level").
+# The study selects it and sets loss.variant: `python recipes/cat_frm.py profile=driver seed=1`.
+loss:
+  variant: cat
+collector:
+  total_frames: 250000      # CAT: 1M; 240k frames after the 10k random warm-up
+optim:
+  updates_per_batch: 38     # 57,000 updates in all (the budget: <= 60,000)

@@ -1,0 +1,91 @@
+"""recipes/study.py: runs grid cells as recipe runs, publishes small files, skips and resumes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from test_cat_frm import RECIPES, TINY, load
+
+
+@pytest.fixture(scope="module")
+def study():
+    return load("study")
+
+
+def test_status_and_bad_input(study, tmp_path, capsys):
+    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    assert study.main(["--status", "--variants", "cat", "joint", "--seeds", "0", *dirs]) == 0
+    out = capsys.readouterr().out
+    assert "todo (2): cat_seed0 joint_seed0" in out and "done (0)" in out
+    for args, message in (
+        (["--variants", "robust"], "--variants"),
+        (["--seeds", "-1"], "--seeds"),
+        (["--profile", "fast"], "--profile"),
+        (["loss.epsilon=1"], "unknown config key"),
+    ):
+        done = subprocess.run(
+            [sys.executable, str(RECIPES / "study.py"), *args, *dirs],
+            capture_output=True,
+            text=True,
+        )
+        assert done.returncode == 2 and message in done.stderr, (args, done.stderr)
+        assert "Traceback" not in done.stderr
+
+
+@pytest.mark.slow
+def test_runs_a_cell_publishes_it_and_skips_it_next_time(study, tmp_path, capsys):
+    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    args = ["--variants", "cat", "--seeds", "0", "--jobs", "1", *dirs, *TINY]
+    assert study.main(args) == 0
+    cell = tmp_path / "r" / "cat_seed0"
+    assert sorted(p.name for p in cell.iterdir()) == ["critic.pt", "policy.pt", "record.json"]
+    record = json.loads((cell / "record.json").read_text())
+    assert record["finished"] and record["config"]["profile"] == "driver"
+    assert record["config"]["loss"]["variant"] == "cat" and record["config"]["seed"] == 0
+    assert (tmp_path / "w" / "cat_seed0" / "checkpoint.pt").exists()  # stays in the work folder
+    capsys.readouterr()
+    assert study.main(args) == 0
+    out = capsys.readouterr().out
+    assert "start" not in out and "done (1): cat_seed0" in out
+
+
+@pytest.mark.slow
+def test_an_interrupted_cell_resumes(tmp_path):
+    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    longer = [
+        "collector.total_frames=2400",
+        "eval.interval_frames=1200",
+        "output.checkpoint_interval_frames=320",
+    ]
+    command = [
+        sys.executable,
+        str(RECIPES / "study.py"),
+        "--variants",
+        "cat",
+        "--seeds",
+        "1",
+        "--jobs",
+        "1",
+        *dirs,
+        *TINY,
+        *longer,
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, start_new_session=True)
+    checkpoint = tmp_path / "w" / "cat_seed1" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not checkpoint.exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    assert process.poll() is None, "the grid ended before it could be interrupted"
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    status = subprocess.run([*command, "--status"], capture_output=True, text=True)
+    assert "partial (1): cat_seed1" in status.stdout
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:]
+    assert "resuming" in (tmp_path / "w" / "cat_seed1.log").read_text()
+    record = json.loads((tmp_path / "r" / "cat_seed1" / "record.json").read_text())
+    assert record["finished"] and record["final"]["frames"] == 2400
