@@ -42,6 +42,7 @@ from utils import (
     make_exploration_policy,
     make_logger,
     make_loss,
+    make_n_step,
     make_networks,
     make_optimizers,
     make_replay_buffer,
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> Path:
     actor, qvalue = make_networks(cfg, env, device)
     loss, updater = make_loss(cfg, actor, qvalue, env, device)
     optimizers = make_optimizers(cfg, loss)
-    buffer = make_replay_buffer(cfg, device)
+    buffer, n_step = make_replay_buffer(cfg, device), make_n_step(cfg)
     frames = updates = 0
     wall_before = 0.0  # loop seconds of earlier segments, up to their last checkpoint
     checkpoint = run_dir / "checkpoint.pt"
@@ -167,7 +168,9 @@ def main(argv: list[str] | None = None) -> Path:
             frames += batch.numel()
             guard.check_batch(batch, frames)
             with timeit("buffer/extend"):
-                buffer.extend(batch.reshape(-1))
+                stored = batch if n_step is None else n_step.inv(batch)
+                if stored is not None:  # n-step: nothing until n_steps + 1 frames per env
+                    buffer.extend(stored.reshape(-1))
             if frames < col["total_frames"]:  # the collector closes its env after the last batch
                 env.set_adversarial_probability(adversary_probability_at(cfg, frames))
             loss.eps = eps_at(cfg, frames)

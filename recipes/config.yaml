@@ -30,6 +30,7 @@ collector:
 replay_buffer:
   size: 1000000
   batch_size: 256
+  n_steps: 1                # n-step returns (TorchRL MultiStepTransform before the buffer); CAT: 1
 
 optim:
   lr: 3.0e-4

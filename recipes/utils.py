@@ -22,6 +22,7 @@ from torchrl._utils import timeit
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
+from torchrl.envs.transforms import MultiStepTransform
 from torchrl.modules import (
     MLP,
     Actor,
@@ -164,6 +165,11 @@ def validate_config(cfg: dict) -> None:
             f"threads must be null or an int >= 1, got {cfg['threads']!r}",
         ),
         (cfg["replay_buffer"]["batch_size"] >= 1, "replay_buffer.batch_size must be >= 1"),
+        (
+            isinstance(cfg["replay_buffer"]["n_steps"], int)
+            and cfg["replay_buffer"]["n_steps"] >= 1,
+            f"replay_buffer.n_steps must be an int >= 1, got {cfg['replay_buffer']['n_steps']!r}",
+        ),
         (cfg["optim"]["updates_per_batch"] >= 1, "optim.updates_per_batch must be >= 1"),
         (cfg["optim"]["policy_delay"] >= 1, "optim.policy_delay must be >= 1"),
         (isinstance(cfg["optim"]["fused"], bool), "optim.fused must be true or false"),
@@ -510,6 +516,20 @@ def make_replay_buffer(cfg: dict, device: torch.device) -> TensorDictReplayBuffe
         storage=LazyTensorStorage(size, device=device),
         batch_size=cfg["replay_buffer"]["batch_size"],
     )
+
+
+def make_n_step(cfg: dict) -> MultiStepTransform | None:
+    """TorchRL's n-step transform when ``replay_buffer.n_steps > 1`` (None: one-step TD).
+
+    Applied to each collected ``[envs, time]`` batch before the buffer, it writes the discounted
+    n-step reward, the state n steps ahead and ``steps_to_next_obs``, which the TD0 value
+    estimator turns into ``gamma ** steps``; it holds back the last ``n_steps`` frames of each
+    batch until the next one arrives.
+    """
+    n_steps = cfg["replay_buffer"]["n_steps"]
+    if n_steps == 1:
+        return None
+    return MultiStepTransform(n_steps, cfg["optim"]["gamma"])
 
 
 def make_collector(

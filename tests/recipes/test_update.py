@@ -184,3 +184,65 @@ def test_nan_observation_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pa
     assert state["frames"] == 160
     assert all(torch.isfinite(v).all() for v in state["loss"].values() if torch.is_tensor(v))
     assert not (run_dir / "policy.pt").exists()
+
+
+def collected(rewards, terminated):
+    """A ``[envs, time]`` batch as the collector writes it (observations = time index)."""
+    envs, steps = rewards.shape
+    t = torch.arange(steps, dtype=torch.float32).expand(envs, steps)
+    term = torch.as_tensor(terminated).reshape(envs, steps, 1)
+    return TensorDict(
+        {
+            "observation": t.unsqueeze(-1).expand(envs, steps, 101).clone(),
+            "action": torch.zeros(envs, steps, 2),
+            "collector": {"traj_ids": torch.zeros(envs, steps, dtype=torch.long)},
+            "next": {
+                "observation": (t + 1).unsqueeze(-1).expand(envs, steps, 101).clone(),
+                "reward": rewards.reshape(envs, steps, 1).float(),
+                "done": term.clone(),
+                "terminated": term.clone(),
+                "truncated": torch.zeros_like(term),
+            },
+        },
+        [envs, steps],
+    )
+
+
+def test_n_step_returns_are_discounted_sums_and_the_target_uses_gamma_to_the_n():
+    cfg = utils.load_config(["replay_buffer.n_steps=3", "network.hidden=[32,32]"])
+    gamma = cfg["optim"]["gamma"]
+    n_step = utils.make_n_step(cfg)
+    assert utils.make_n_step(utils.load_config([])) is None
+    rewards = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
+    terminated = torch.zeros(2, 6, dtype=torch.bool)
+    terminated[1, 2] = True  # env 1's episode ends at its third step
+    # steps 0..2 come out once the next batch shows the 3 steps after them
+    assert n_step.inv(collected(rewards[:, :3], terminated[:, :3])) is None
+    out = n_step.inv(collected(rewards[:, 3:], terminated[:, 3:]))
+    assert out.shape == (2, 3)
+    expected = 1 + 2 * gamma + 3 * gamma**2
+    torch.testing.assert_close(out[0, 0]["next", "reward"], torch.tensor([expected]))
+    assert out[0, 0]["steps_to_next_obs"].item() == 3
+    assert out[1, 1]["steps_to_next_obs"].item() == 2  # cut at the termination
+    torch.testing.assert_close(out[1, 1]["next", "reward"], torch.tensor([2 + 3 * gamma]))
+    # the TD target of TD3Loss and of FRM's critic side discounts the bootstrap by gamma ** steps
+    for variant in ("cat", "critic"):
+        torch.manual_seed(0)
+        cfg["loss"].update(variant=variant, policy_noise=0.0)
+        env, device = FakeEnv(), torch.device("cpu")
+        actor, qvalue = utils.make_networks(cfg, env, device)
+        loss, _ = utils.make_loss(cfg, actor, qvalue, env, device)
+        sample = batch(0, size=8)
+        sample["steps_to_next_obs"] = torch.full((8, 1), 3)
+        _, metadata = loss.value_loss(sample.clone())
+        with torch.no_grad(), loss.target_actor_network_params.to_module(actor):
+            next_td = actor(sample["next"].clone())
+        values = []
+        for params in loss.target_qvalue_network_params.unbind(0):
+            with torch.no_grad(), params.to_module(qvalue):
+                values.append(qvalue(next_td.clone())["state_action_value"].squeeze(-1))
+        bootstrap = torch.stack(values).min(0).values
+        reward = sample["next", "reward"].squeeze(-1)
+        torch.testing.assert_close(
+            metadata["target_value"].reshape(-1), reward + gamma**3 * bootstrap
+        )
