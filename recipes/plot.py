@@ -92,7 +92,7 @@ def plot(
     fig.suptitle(f"test scenes, {policy} actor, deterministic; band: mean +- std over runs")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    fig.savefig(out, dpi=120, metadata={"Software": None})
     plt.close(fig)
     return out
 

@@ -1,0 +1,149 @@
+"""The paper's per-run measurements of a saved run: Table II and Fig. 3, on shared states.
+
+    python recipes/measure.py results/study/cat_seed0 results/study/joint_seed0 ...
+    python recipes/measure.py --make-states results/study/cat_seed0   # the shared states, once
+
+Table II (value deviation mean and q95, policy KL, gradient norm) at ``--eps`` (0.05) with the
+evaluation attack (20-step PGD, 2 restarts), on one fixed set of states shared by every run
+(``results/study/states.pt``: the first 1024 states that the given run's deterministic policy
+visits in the 100 test scenes, with the actions it took there). Fig. 3a: mean action deviation
+under the critic-targeted attack at eps in ``--curve-eps``; Fig. 3b: crash rate and route
+completion in closed loop, one episode per test scene in normal traffic, with every observation
+attacked the same way.
+Writes ``<run>/robustness.json`` (skipped when it exists, unless ``--force``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_frm.envs import TEST_IDS, make_driving_env
+from torchrl_frm.envs.evaluation import MAX_EPISODE_STEPS
+from torchrl_frm.metrics import (
+    action_deviation_curve,
+    closed_loop_attack_curve,
+    robustness_metrics,
+)
+
+from utils import make_eval_env, make_loss, make_networks, write_json
+
+DEFAULT_STATES = Path(__file__).resolve().parents[1] / "results" / "study" / "states.pt"
+CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
+
+
+def load_run(run_dir: Path) -> tuple[dict, torch.nn.Module, object]:
+    """``(config, actor, loss)`` of a saved run, on the CPU, with its trained parameters."""
+    record = json.loads((run_dir / "record.json").read_text())
+    cfg = record["config"]
+    cfg["env"]["device"] = "cpu"
+    device = torch.device("cpu")
+    env = make_eval_env(cfg, device)
+    actor, qvalue = make_networks(cfg, env, device)
+    loss, _ = make_loss(cfg, actor, qvalue, env, device)
+    actor.load_state_dict(torch.load(run_dir / "policy.pt", map_location=device, weights_only=True))
+    critic = torch.load(run_dir / "critic.pt", map_location=device, weights_only=True)
+    loss.qvalue_network_params.load_state_dict(critic)
+    return cfg, actor, loss
+
+
+def test_scene_env(cfg: dict):
+    """One batched env per test scene, each reset to its own scene (normal traffic)."""
+    count = cfg["eval"]["num_scenarios"]
+    return make_driving_env(
+        "batched",
+        count,
+        scenario_ids=list(TEST_IDS)[:count],
+        scenario_order="cycle",
+        terminate_on_crash=True,
+        reward=cfg["env"]["reward"],
+        bank_seed=cfg["env"]["bank_seed"],
+    )
+
+
+def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
+    """The first ``count`` (observation, action) pairs of the run's policy in the test scenes."""
+    cfg, actor, _ = load_run(run_dir)
+    env = test_scene_env(cfg)
+    width = env.batch_size.numel()
+    with torch.no_grad():
+        rollout = env.rollout(-(-count // width), actor, break_when_any_done=False)
+    states = rollout.transpose(0, 1).reshape(-1)[:count]  # time-major: early states first
+    if states.numel() < count:
+        raise ValueError(f"only {states.numel()} states, {count} asked for")
+    return states.select("observation", "action").clone()
+
+
+def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float]) -> dict:
+    """Table II at ``eps`` and the Fig. 3 curves of one saved run."""
+    cfg, _, loss = load_run(run_dir)
+    table = robustness_metrics(loss, states, eps=eps)
+    curve = action_deviation_curve(loss, states, curve_eps, attack="critic")
+    env = test_scene_env(cfg)
+    closed = closed_loop_attack_curve(
+        env, loss, curve_eps, attack="critic", max_steps=MAX_EPISODE_STEPS
+    )
+    return {
+        "eps": eps,
+        "num_states": states.numel(),
+        "table2": {k: v for k, v in table.items() if isinstance(v, float)},
+        "attack": table["attack"],
+        "action_deviation": [
+            {"eps": row["eps"], "action_deviation_mean": row["action_deviation_mean"]}
+            for row in curve
+        ],
+        "closed_loop": [
+            {
+                key: row[key]
+                for key in ("eps", "crash_rate", "route_completion", "route_completion_drop")
+            }
+            for row in closed
+        ],
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the command line; make the shared states or measure each run."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", nargs="+", type=Path)
+    parser.add_argument("--states", type=Path, default=DEFAULT_STATES)
+    parser.add_argument("--make-states", action="store_true", help="write --states from the run")
+    parser.add_argument("--eps", type=float, default=0.05)
+    parser.add_argument("--curve-eps", type=float, nargs="+", default=list(CURVE_EPS))
+    parser.add_argument("--force", action="store_true", help="measure runs measured before")
+    args = parser.parse_args(argv)
+    for run in args.run_dirs:
+        for name in ("record.json", "policy.pt", "critic.pt"):
+            if not (run / name).is_file():
+                parser.error(f"{run} has no {name}")
+    if args.eps <= 0 or any(e < 0 for e in args.curve_eps):
+        parser.error("--eps must be > 0 and --curve-eps >= 0")
+    torch.manual_seed(0)
+    if args.make_states:
+        if len(args.run_dirs) != 1:
+            parser.error("--make-states takes one run")
+        states = make_states(args.run_dirs[0])
+        args.states.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(states.to_dict(), args.states)
+        print(f"wrote {args.states}: {states.numel()} states of {args.run_dirs[0]}")
+        return
+    if not args.states.is_file():
+        parser.error(f"no shared states at {args.states}; make them with --make-states RUN")
+    states = TensorDict(torch.load(args.states, weights_only=True), batch_size=[])
+    states.batch_size = states["observation"].shape[:1]
+    for run in args.run_dirs:
+        out = run / "robustness.json"
+        if out.exists() and not args.force:
+            print(f"measured before: {out}")
+            continue
+        torch.manual_seed(0)
+        write_json(out, measure(run, states, args.eps, list(args.curve_eps)))
+        print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,451 @@
+"""The study's results page from the committed records: Tables I and II, Figs 2 and 3, claims.
+
+    python recipes/report.py [--study results/study] [--out docs/results.md]
+
+Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (``recipes/measure.py``)
+and, when present, the eps sweep's ``<study>/sweep/joint_eps<e>_seed<k>/record.json``; trains
+nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``). Deterministic: the
+same records give the same page byte for byte (fixed bootstrap seed, no timestamps).
+
+Statistics: per run, the closed-loop figure is the mean of its last 5 evaluations
+(``record.json``'s ``final``); across seeds, mean +- sample std. A claim's verdict comes from a
+percentile bootstrap (10,000 resamples of the seeds of each variant, independently) of the
+statistic the claim is about: *held* when the 95% interval lies on the claimed side of its
+threshold, *not held* when it lies on the other side, *inconclusive* otherwise or when fewer than
+2 seeds of a variant exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import plot as curves_plot
+
+VARIANTS = ("cat", "actor", "critic", "joint")
+FRM = ("actor", "critic", "joint")
+MODES = ("normal", "adversarial")
+TABLE2 = (
+    ("value_deviation_mean", "mean abs Q(f)-Q(f')"),
+    ("value_deviation_q95", "q95"),
+    ("policy_kl_mean", "mean KL(pi)"),
+    ("grad_norm_mean", "mean grad_f Q"),
+)
+RESAMPLES = 10_000
+SEED = 0
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_study(study: Path) -> dict[str, list[dict]]:
+    """``variant -> [run]`` with each run's ``record`` and (if measured) ``robustness``."""
+    runs: dict[str, list[dict]] = defaultdict(list)
+    for folder in sorted(study.glob("*_seed*")):
+        match = re.fullmatch(r"(\w+?)_seed(\d+)", folder.name)
+        if not match or match.group(1) not in VARIANTS:
+            continue
+        record_path = folder / "record.json"
+        if not record_path.is_file():
+            continue
+        record = json.loads(record_path.read_text())
+        if not record.get("finished"):
+            continue
+        robustness = folder / "robustness.json"
+        runs[match.group(1)].append(
+            {
+                "seed": int(match.group(2)),
+                "record": record,
+                "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
+            }
+        )
+    for variant in runs:
+        runs[variant].sort(key=lambda run: run["seed"])
+    return dict(runs)
+
+
+def closed_loop(run: dict, mode: str, metric: str) -> float:
+    """A run's final figure (mean of its last evaluations)."""
+    return float(run["record"]["final"][f"{mode}/{metric}"])
+
+
+def table2_value(run: dict, metric: str) -> float | None:
+    """A run's Table II value, or None when it was not measured."""
+    robustness = run["robustness"]
+    return None if robustness is None else float(robustness["table2"][metric])
+
+
+def mean_std(values: list[float]) -> str:
+    """``mean +- sample std`` (``-`` without values, no std with one)."""
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.3f} (1 seed)"
+    return f"{np.mean(values):.3f} +- {np.std(values, ddof=1):.3f}"
+
+
+def bootstrap(samples: dict[str, list[float]], statistic, rng: np.random.Generator) -> np.ndarray:
+    """``RESAMPLES`` values of ``statistic({variant: resampled mean})``, seeds drawn per variant."""
+    means = {}
+    for name, values in samples.items():
+        values = np.asarray(values, dtype=float)
+        picks = rng.integers(0, len(values), size=(RESAMPLES, len(values)))
+        means[name] = values[picks].mean(1)
+    return statistic(means)
+
+
+def interval(draws: np.ndarray) -> tuple[float, float]:
+    """The percentile 95% interval."""
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def verdict_above(low: float, high: float, threshold: float) -> str:
+    """The claim "the statistic exceeds ``threshold``"."""
+    if low > threshold:
+        return "held"
+    if high < threshold:
+        return "not held"
+    return "inconclusive"
+
+
+def enough(samples: dict[str, list[float]]) -> bool:
+    """At least two seeds of every variant involved."""
+    return all(len(values) >= 2 for values in samples.values())
+
+
+def claims(runs: dict[str, list[dict]]) -> list[dict]:
+    """Each of the paper's claims with the paper's figure, ours, the test and the verdict."""
+    rng = np.random.default_rng(SEED)
+
+    def t2(variant: str, metric: str) -> list[float]:
+        values = [table2_value(run, metric) for run in runs.get(variant, [])]
+        return [v for v in values if v is not None]
+
+    def cl(variant: str, mode: str, metric: str) -> list[float]:
+        return [closed_loop(run, mode, metric) for run in runs.get(variant, [])]
+
+    out = []
+
+    def add(claim: str, paper: str, ours: str, test: str, verdict: str) -> None:
+        out.append({"claim": claim, "paper": paper, "ours": ours, "test": test, "verdict": verdict})
+
+    # 1: critic FRM cuts value deviation > 6x (mean and q95)
+    parts = []
+    for metric in ("value_deviation_mean", "value_deviation_q95"):
+        samples = {"cat": t2("cat", metric), "critic": t2("critic", metric)}
+        if not enough(samples):
+            parts.append(("-", "inconclusive"))
+            continue
+        draws = bootstrap(samples, lambda m: m["cat"] / m["critic"], rng)
+        low, high = interval(draws)
+        ratio = np.mean(samples["cat"]) / np.mean(samples["critic"])
+        parts.append((f"{ratio:.2f}x [{low:.2f}, {high:.2f}]", verdict_above(low, high, 6.0)))
+    verdicts = {v for _, v in parts}
+    add(
+        "1. critic FRM cuts value deviation > 6x (mean and q95)",
+        "6.4x / 4.5x",
+        f"mean {parts[0][0]}, q95 {parts[1][0]}",
+        "95% CI of cat / critic above 6 for both",
+        "held"
+        if verdicts == {"held"}
+        else "not held"
+        if "not held" in verdicts
+        else "inconclusive",
+    )
+    # 2: critic FRM has the lowest gradient norm
+    samples = {v: t2(v, "grad_norm_mean") for v in VARIANTS}
+    if enough(samples):
+        lows = []
+        for other in ("cat", "actor", "joint"):
+            draws = bootstrap(samples, lambda m, o=other: m[o] - m["critic"], rng)
+            lows.append(interval(draws))
+        verdict = (
+            "held"
+            if all(low > 0 for low, _ in lows)
+            else "not held"
+            if any(high < 0 for _, high in lows)
+            else "inconclusive"
+        )
+        ratio = np.mean(samples["cat"]) / np.mean(samples["critic"])
+        ours = f"cat / critic {ratio:.2f}x"
+    else:
+        verdict, ours = "inconclusive", "-"
+    add(
+        "2. critic FRM gives the largest cut in gradient norm",
+        "4.7x, lowest",
+        ours,
+        "95% CI of (other - critic) above 0 for cat, actor and joint",
+        verdict,
+    )
+    # 3: joint FRM cuts policy KL > 75% and has the lowest KL
+    samples = {v: t2(v, "policy_kl_mean") for v in VARIANTS}
+    if enough(samples):
+        low, high = interval(bootstrap(samples, lambda m: 1 - m["joint"] / m["cat"], rng))
+        cut = verdict_above(low, high, 0.75)
+        others = [
+            interval(bootstrap(samples, lambda m, o=o: m[o] - m["joint"], rng))
+            for o in ("cat", "actor", "critic")
+        ]
+        lowest = (
+            "held"
+            if all(lo > 0 for lo, _ in others)
+            else "not held"
+            if any(hi < 0 for _, hi in others)
+            else "inconclusive"
+        )
+        verdict = (
+            "held"
+            if cut == lowest == "held"
+            else "not held"
+            if "not held" in (cut, lowest)
+            else "inconclusive"
+        )
+        point = 1 - np.mean(samples["joint"]) / np.mean(samples["cat"])
+        ours = f"cut {point:.0%} [{low:.0%}, {high:.0%}]"
+    else:
+        verdict, ours = "inconclusive", "-"
+    add(
+        "3. joint FRM cuts policy KL > 75% and has the lowest KL",
+        "-79%, lowest",
+        ours,
+        "95% CI of 1 - joint / cat above 0.75, and of (other - joint) above 0 for every other",
+        verdict,
+    )
+    # 4: actor FRM raises policy KL
+    samples = {"cat": t2("cat", "policy_kl_mean"), "actor": t2("actor", "policy_kl_mean")}
+    if enough(samples):
+        low, high = interval(bootstrap(samples, lambda m: m["actor"] - m["cat"], rng))
+        verdict = verdict_above(low, high, 0.0)
+        ours = (
+            f"{np.mean(samples['actor']) - np.mean(samples['cat']):+.3f} [{low:+.3f}, {high:+.3f}]"
+        )
+    else:
+        verdict, ours = "inconclusive", "-"
+    add("4. actor FRM raises policy KL", "+3.54", ours, "95% CI of actor - cat above 0", verdict)
+    # 5: no FRM variant lowers crash rates clearly (all within +-0.04 of cat)
+    rows, states = [], []
+    for variant in FRM:
+        for mode in MODES:
+            samples = {
+                "cat": cl("cat", mode, "crash_rate"),
+                variant: cl(variant, mode, "crash_rate"),
+            }
+            if not enough(samples):
+                states.append("inconclusive")
+                continue
+            low, high = interval(bootstrap(samples, lambda m, v=variant: m[v] - m["cat"], rng))
+            rows.append(f"{variant} {mode[:3]} [{low:+.3f}, {high:+.3f}]")
+            states.append(
+                "not held" if high < -0.04 else "held" if -0.04 <= low and high <= 0.04 else "?"
+            )
+    verdict = (
+        "not held"
+        if "not held" in states
+        else "held"
+        if states and all(s == "held" for s in states)
+        else "inconclusive"
+    )
+    add(
+        "5. no FRM variant lowers crash rates clearly (all within +-0.04 of cat)",
+        "-0.025 to +0.041",
+        "; ".join(rows) or "-",
+        "95% CI of (variant - cat) inside [-0.04, 0.04] for every variant and mode; "
+        "not held if one lies below -0.04",
+        verdict,
+    )
+    # 6: every FRM variant lowers route completion; actor the most, joint the least
+    drops, states = {}, []
+    for variant in FRM:
+        samples = {
+            "cat": cl("cat", "normal", "route_completion"),
+            variant: cl(variant, "normal", "route_completion"),
+        }
+        if not enough(samples):
+            states.append("inconclusive")
+            continue
+        low, high = interval(bootstrap(samples, lambda m, v=variant: m[v] - m["cat"], rng))
+        drops[variant] = (np.mean(samples[variant]) - np.mean(samples["cat"]), low, high)
+        states.append("held" if high < 0 else "not held" if low > 0 else "inconclusive")
+    order_ok = len(drops) == 3 and drops["actor"][0] < drops["critic"][0] < drops["joint"][0]
+    verdict = (
+        "held"
+        if states and all(s == "held" for s in states) and order_ok
+        else "not held"
+        if "not held" in states
+        else "inconclusive"
+    )
+    add(
+        "6. every FRM variant lowers route completion; actor the most, joint the least",
+        "-0.287 / -0.103 / -0.081 (normal)",
+        "; ".join(f"{v} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for v, (d, lo, hi) in drops.items())
+        or "-",
+        "95% CI of (variant - cat) normal RC below 0 for each, point estimates ordered "
+        "actor < critic < joint",
+        verdict,
+    )
+    # 7: the thesis
+    first = [c["verdict"] for c in out[:2]]
+    closed = [c["verdict"] for c in out[4:6]]
+    if all(v == "held" for v in first + closed):
+        verdict = "held"
+    elif "held" in first and out[4]["verdict"] == "not held":
+        verdict = "not held"
+    else:
+        verdict = "inconclusive"
+    add(
+        "7. better value robustness (1-2) does not bring better closed-loop behaviour (5-6)",
+        "yes",
+        f"claims 1-2: {', '.join(first)}; 5-6: {', '.join(closed)}",
+        "held when 1, 2, 5 and 6 hold; not held when FRM improves robustness and lowers crashes",
+        verdict,
+    )
+    return out
+
+
+def table1(runs: dict[str, list[dict]]) -> list[str]:
+    """Table I: closed-loop figures per variant, and the change against cat."""
+    lines = [
+        "| variant | seeds | crash normal | crash adversarial | RC normal | RC adversarial |",
+        "|---|---|---|---|---|---|",
+    ]
+    cat = runs.get("cat", [])
+    for variant in VARIANTS:
+        group = runs.get(variant, [])
+        cells = []
+        for metric in ("crash_rate", "route_completion"):
+            for mode in MODES:
+                values = [closed_loop(run, mode, metric) for run in group]
+                cell = mean_std(values)
+                if variant != "cat" and values and cat:
+                    base = np.mean([closed_loop(run, mode, metric) for run in cat])
+                    cell += f" ({np.mean(values) - base:+.3f})"
+                cells.append(cell)
+        lines.append(f"| {variant} | {len(group)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def table2(runs: dict[str, list[dict]]) -> list[str]:
+    """Table II: robustness metrics per variant."""
+    lines = [
+        "| variant | seeds | " + " | ".join(title for _, title in TABLE2) + " |",
+        "|---|---|" + "---|" * len(TABLE2),
+    ]
+    for variant in VARIANTS:
+        group = [run for run in runs.get(variant, []) if run["robustness"] is not None]
+        cells = [mean_std([table2_value(run, m) for run in group]) for m, _ in TABLE2]
+        lines.append(f"| {variant} | {len(group)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
+    """Fig. 3a (action deviation vs eps) and 3b (closed-loop route completion drop vs eps)."""
+    import matplotlib.pyplot as plt
+
+    measured = {
+        v: [run["robustness"] for run in runs.get(v, []) if run["robustness"]] for v in VARIANTS
+    }
+    if not any(measured.values()):
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for variant, group in measured.items():
+        if not group:
+            continue
+        for ax, key, metric in (
+            (axes[0], "action_deviation", "action_deviation_mean"),
+            (axes[1], "closed_loop", "route_completion_drop"),
+        ):
+            eps = [row["eps"] for row in group[0][key]]
+            values = np.array([[row[metric] for row in run[key]] for run in group])
+            mean, std = values.mean(0), values.std(0)
+            (line,) = ax.plot(eps, mean, marker="o", label=f"{variant} ({len(group)})")
+            ax.fill_between(eps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    axes[0].set(xlabel="eps", ylabel="mean |mu(f+delta) - mu(f)|", title="3a: action deviation")
+    axes[1].set(xlabel="eps", ylabel="route completion drop", title="3b: closed loop, normal")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("critic-targeted attack; band: mean +- std over seeds")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
+def render(runs: dict[str, list[dict]], figures: Path, page: Path) -> str:
+    """The Markdown page; writes the figures next to it."""
+    figures.mkdir(parents=True, exist_ok=True)
+    records = [run["record"] for group in runs.values() for run in group]
+    lines = [
+        "# Results: the paper's study on this benchmark",
+        "",
+        "Generated by `python recipes/report.py` from the records in `results/study/`; do not",
+        "edit by hand. TD3 x {cat, actor, critic, joint} FRM (eps 0.05, PGD step 0.01, 3 steps)",
+        "on the `driver` profile (`recipes/profiles/driver.yaml`). Our benchmark differs from",
+        "the paper's (highway scenes, our reward and Q scale): compare signs, ratios and",
+        "orderings, not absolute values. Closed-loop figures: mean of each run's last 5",
+        "evaluations on the",
+        "100 test scenes; across seeds, mean +- sample std.",
+        "",
+        "## Table I: closed loop (change against cat in brackets)",
+        "",
+        *table1(runs),
+        "",
+        "## Table II: robustness at eps 0.05 (shared states, evaluation attack)",
+        "",
+        *table2(runs),
+        "",
+    ]
+    if records:
+        fig2 = curves_plot.plot(records, figures / "study_fig2.png")
+        lines += ["## Fig. 2: learning curves", "", f"![Fig. 2]({_relative(fig2, page)})", ""]
+    fig3_path = fig3(runs, figures / "study_fig3.png")
+    if fig3_path is not None:
+        lines += [
+            "## Fig. 3: attacks against eps",
+            "",
+            f"![Fig. 3]({_relative(fig3_path, page)})",
+            "",
+        ]
+    lines += [
+        "## The paper's claims",
+        "",
+        "| claim | paper | ours | test | verdict |",
+        "|---|---|---|---|---|",
+        *[
+            f"| {c['claim']} | {c['paper']} | {c['ours']} | {c['test']} | **{c['verdict']}** |"
+            for c in claims(runs)
+        ],
+        "",
+        "Runs per variant: "
+        + ", ".join(f"{v} {len(runs.get(v, []))}" for v in VARIANTS)
+        + " (the grid is 5 seeds each; a verdict needs at least 2).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _relative(path: Path, page: Path) -> str:
+    return str(path.resolve().relative_to(page.resolve().parent))
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """Parse the command line and write the page."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--study", type=Path, default=ROOT / "results" / "study")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
+    args = parser.parse_args(argv)
+    if not args.study.is_dir():
+        parser.error(f"no study folder at {args.study}")
+    runs = load_study(args.study)
+    page = args.out
+    page.parent.mkdir(parents=True, exist_ok=True)
+    page.write_text(render(runs, page.parent / "figures", page))
+    print(f"wrote {page}")
+    return page
+
+
+if __name__ == "__main__":
+    main()

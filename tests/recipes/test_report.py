@@ -1,0 +1,100 @@
+"""recipes/report.py: means, stds and verdicts from synthetic records; deterministic pages."""
+
+import json
+
+import numpy as np
+import pytest
+from test_cat_frm import load
+
+CRASH = {"cat": 0.10, "actor": 0.12, "critic": 0.11, "joint": 0.09}
+RC = {"cat": 0.90, "actor": 0.65, "critic": 0.80, "joint": 0.84}
+VALUE = {"cat": 13.0, "actor": 12.0, "critic": 1.5, "joint": 2.5}
+KL = {"cat": 4.0, "actor": 8.0, "critic": 2.0, "joint": 0.5}
+GRAD = {"cat": 0.085, "actor": 0.07, "critic": 0.018, "joint": 0.023}
+
+
+def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4)):
+    for variant in CRASH:
+        for seed in seeds:
+            wobble = 0.002 * (seed - 2)
+            final = {}
+            for mode in ("normal", "adversarial"):
+                final[f"{mode}/crash_rate"] = CRASH[variant] + wobble
+                final[f"{mode}/route_completion"] = RC[variant] + wobble
+            history = [
+                {"frames": 1000 * (i + 1), **{f"eval/{k}": v for k, v in final.items()}}
+                for i in range(3)
+            ]
+            folder = root / f"{variant}_seed{seed}"
+            folder.mkdir(parents=True)
+            record = {
+                "config": {"seed": seed, "loss": {"variant": variant}},
+                "history": history,
+                "final": final,
+                "finished": True,
+                "baselines": {},
+            }
+            (folder / "record.json").write_text(json.dumps(record))
+            table2 = {
+                "value_deviation_mean": value[variant] * (1 + wobble),
+                "value_deviation_q95": 2 * value[variant] * (1 + wobble),
+                "policy_kl_mean": KL[variant] * (1 + wobble),
+                "grad_norm_mean": GRAD[variant] * (1 + wobble),
+            }
+            curve = [{"eps": e, "action_deviation_mean": e * KL[variant]} for e in (0, 0.05)]
+            closed = [
+                {"eps": e, "crash_rate": 0.1, "route_completion": 0.9, "route_completion_drop": e}
+                for e in (0, 0.05)
+            ]
+            robustness = {"table2": table2, "action_deviation": curve, "closed_loop": closed}
+            (folder / "robustness.json").write_text(json.dumps(robustness))
+
+
+@pytest.fixture(scope="module")
+def report():
+    return load("report")
+
+
+def verdicts(report, root):
+    return {c["claim"].split(".")[0]: c["verdict"] for c in report.claims(report.load_study(root))}
+
+
+def test_tables_hold_the_means_and_sample_stds(report, tmp_path):
+    write_study(tmp_path / "study")
+    runs = report.load_study(tmp_path / "study")
+    assert [len(runs[v]) for v in report.VARIANTS] == [5] * 4
+    crashes = [0.10 + 0.002 * (s - 2) for s in range(5)]
+    expected = f"{np.mean(crashes):.3f} +- {np.std(crashes, ddof=1):.3f}"
+    row = next(line for line in report.table1(runs) if line.startswith("| cat |"))
+    assert row.count(expected) == 2  # normal and adversarial
+    actor = next(line for line in report.table1(runs) if line.startswith("| actor |"))
+    assert "(-0.250)" in actor  # RC 0.65 against cat's 0.90
+    table2 = "\n".join(report.table2(runs))
+    assert "| critic | 5 | 1.500 +- " in table2
+
+
+def test_verdicts_follow_the_data_and_flip_when_it_flips(report, tmp_path):
+    write_study(tmp_path / "paper")
+    held = verdicts(report, tmp_path / "paper")
+    assert held == {str(i): "held" for i in range(1, 8)}
+    # the critic no longer cuts value deviation: claim 1 flips, and with it the thesis
+    flipped = dict(VALUE, critic=12.5)
+    write_study(tmp_path / "flipped", value=flipped)
+    out = verdicts(report, tmp_path / "flipped")
+    assert out["1"] == "not held" and out["7"] != "held"
+    # one seed per variant: nothing can be decided
+    write_study(tmp_path / "one", seeds=(0,))
+    assert set(verdicts(report, tmp_path / "one").values()) == {"inconclusive"}
+
+
+def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
+    write_study(tmp_path / "study")
+    page = tmp_path / "docs" / "results.md"
+    report.main(["--study", str(tmp_path / "study"), "--out", str(page)])
+    first = page.read_text()
+    figures = {p.name: p.read_bytes() for p in (tmp_path / "docs" / "figures").iterdir()}
+    report.main(["--study", str(tmp_path / "study"), "--out", str(page)])
+    assert page.read_text() == first
+    again = {p.name: p.read_bytes() for p in (tmp_path / "docs" / "figures").iterdir()}
+    assert again == figures and set(figures) == {"study_fig2.png", "study_fig3.png"}
+    assert "](figures/study_fig2.png)" in first and "**held**" in first
