@@ -3,7 +3,7 @@
     python recipes/report.py [--study results/study] [--out docs/results.md]
 
 Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (``recipes/measure.py``)
-and, when present, the eps sweep's ``<study>/sweep/joint_eps<e>_seed<k>/record.json``; trains
+and, when present, the eps sweep's ``<study>/sweep/*/record.json``; trains
 nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``). Deterministic: the
 same records give the same page byte for byte (fixed bootstrap seed, no timestamps).
 
@@ -374,7 +374,56 @@ def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
     return out
 
 
-def render(runs: dict[str, list[dict]], figures: Path, page: Path) -> str:
+def load_sweep(study: Path, runs: dict[str, list[dict]]) -> dict[float, list[dict]]:
+    """``eps -> [record]`` of joint runs: the sweep's (``<study>/sweep/``) and the grid's."""
+    by_eps: dict[float, list[dict]] = defaultdict(list)
+    for path in sorted((study / "sweep").glob("*/record.json")):
+        record = json.loads(path.read_text())
+        if record.get("finished") and record["config"]["loss"]["variant"] == "joint":
+            by_eps[float(record["config"]["loss"]["eps"])].append(record)
+    for run in runs.get("joint", []):
+        by_eps[float(run["record"]["config"]["loss"]["eps"])].append(run["record"])
+    return dict(sorted(by_eps.items()))
+
+
+def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> list[str]:
+    """Closed-loop figures of joint FRM against eps: a table and a PNG."""
+    import matplotlib.pyplot as plt
+
+    if len(by_eps) < 2:
+        return []
+    lines = [
+        "## The eps sweep (joint FRM)",
+        "",
+        "| eps | seeds | crash normal | crash adversarial | RC normal | RC adversarial |",
+        "|---|---|---|---|---|---|",
+    ]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    eps = list(by_eps)
+    for ax, metric in zip(axes, ("crash_rate", "route_completion"), strict=True):
+        for mode in MODES:
+            values = [[r["final"][f"{mode}/{metric}"] for r in by_eps[e]] for e in eps]
+            mean = np.array([np.mean(v) for v in values])
+            std = np.array([np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in values])
+            (line,) = ax.plot(eps, mean, marker="o", label=mode)
+            ax.fill_between(eps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set(xlabel="eps", title=metric.replace("_", " "))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    for e, records in by_eps.items():
+        cells = [
+            mean_std([r["final"][f"{mode}/{metric}"] for r in records])
+            for metric in ("crash_rate", "route_completion")
+            for mode in MODES
+        ]
+        lines.append(f"| {e:g} | {len(records)} | " + " | ".join(cells) + " |")
+    return [*lines, "", f"![eps sweep]({_relative(out, page)})", ""]
+
+
+def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) -> str:
     """The Markdown page; writes the figures next to it."""
     figures.mkdir(parents=True, exist_ok=True)
     records = [run["record"] for group in runs.values() for run in group]
@@ -409,6 +458,7 @@ def render(runs: dict[str, list[dict]], figures: Path, page: Path) -> str:
             f"![Fig. 3]({_relative(fig3_path, page)})",
             "",
         ]
+    lines += sweep_section(load_sweep(study, runs), figures / "study_eps_sweep.png", page)
     lines += [
         "## The paper's claims",
         "",
@@ -442,7 +492,7 @@ def main(argv: list[str] | None = None) -> Path:
     runs = load_study(args.study)
     page = args.out
     page.parent.mkdir(parents=True, exist_ok=True)
-    page.write_text(render(runs, page.parent / "figures", page))
+    page.write_text(render(runs, page.parent / "figures", page, args.study))
     print(f"wrote {page}")
     return page
 

@@ -196,6 +196,21 @@ def test_sweep_config_is_a_valid_wandb_sweep():
     assert set(proposal.config) == {"loss.eps", "loss.variant"}
 
 
+def test_study_sweep_proposes_the_six_joint_runs_on_the_driver_profile(utils):
+    config = yaml.safe_load((RECIPES / "sweep_study_eps.yaml").read_text())
+    assert sweeps.schema_violations_from_proposed_config(config) == []
+    sweep_local = load("sweep_local")
+    finished, cells = [], set()
+    while (proposal := sweeps.next_run(config, finished)) is not None:
+        cfg = utils.load_config(sweep_local.trial_overrides(proposal))
+        assert cfg["profile"] == "driver" and cfg["loss"]["variant"] == "joint"
+        cells.add((cfg["loss"]["eps"], cfg["seed"]))
+        finished.append(
+            sweeps.SweepRun(name=str(len(finished)), config=proposal.config, state="finished")
+        )
+    assert cells == {(eps, seed) for eps in (0.02, 0.1) for seed in (0, 1, 2)}
+
+
 @pytest.mark.slow
 def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
     sweep = {

@@ -13,7 +13,7 @@ KL = {"cat": 4.0, "actor": 8.0, "critic": 2.0, "joint": 0.5}
 GRAD = {"cat": 0.085, "actor": 0.07, "critic": 0.018, "joint": 0.023}
 
 
-def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4)):
+def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False):
     for variant in CRASH:
         for seed in seeds:
             wobble = 0.002 * (seed - 2)
@@ -28,7 +28,7 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4)):
             folder = root / f"{variant}_seed{seed}"
             folder.mkdir(parents=True)
             record = {
-                "config": {"seed": seed, "loss": {"variant": variant}},
+                "config": {"seed": seed, "loss": {"variant": variant, "eps": 0.05}},
                 "history": history,
                 "final": final,
                 "finished": True,
@@ -48,6 +48,13 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4)):
             ]
             robustness = {"table2": table2, "action_deviation": curve, "closed_loop": closed}
             (folder / "robustness.json").write_text(json.dumps(robustness))
+            if sweep and variant == "joint" and seed < 3:
+                for eps in (0.02, 0.1):
+                    other = root / "sweep" / f"td3_joint_eps{eps}_seed{seed}_x"
+                    other.mkdir(parents=True)
+                    record["config"]["loss"]["eps"] = eps
+                    record["final"] = {k: v + eps for k, v in final.items()}
+                    (other / "record.json").write_text(json.dumps(record))
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +95,7 @@ def test_verdicts_follow_the_data_and_flip_when_it_flips(report, tmp_path):
 
 
 def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
-    write_study(tmp_path / "study")
+    write_study(tmp_path / "study", sweep=True)
     page = tmp_path / "docs" / "results.md"
     report.main(["--study", str(tmp_path / "study"), "--out", str(page)])
     first = page.read_text()
@@ -96,5 +103,7 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
     report.main(["--study", str(tmp_path / "study"), "--out", str(page)])
     assert page.read_text() == first
     again = {p.name: p.read_bytes() for p in (tmp_path / "docs" / "figures").iterdir()}
-    assert again == figures and set(figures) == {"study_fig2.png", "study_fig3.png"}
+    assert again == figures
+    assert set(figures) == {"study_fig2.png", "study_fig3.png", "study_eps_sweep.png"}
+    assert "| 0.1 | 3 | 0.188 +- " in first  # sweep crash at eps 0.1: 0.09 + 0.1, seeds 0-2
     assert "](figures/study_fig2.png)" in first and "**held**" in first

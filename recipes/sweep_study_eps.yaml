@@ -1,0 +1,29 @@
+# The study's eps sweep (docs/results.md): joint FRM at eps 0.02 and 0.1, seeds 0-2, on the
+# driver profile (eps 0.05 comes from the study grid, recipes/study.py). Runs land in
+# results/study/sweep/ (checkpoints there are git-ignored); recipes/report.py plots them.
+#   python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml threads=1
+#   wandb sweep recipes/sweep_study_eps.yaml   # or with a W&B server, then `wandb agent ...`
+program: recipes/cat_frm.py
+name: study_eps
+method: grid
+metric:
+  name: eval/adversarial/crash_rate
+  goal: minimize
+parameters:
+  profile:
+    value: driver
+  loss.variant:
+    value: joint
+  loss.eps:
+    values: [0.02, 0.1]
+  seed:
+    values: [0, 1, 2]
+  output.dir:
+    value: results/study/sweep
+  logger.backend:
+    value: none
+command:
+  - ${env}
+  - python
+  - ${program}
+  - ${args_no_hyphens}
