@@ -1,11 +1,14 @@
-"""A Markdown table of recipe runs: per group, the mean +- std over seeds of the final figures.
+"""A Markdown table of recipe runs: per group, mean +- sample std over seeds of their figures.
 
-    python recipes/summarize.py runs/ablation/*_seed* [--policy target] [--bank-json SUFFIX]
+    python recipes/summarize.py runs/ablation/*_seed* [--policy target]
+    python recipes/summarize.py results/reference/driver_seed* --targets
 
 Runs are grouped by folder name without its ``_seed<k>`` suffix. A run's figure is the mean of
 its last ``eval.final_window`` evaluations (CAT's reporting), computed from ``record.json``'s
 history for the chosen actor (``online``: ``eval/*``, ``target``: ``eval_target/*``). Reads the
-records only.
+records only. ``--targets``: the driver targets per run against the run's figures, its last
+evaluation and the saved policy on an unseen bank (``<run>/unseen_bank<k>.json``, written by
+``recipes/evaluate.py <run> --bank-seed <k> --json``).
 """
 
 from __future__ import annotations
@@ -59,9 +62,48 @@ def table(run_dirs: list[Path], policy: str = "online") -> str:
         for key, _ in COLUMNS:
             values = np.array([r[key] for r in runs])
             digits = 1 if "speed" in key else 3
-            cells.append(f"{values.mean():.{digits}f} +- {values.std():.{digits}f}")
+            std = values.std(ddof=1) if len(values) > 1 else 0.0
+            cells.append(f"{values.mean():.{digits}f} +- {std:.{digits}f}")
         frames, updates = budgets[name]
         lines.append(f"| {name} | {len(runs)} | {frames} | {updates} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+TARGETS = {
+    "normal/crash_rate": ("<=", 0.15),
+    "adversarial/crash_rate": ("<=", 0.35),
+    "normal/route_completion": (">=", 0.85),
+}
+
+
+def targets_table(run_dirs: list[Path], policy: str = "online") -> str:
+    """The driver targets: per run and over runs, met or missed.
+
+    Each cell: the run's figure (mean of its last evaluations), its last evaluation and the
+    saved policy on the unseen bank.
+    """
+    header = "| run | " + " | ".join(f"{k} ({op} {v})" for k, (op, v) in TARGETS.items()) + " |"
+    lines = [header, "|---|" + "---|" * len(TARGETS)]
+    columns: dict[str, list[float]] = defaultdict(list)
+    for run in run_dirs:
+        record = json.loads((run / "record.json").read_text())
+        figures = run_figures(record, policy)
+        last = record["final"]["last"]
+        unseen = sorted(run.glob("unseen_bank*.json"))
+        other = json.loads(unseen[0].read_text()) if unseen else {}
+        cells = []
+        for key, (op, bound) in TARGETS.items():
+            value = figures[key]
+            ok = value <= bound if op == "<=" else value >= bound
+            columns[key].append(value)
+            extra = f"; unseen {other[key]:.3f}" if key in other else ""
+            cells.append(f"{value:.3f} {'met' if ok else 'missed'} (last {last[key]:.3f}{extra})")
+        lines.append(f"| {run.name} | " + " | ".join(cells) + " |")
+    cells = []
+    for key in TARGETS:
+        values = np.array(columns[key])
+        cells.append(f"{values.mean():.3f} +- {values.std(ddof=1) if len(values) > 1 else 0:.3f}")
+    lines.append(f"| mean +- std ({len(run_dirs)} runs) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -70,12 +112,13 @@ def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", nargs="+", type=Path)
     parser.add_argument("--policy", choices=("online", "target"), default="online")
+    parser.add_argument("--targets", action="store_true", help="the driver targets per run")
     args = parser.parse_args(argv)
     missing = [str(d) for d in args.run_dirs if not (d / "record.json").is_file()]
     if missing:
         parser.error(f"no record.json in {', '.join(missing)}")
     try:
-        text = table(args.run_dirs, args.policy)
+        text = (targets_table if args.targets else table)(args.run_dirs, args.policy)
     except ValueError as error:
         parser.error(str(error))
     print(text)
