@@ -66,9 +66,9 @@ class FRMSACLoss(FRMMixin, SACLoss):
         if kwargs.get("value_network") is not None:
             raise ValueError("FRMSACLoss supports SAC v2 only (value_network=None).")
         super().__init__(actor_network, qvalue_network, **kwargs)
-        self._init_frm(
+        self._init_frm(  # a list of critics: SACLoss keeps the first as the functional module
             actor_network=actor_network,
-            qvalue_network=qvalue_network,
+            qvalue_network=self.qvalue_network,
             frm_side=frm_side,
             eps=eps,
             step_size=step_size,
