@@ -37,24 +37,7 @@ def test_status_and_bad_input(study, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_runs_a_cell_publishes_it_and_skips_it_next_time(study, tmp_path, capsys):
-    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
-    args = ["--variants", "cat", "--seeds", "0", "--jobs", "1", *dirs, *TINY]
-    assert study.main(args) == 0
-    cell = tmp_path / "r" / "cat_seed0"
-    assert sorted(p.name for p in cell.iterdir()) == ["critic.pt", "policy.pt", "record.json"]
-    record = json.loads((cell / "record.json").read_text())
-    assert record["finished"] and record["config"]["profile"] == "driver"
-    assert record["config"]["loss"]["variant"] == "cat" and record["config"]["seed"] == 0
-    assert (tmp_path / "w" / "cat_seed0" / "checkpoint.pt").exists()  # stays in the work folder
-    capsys.readouterr()
-    assert study.main(args) == 0
-    out = capsys.readouterr().out
-    assert "start" not in out and "done (1): cat_seed0" in out
-
-
-@pytest.mark.slow
-def test_an_interrupted_cell_resumes(tmp_path):
+def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
     longer = [
         "collector.total_frames=2400",
@@ -87,5 +70,11 @@ def test_an_interrupted_cell_resumes(tmp_path):
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-2000:]
     assert "resuming" in (tmp_path / "w" / "cat_seed1.log").read_text()
-    record = json.loads((tmp_path / "r" / "cat_seed1" / "record.json").read_text())
+    cell = tmp_path / "r" / "cat_seed1"
+    assert sorted(p.name for p in cell.iterdir()) == ["critic.pt", "policy.pt", "record.json"]
+    record = json.loads((cell / "record.json").read_text())
     assert record["finished"] and record["final"]["frames"] == 2400
+    assert record["config"]["profile"] == "driver" and record["config"]["seed"] == 1
+    again = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "start" not in again.stdout
+    assert "done (1): cat_seed1" in again.stdout
