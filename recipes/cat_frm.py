@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> Path:
             frames += batch.numel()
             guard.check_batch(batch, frames)
             with timeit("buffer/extend"):
-                stored = batch if n_step is None else n_step.inv(batch)
+                stored = batch if n_step is None else n_step.transitions(batch)
                 if stored is not None:  # n-step: nothing until n_steps + 1 frames per env
                     buffer.extend(stored.reshape(-1))
             if frames < col["total_frames"]:  # the collector closes its env after the last batch

@@ -217,13 +217,16 @@ def test_n_step_returns_are_discounted_sums_and_the_target_uses_gamma_to_the_n()
     terminated = torch.zeros(2, 6, dtype=torch.bool)
     terminated[1, 2] = True  # env 1's episode ends at its third step
     # steps 0..2 come out once the next batch shows the 3 steps after them
-    assert n_step.inv(collected(rewards[:, :3], terminated[:, :3])) is None
-    out = n_step.inv(collected(rewards[:, 3:], terminated[:, 3:]))
+    assert n_step.transitions(collected(rewards[:, :3], terminated[:, :3])) is None
+    out = n_step.transitions(collected(rewards[:, 3:], terminated[:, 3:]))
     assert out.shape == (2, 3)
     expected = 1 + 2 * gamma + 3 * gamma**2
     torch.testing.assert_close(out[0, 0]["next", "reward"], torch.tensor([expected]))
     assert out[0, 0]["steps_to_next_obs"].item() == 3
     assert out[1, 1]["steps_to_next_obs"].item() == 2  # cut at the termination
+    # every window that reaches the crash ends there: no bootstrap from the terminal state
+    assert out["next", "terminated"].squeeze(-1).tolist() == [[False] * 3, [True] * 3]
+    assert not out["next", "terminated"][0].any() and out["next", "done"][1].all()
     torch.testing.assert_close(out[1, 1]["next", "reward"], torch.tensor([2 + 3 * gamma]))
     # the TD target of TD3Loss and of FRM's critic side discounts the bootstrap by gamma ** steps
     for variant in ("cat", "critic"):
