@@ -123,7 +123,9 @@ def test_memory_records_executed_trajectories():
     poses, valid = env.memory.get(torch.tensor([405]))
     assert valid[0].any(-1).sum() == 2  # reference seed + this episode
     newest = poses[0, 1][valid[0, 1]]
-    np.testing.assert_allclose(newest[-1].numpy(), trace[-1][1]["ego_pose"], rtol=0, atol=1e-5)
+    # the memory holds float32 poses: compare with the float32 rounding of highway-env's pose
+    expected = np.asarray(trace[-1][1]["ego_pose"], dtype=np.float32)
+    np.testing.assert_allclose(newest[-1].numpy(), expected, rtol=0, atol=1e-6)
     assert len(newest) == len(trace) - 1
 
 
