@@ -111,6 +111,22 @@ def verdict_above(low: float, high: float, threshold: float) -> str:
     return "inconclusive"
 
 
+def lowest_of_all(samples: dict[str, list[float]], variant: str, rng: np.random.Generator) -> str:
+    """The claim "``variant`` has the lowest mean" of all ``samples``.
+
+    Held when every other variant's 95% CI of (other - variant) lies above 0, not held when one
+    lies below 0, inconclusive otherwise.
+    """
+    intervals = [
+        interval(bootstrap(samples, lambda m, o=other: m[o] - m[variant], rng))
+        for other in samples
+        if other != variant
+    ]
+    if all(low > 0 for low, _ in intervals):
+        return "held"
+    return "not held" if any(high < 0 for _, high in intervals) else "inconclusive"
+
+
 def enough(samples: dict[str, list[float]]) -> bool:
     """At least two seeds of every variant involved."""
     return all(len(values) >= 2 for values in samples.values())
@@ -158,17 +174,7 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
     # 2: critic FRM has the lowest gradient norm
     samples = {v: t2(v, "grad_norm_mean") for v in VARIANTS}
     if enough(samples):
-        lows = []
-        for other in ("cat", "actor", "joint"):
-            draws = bootstrap(samples, lambda m, o=other: m[o] - m["critic"], rng)
-            lows.append(interval(draws))
-        verdict = (
-            "held"
-            if all(low > 0 for low, _ in lows)
-            else "not held"
-            if any(high < 0 for _, high in lows)
-            else "inconclusive"
-        )
+        verdict = lowest_of_all(samples, "critic", rng)
         ratio = np.mean(samples["cat"]) / np.mean(samples["critic"])
         ours = f"cat / critic {ratio:.2f}x"
     else:
@@ -185,17 +191,7 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
     if enough(samples):
         low, high = interval(bootstrap(samples, lambda m: 1 - m["joint"] / m["cat"], rng))
         cut = verdict_above(low, high, 0.75)
-        others = [
-            interval(bootstrap(samples, lambda m, o=o: m[o] - m["joint"], rng))
-            for o in ("cat", "actor", "critic")
-        ]
-        lowest = (
-            "held"
-            if all(lo > 0 for lo, _ in others)
-            else "not held"
-            if any(hi < 0 for _, hi in others)
-            else "inconclusive"
-        )
+        lowest = lowest_of_all(samples, "joint", rng)
         verdict = (
             "held"
             if cut == lowest == "held"
