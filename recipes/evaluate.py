@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_frm.envs import CATEvaluation, IDMLaneKeeper, cat_evaluation
+from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.attribution import crash_attribution
 from torchrl_frm.envs.scenarios import TEST_IDS
 
@@ -59,44 +59,42 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def load_policy(args: argparse.Namespace) -> tuple[dict, torch.nn.Module]:
-    """The run's config (with the command line's bank and scene count) and its saved actor."""
+def run_config(args: argparse.Namespace) -> dict:
+    """The run's config (the defaults for ``idm``) with the command line's bank and scene count."""
     if args.run_dir == SCRIPTED:
         cfg = load_config(["logger.backend=none"])
     else:
-        record = json.loads((Path(args.run_dir) / "record.json").read_text())
-        cfg = record["config"]
+        cfg = json.loads((Path(args.run_dir) / "record.json").read_text())["config"]
     cfg["env"]["device"] = "cpu"
     if args.bank_seed is not None:
         cfg["env"]["bank_seed"] = args.bank_seed
     if args.num_scenarios is not None:
         cfg["eval"]["num_scenarios"] = args.num_scenarios
+    return cfg
+
+
+def load_policy(args: argparse.Namespace, cfg: dict, env) -> torch.nn.Module:
+    """The run's saved actor (or the scripted IDM keeper)."""
     if args.run_dir == SCRIPTED:
-        return cfg, IDMLaneKeeper().as_policy()
-    env = make_eval_env(cfg, torch.device("cpu"))
+        return IDMLaneKeeper().as_policy()
     actor, _ = make_networks(cfg, env, torch.device("cpu"))
     state = torch.load(Path(args.run_dir) / "policy.pt", map_location="cpu", weights_only=True)
     actor.load_state_dict(state)
-    return cfg, actor
-
-
-def evaluate(cfg: dict, policy) -> CATEvaluation:
-    """CAT's protocol on the first ``eval.num_scenarios`` test scenes of ``env.bank_seed``."""
-    env = make_eval_env(cfg, torch.device("cpu"))
-    return cat_evaluation(env, policy, list(TEST_IDS)[: cfg["eval"]["num_scenarios"]])
+    return actor
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     """Evaluate, print a table (or JSON), return the metrics."""
     args = parse_args(argv)
-    cfg, policy = load_policy(args)
+    cfg = run_config(args)
+    if args.attribution and cfg["env"]["backend"] != "batched":
+        sys.exit("error: --attribution needs the batched backend (env.backend=batched)")
+    env = make_eval_env(cfg, torch.device("cpu"))
+    policy = load_policy(args, cfg, env)
     torch.manual_seed(0)
-    evaluation = evaluate(cfg, policy)
+    evaluation = cat_evaluation(env, policy, list(TEST_IDS)[: cfg["eval"]["num_scenarios"]])
     metrics = evaluation.summary()
     if args.attribution:
-        if cfg["env"]["backend"] != "batched":
-            sys.exit("error: --attribution needs the batched backend (env.backend=batched)")
-        env = make_eval_env(cfg, torch.device("cpu"))
         metrics.update(crash_attribution(env, policy, evaluation).summary())
     if args.json:
         print(json.dumps(metrics, sort_keys=True))

@@ -30,25 +30,10 @@ from torchrl_frm.metrics import (
     robustness_metrics,
 )
 
-from utils import make_eval_env, make_loss, make_networks, write_json
+from utils import make_loss, make_networks, write_json
 
 DEFAULT_STATES = Path(__file__).resolve().parents[1] / "results" / "study" / "states.pt"
 CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
-
-
-def load_run(run_dir: Path) -> tuple[dict, torch.nn.Module, object]:
-    """``(config, actor, loss)`` of a saved run, on the CPU, with its trained parameters."""
-    record = json.loads((run_dir / "record.json").read_text())
-    cfg = record["config"]
-    cfg["env"]["device"] = "cpu"
-    device = torch.device("cpu")
-    env = make_eval_env(cfg, device)
-    actor, qvalue = make_networks(cfg, env, device)
-    loss, _ = make_loss(cfg, actor, qvalue, env, device)
-    actor.load_state_dict(torch.load(run_dir / "policy.pt", map_location=device, weights_only=True))
-    critic = torch.load(run_dir / "critic.pt", map_location=device, weights_only=True)
-    loss.qvalue_network_params.load_state_dict(critic)
-    return cfg, actor, loss
 
 
 def test_scene_env(cfg: dict):
@@ -65,10 +50,27 @@ def test_scene_env(cfg: dict):
     )
 
 
+def load_run(run_dir: Path) -> tuple[dict, torch.nn.Module, object, object]:
+    """``(config, actor, loss, env)`` of a saved run, on the CPU, with its trained parameters.
+
+    ``env`` is :func:`test_scene_env` of the run's config.
+    """
+    record = json.loads((run_dir / "record.json").read_text())
+    cfg = record["config"]
+    cfg["env"]["device"] = "cpu"
+    device = torch.device("cpu")
+    env = test_scene_env(cfg)
+    actor, qvalue = make_networks(cfg, env, device)
+    loss, _ = make_loss(cfg, actor, qvalue, env, device)
+    actor.load_state_dict(torch.load(run_dir / "policy.pt", map_location=device, weights_only=True))
+    critic = torch.load(run_dir / "critic.pt", map_location=device, weights_only=True)
+    loss.qvalue_network_params.load_state_dict(critic)
+    return cfg, actor, loss, env
+
+
 def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
     """The first ``count`` (observation, action) pairs of the run's policy in the test scenes."""
-    cfg, actor, _ = load_run(run_dir)
-    env = test_scene_env(cfg)
+    _, actor, _, env = load_run(run_dir)
     width = env.batch_size.numel()
     with torch.no_grad():
         rollout = env.rollout(-(-count // width), actor, break_when_any_done=False)
@@ -80,10 +82,9 @@ def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
 
 def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float]) -> dict:
     """Table II at ``eps`` and the Fig. 3 curves of one saved run."""
-    cfg, _, loss = load_run(run_dir)
+    _, _, loss, env = load_run(run_dir)
     table = robustness_metrics(loss, states, eps=eps)
     curve = action_deviation_curve(loss, states, curve_eps, attack="critic")
-    env = test_scene_env(cfg)
     closed = closed_loop_attack_curve(
         env, loss, curve_eps, attack="critic", max_steps=MAX_EPISODE_STEPS
     )

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from utils import final_metrics
+
 COLUMNS = [
     ("normal/crash_rate", "crash normal"),
     ("adversarial/crash_rate", "crash adversarial"),
@@ -38,11 +40,12 @@ def group_name(run_dir: Path) -> str:
 def run_figures(record: dict, policy: str = "online") -> dict[str, float]:
     """Mean of the last ``eval.final_window`` evaluations of each column's metric."""
     prefix = "eval/" if policy == "online" else "eval_target/"
-    window = record["config"]["eval"].get("final_window", 5)
-    recent = record["history"][-window:]
-    if not recent or prefix + COLUMNS[0][0] not in recent[-1]:
+    if not record["history"] or prefix + COLUMNS[0][0] not in record["history"][-1]:
         raise ValueError(f"no {prefix}* evaluations in the record")
-    return {key: float(np.mean([row[prefix + key] for row in recent])) for key, _ in COLUMNS}
+    window = record["config"]["eval"].get("final_window", 5)
+    cfg = {"eval": {"policy": policy, "final_window": window}}
+    figures = final_metrics(cfg, record["history"], frames=0, updates=0)
+    return {key: float(figures[key]) for key, _ in COLUMNS}
 
 
 def table(run_dirs: list[Path], policy: str = "online") -> str:

@@ -24,7 +24,12 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from torchrl_frm.envs.evaluation import MAX_EPISODE_STEPS, CATEvaluation, EpisodeOutcomes
+from torchrl_frm.envs.evaluation import (
+    MAX_EPISODE_STEPS,
+    CATEvaluation,
+    EpisodeOutcomes,
+    pass_summaries,
+)
 from torchrl_frm.envs.scenarios import LANE_WIDTH
 from torchrl_frm.envs.scripted import WHEELBASE_HALF, IDMLaneKeeper
 from torchrl_frm.envs.specs import STEERING_RANGE
@@ -84,9 +89,7 @@ class CrashAttribution:
 
     def summary(self) -> dict[str, float]:
         """``normal/crashes/...``, ``adversarial/crashes/...``: :meth:`PassAttribution.summary`."""
-        out = {f"normal/{k}": v for k, v in self.normal.summary().items()}
-        out.update({f"adversarial/{k}": v for k, v in self.adversarial.summary().items()})
-        return out
+        return pass_summaries(self.normal.summary(), self.adversarial.summary())
 
 
 def crash_attribution(
@@ -175,7 +178,13 @@ def _attribute_pass(
         request["reset_ego_valid"] = targets.ego_valid[index]
     td = env.reset(request.to(device))
     keeper = IDMLaneKeeper()
-    lanes_over = torch.tensor([LATERAL[m.split("_")[1]] for m in MANEUVERS[:-1]] + [0])
+    # per row: the manoeuvre's lane shift and acceleration, and whether it is the IDM keeper
+    commands = [m.split("_") for m in MANEUVERS[:-1]] + [["hold", "keep"]]
+    pick = maneuver.clamp(min=0)
+    offset = torch.tensor([LATERAL[b] for _, b in commands])[pick].to(device, env.dtype)
+    accel = torch.tensor([LONGITUDINAL[a] for a, _ in commands])[pick].to(device, env.dtype)
+    is_idm = (maneuver == len(MANEUVERS) - 1).to(device)[:, None]
+    switch_at = switch.to(device)
     first_crash = torch.full((rows,), -1, dtype=torch.long)
     failed = torch.zeros(rows, dtype=torch.bool)  # crashed or left the road in the window
     finished = torch.zeros(rows, dtype=torch.bool)
@@ -186,16 +195,13 @@ def _attribute_pass(
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for step in range(MAX_EPISODE_STEPS):
             ego = env.traffic.state[:, 0]
-            starting = switch.to(device) == step
             lane = torch.round(ego[:, 1] / LANE_WIDTH)
-            offset = lanes_over[maneuver.clamp(min=0)].to(device, env.dtype)
-            target_y = torch.where(starting, (lane + offset) * LANE_WIDTH, target_y)
+            target_y = torch.where(switch_at == step, (lane + offset) * LANE_WIDTH, target_y)
             action = policy(td.clone())["action"].to(env.dtype)
-            evasive = _evasive_action(ego, target_y, maneuver.to(device))
+            evasive = _evasive_action(ego, target_y, accel)
             scripted = keeper(td["observation"]).to(env.dtype)
-            is_idm = (maneuver == len(MANEUVERS) - 1).to(device)[:, None]
             evasive = torch.where(is_idm, scripted, evasive)
-            active = (step >= switch).to(device)[:, None]
+            active = (switch_at <= step)[:, None]
             td["action"] = torch.where(active, evasive, action).float()
             before = env.traffic.crashed.clone()
             td = env.step(td)
@@ -239,16 +245,11 @@ def _attribute_pass(
     return report
 
 
-def _evasive_action(
-    ego: torch.Tensor, target_y: torch.Tensor, maneuver: torch.Tensor
-) -> torch.Tensor:
-    """``[B, 2]`` actions of the ``<longitudinal>_<lane>`` manoeuvres (``maneuver`` indexes)."""
-    longitudinal = torch.tensor(
-        [LONGITUDINAL[m.split("_")[0]] for m in MANEUVERS[:-1]] + [0.0],
-        dtype=ego.dtype,
-        device=ego.device,
-    )
-    accel = longitudinal[maneuver.clamp(min=0)]
+def _evasive_action(ego: torch.Tensor, target_y: torch.Tensor, accel: torch.Tensor) -> torch.Tensor:
+    """``[B, 2]`` actions of the ``<longitudinal>_<lane>`` manoeuvres.
+
+    Holds ``accel`` (``[B]``, action units) while steering toward ``target_y`` (``[B]``, m).
+    """
     y, heading, speed = ego[:, 1], ego[:, 2], ego[:, 3].clamp(min=1.0)
     heading_ref = torch.atan(0.8 * (target_y - y) / speed).clamp(-0.3, 0.3)
     heading_rate = 4.0 * (heading_ref - heading)

@@ -68,9 +68,15 @@ class CATEvaluation:
 
     def summary(self) -> dict[str, float]:
         """``normal/<metric>`` and ``adversarial/<metric>`` of :meth:`EpisodeOutcomes.summary`."""
-        out = {f"normal/{k}": v for k, v in self.normal.summary().items()}
-        out.update({f"adversarial/{k}": v for k, v in self.adversarial.summary().items()})
-        return out
+        return pass_summaries(self.normal.summary(), self.adversarial.summary())
+
+
+def pass_summaries(normal: dict[str, float], adversarial: dict[str, float]) -> dict[str, float]:
+    """One dict of both passes' metrics, keyed ``normal/<metric>`` and ``adversarial/<metric>``."""
+    return {
+        **{f"normal/{k}": v for k, v in normal.items()},
+        **{f"adversarial/{k}": v for k, v in adversarial.items()},
+    }
 
 
 def run_episodes(
