@@ -2,6 +2,11 @@
 
     python recipes/cat_frm.py                                  # the defaults of config.yaml
     python recipes/cat_frm.py loss.variant=critic loss.eps=0.02 seed=3
+    python recipes/cat_frm.py profile=driver seed=1            # a profile (recipes/profile/)
+    python recipes/cat_frm.py -m loss.eps=0.02,0.1 seed=0,1    # a small local grid, one by one
+    python recipes/cat_frm.py --help                           # the configuration; --cfg job
+
+The command line is Hydra's (as TorchRL's sota-implementations); Hydra writes nothing itself.
 
 Writes ``runs/<name>/``: ``record.json`` (config, metrics over time, final metrics), a checkpoint
 (a killed run restarted with the same command resumes from it), ``policy.pt`` (the actor that
@@ -15,8 +20,10 @@ import sys
 import time
 from pathlib import Path
 
+import hydra
 import numpy as np
 import torch
+from omegaconf import DictConfig, OmegaConf
 from torchrl._utils import timeit
 from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
@@ -26,16 +33,20 @@ from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.metrics import robustness_metrics
 
 from utils import (
+    CONFIG_DIR,
     NonFiniteError,
     NonFiniteGuard,
     RunRecord,
     UpdateStep,
     adversary_probability_at,
+    checked_config,
     eps_at,
     eval_scenarios,
     evaluated_actor_state,
     final_metrics,
+    grid_points,
     load_config,
+    lr_at,
     make_collector,
     make_env,
     make_eval_env,
@@ -49,6 +60,7 @@ from utils import (
     make_run_dir,
     resolve_device,
     save_checkpoint,
+    set_lr,
 )
 
 
@@ -78,8 +90,15 @@ def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> Path:
-    """Train (or resume, or skip a finished run); returns the run folder."""
-    cfg = load_config(sys.argv[1:] if argv is None else argv)
+    """Train from ``key=value`` overrides (or resume, or skip a finished run): the run folder.
+
+    ``ValueError`` for bad input, before anything starts.
+    """
+    return train(load_config(sys.argv[1:] if argv is None else argv))
+
+
+def train(cfg: dict) -> Path:
+    """Train with a checked config (:func:`utils.load_config`); returns the run folder."""
     if cfg["threads"] is not None:
         torch.set_num_threads(cfg["threads"])
     device = resolve_device(cfg["env"]["device"])
@@ -174,6 +193,7 @@ def main(argv: list[str] | None = None) -> Path:
             if frames < col["total_frames"]:  # the collector closes its env after the last batch
                 env.set_adversarial_probability(adversary_probability_at(cfg, frames))
             loss.eps = eps_at(cfg, frames)
+            set_lr(optimizers, lr_at(cfg, frames))
             if frames >= col["init_random_frames"]:
                 for _ in range(cfg["optim"]["updates_per_batch"]):
                     updates += 1
@@ -192,6 +212,7 @@ def main(argv: list[str] | None = None) -> Path:
                         {
                             "train/adversarial_probability": adversary_probability_at(cfg, frames),
                             "train/eps": eps_at(cfg, frames),
+                            "train/lr": lr_at(cfg, frames),
                             "train/updates": updates,
                             **timeit.todict(percall=False, prefix="time"),
                         }
@@ -252,8 +273,39 @@ def main(argv: list[str] | None = None) -> Path:
     return run_dir
 
 
-if __name__ == "__main__":
+@hydra.main(config_path=str(CONFIG_DIR), config_name="config", version_base="1.3")
+def hydra_main(cfg: DictConfig) -> None:
+    """The command line: one run, or one per point of a ``-m`` grid."""
     try:
-        main()
+        train(checked_config(OmegaConf.to_container(cfg, resolve=True)))
     except NonFiniteError as error:
         sys.exit(f"error: {error}")
+
+
+HYDRA_INFO_FLAGS = ("--help", "-h", "--hydra-help", "--cfg", "-c", "--info", "-i", "--version")
+"""Flags after which Hydra prints and exits: nothing to check."""
+
+
+def check_command_line(args: list[str]) -> None:
+    """Exit with status 2 and one line for bad input, before Hydra starts anything.
+
+    Every point of a ``-m`` grid is checked, and its output folder must be writable.
+    """
+    if any(arg.partition("=")[0] in HYDRA_INFO_FLAGS for arg in args):
+        return
+    multirun = any(arg in ("-m", "--multirun") for arg in args)
+    overrides = [arg for arg in args if arg not in ("-m", "--multirun")]
+    try:
+        configs = [
+            load_config(point) for point in (grid_points(overrides) if multirun else [overrides])
+        ]
+        for cfg in configs:  # only when every point is valid: a run folder is a start
+            make_run_dir(cfg)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    check_command_line(sys.argv[1:])
+    hydra_main()

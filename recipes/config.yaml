@@ -2,8 +2,35 @@
 # CAT's TD3 settings (shared/notes/cat-protocol.md), with the frame budget scaled from 1M frames
 # to a 10-minute run on 2 CPU cores; the `paper` comments give CAT's value where it differs.
 
+defaults:
+  - _self_
+  - profile: null           # a named profile of recipes/profile/ (profile=driver): over these
+                            # defaults, under the command line
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
+
+hydra:                      # no dated Hydra folder: runs go to output.dir/output.name (runs/<name>)
+  run:
+    dir: .
+  sweep:                    # -m: one run folder per point as above; the grid in multirun.yaml
+    dir: ${output.dir}
+    subdir: .
+  output_subdir: null
+  job:
+    chdir: false
+  help:
+    app_name: recipes/cat_frm.py
+    header: |
+      recipes/cat_frm.py: TD3 (or SAC) with FRM in CAT's adversarial traffic. Writes
+      output.dir/<name>/ (record.json, policy.pt, critic.pt, a checkpoint it resumes from).
+      Override any key (loss.variant=critic seed=3), pick a profile (profile=driver),
+      print the composed config (--cfg job), run a small grid one run after another
+      (-m loss.eps=0.02,0.1 seed=0,1).
+    footer: |
+      Use --hydra-help for Hydra's own flags.
+
 seed: 0
-profile: null               # a named profile of recipes/profiles/ (profile=driver), applied first
+profile: null               # the selected profile's name (set by the profile's file)
 threads: null               # torch CPU threads (null: torch's default); 1 for two runs side by side
 
 env:
@@ -18,7 +45,6 @@ env:
     arrival: 10.0
     off_road: -10.0
     crash: -5.0
-threads: null               # torch CPU threads (null: torch's default); 1 for two runs side by side
 
 collector:
   total_frames: 60000       # paper: 1000000
@@ -34,6 +60,7 @@ replay_buffer:
 
 optim:
   lr: 3.0e-4
+  lr_end_factor: 1.0        # lr decays linearly to lr * this at the last frame (1.0: constant, CAT)
   updates_per_batch: 40     # paper: one update per frame
   gamma: 0.99
   tau: 0.005

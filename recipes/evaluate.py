@@ -25,6 +25,7 @@ from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.attribution import crash_attribution
 from torchrl_frm.envs.scenarios import TEST_IDS
 
+from cli import ArgumentParser
 from utils import load_config, make_eval_env, make_networks
 
 SCRIPTED = "idm"
@@ -32,7 +33,7 @@ SCRIPTED = "idm"
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     """The command line; exits with status 2 and one line on bad input."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         description="Re-evaluate a saved policy with CAT's protocol on the test scenes."
     )
     parser.add_argument("run_dir", help="a run folder (record.json + policy.pt), or 'idm'")

@@ -15,7 +15,6 @@ Writes ``<run>/robustness.json`` (skipped when it exists, unless ``--force``).
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from torchrl_frm.metrics import (
     robustness_metrics,
 )
 
+from cli import ArgumentParser
 from utils import make_loss, make_networks, write_json
 
 DEFAULT_STATES = Path(__file__).resolve().parents[1] / "results" / "study" / "states.pt"
@@ -109,7 +109,7 @@ def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float
 
 def main(argv: list[str] | None = None) -> None:
     """Parse the command line; make the shared states or measure each run."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", nargs="+", type=Path)
     parser.add_argument("--states", type=Path, default=DEFAULT_STATES)
     parser.add_argument("--make-states", action="store_true", help="write --states from the run")

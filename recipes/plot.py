@@ -10,7 +10,6 @@ and the scripted IDM keeper (``record.json``'s ``baselines``) are dashed referen
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -20,6 +19,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from cli import ArgumentParser
 
 PANELS = [
     ("normal/crash_rate", "crash rate, normal"),
@@ -99,7 +100,7 @@ def plot(
 
 def main(argv: list[str] | None = None) -> Path:
     """Parse the command line, write the figure, print its path."""
-    parser = argparse.ArgumentParser(description="Learning curves of recipe runs (PNG).")
+    parser = ArgumentParser(description="Learning curves of recipe runs (PNG).")
     parser.add_argument("run_dirs", nargs="+", help="run folders with record.json")
     parser.add_argument("--out", default="learning_curves.png", help="PNG path")
     parser.add_argument("--label-key", default="loss.variant", help="config key that groups runs")

@@ -27,6 +27,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
+from cli import ArgumentParser  # noqa: E402
 from utils import VARIANTS, load_config, profiles  # noqa: E402
 
 ARTIFACTS = ("record.json", "policy.pt", "critic.pt")
@@ -123,7 +124,7 @@ def run_grid(
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     """The command line; exit status 2 with one line on bad input."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), metavar="VARIANT")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--profile", default="driver")

@@ -13,7 +13,6 @@ evaluation and the saved policy on an unseen bank (``<run>/unseen_bank<k>.json``
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 from collections import defaultdict
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cli import ArgumentParser
 from utils import final_metrics
 
 COLUMNS = [
@@ -48,16 +48,26 @@ def run_figures(record: dict, policy: str = "online") -> dict[str, float]:
     return {key: float(figures[key]) for key, _ in COLUMNS}
 
 
-def table(run_dirs: list[Path], policy: str = "online") -> str:
-    """The Markdown table, one row per group, in the order groups first appear."""
+def table(run_dirs: list[Path], policy: str = "online", unfinished: bool = False) -> str:
+    """The Markdown table, one row per group, in the order groups first appear.
+
+    ``unfinished``: also stopped runs, their figures over the evaluations they reached (the
+    group's name says ``(stopped)``, its frames and updates are the last evaluation's).
+    """
     groups: dict[str, list[dict]] = defaultdict(list)
     budgets: dict[str, tuple[int, int]] = {}
     for run in run_dirs:
         record = json.loads((run / "record.json").read_text())
+        name = group_name(run)
         if not record.get("finished"):
-            continue
-        groups[group_name(run)].append(run_figures(record, policy))
-        budgets[group_name(run)] = (record["final"]["frames"], record["final"]["updates"])
+            if not unfinished:
+                continue
+            name = f"{name} (stopped)"
+            last = record["history"][-1]
+            budgets[name] = (last["frames"], int(last["train/updates"]))
+        else:
+            budgets[name] = (record["final"]["frames"], record["final"]["updates"])
+        groups[name].append(run_figures(record, policy))
     header = "| run | seeds | frames | updates | " + " | ".join(t for _, t in COLUMNS) + " |"
     lines = [header, "|" + "---|" * (4 + len(COLUMNS))]
     for name, runs in groups.items():
@@ -112,16 +122,24 @@ def targets_table(run_dirs: list[Path], policy: str = "online") -> str:
 
 def main(argv: list[str] | None = None) -> str:
     """Parse the command line, print the table."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", nargs="+", type=Path)
     parser.add_argument("--policy", choices=("online", "target"), default="online")
     parser.add_argument("--targets", action="store_true", help="the driver targets per run")
+    parser.add_argument(
+        "--unfinished",
+        action="store_true",
+        help="also stopped runs, over the evaluations they reached",
+    )
     args = parser.parse_args(argv)
     missing = [str(d) for d in args.run_dirs if not (d / "record.json").is_file()]
     if missing:
         parser.error(f"no record.json in {', '.join(missing)}")
     try:
-        text = (targets_table if args.targets else table)(args.run_dirs, args.policy)
+        if args.targets:
+            text = targets_table(args.run_dirs, args.policy)
+        else:
+            text = table(args.run_dirs, args.policy, unfinished=args.unfinished)
     except ValueError as error:
         parser.error(str(error))
     print(text)

@@ -11,7 +11,6 @@ every trial goes to ``<output.dir>/sweep_<name>.json``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -21,6 +20,7 @@ from pathlib import Path
 import sweeps
 import yaml
 
+from cli import ArgumentParser
 from utils import load_config, run_name, write_json
 
 HERE = Path(__file__).parent
@@ -74,13 +74,19 @@ def run_sweep(sweep_path: Path, extra: list[str], max_trials: int | None = None)
     return summaries
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     """Command line entry point."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweep", type=Path, default=HERE / "sweep_eps.yaml")
     parser.add_argument("--max-trials", type=int, default=None)
     parser.add_argument("overrides", nargs="*", help="section.key=value passed to every trial")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if not args.sweep.is_file():
+        parser.error(f"no sweep file at {args.sweep}")
+    try:
+        load_config(args.overrides)
+    except ValueError as error:
+        parser.error(str(error))
     failed = [
         s for s in run_sweep(args.sweep, args.overrides, args.max_trials) if s["exit_code"] != 0
     ]

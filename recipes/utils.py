@@ -38,7 +38,8 @@ from torchrl_frm.envs import BACKENDS, OBS_DIM, TEST_IDS, adversarial_probabilit
 from torchrl_frm.envs.rules import RewardConfig
 from torchrl_frm.envs.specs import ACTION_DIM
 
-CONFIG_PATH = Path(__file__).with_name("config.yaml")
+CONFIG_DIR = Path(__file__).parent
+"""Hydra's config folder: ``config.yaml`` and the ``profile/`` config group."""
 VARIANTS = {"cat": "none", "actor": "actor", "critic": "critic", "joint": "both"}
 """Recipe variant -> ``frm_side`` of the FRM losses (``cat``: plain CAT, no FRM)."""
 ALGORITHMS = ("td3", "sac")
@@ -48,62 +49,115 @@ COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotu
 
 
 # ------------------------------------------------------------------------------------- config
-PROFILES_DIR = Path(__file__).with_name("profiles")
+def profiles(config_dir: Path | str = CONFIG_DIR) -> list[str]:
+    """The named profiles: the options of the ``profile`` config group (``profile/<name>.yaml``)."""
+    return sorted(path.stem for path in (Path(config_dir) / "profile").glob("*.yaml"))
 
 
-def profiles() -> list[str]:
-    """The named profiles (``recipes/profiles/<name>.yaml``)."""
-    return sorted(path.stem for path in PROFILES_DIR.glob("*.yaml"))
+def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) -> dict:
+    """The config, composed by Hydra: ``config.yaml``, the ``profile=<name>`` group, the overrides.
 
+    Overrides use Hydra's grammar (``section.key=value``, ``network.hidden=[64,64]``); the
+    command line always wins over the profile. Returns a plain nested dict, validated.
 
-def load_config(overrides: list[str] = (), path: Path | str = CONFIG_PATH) -> dict:
-    """The config: YAML defaults, then ``profile=<name>`` if given, then ``key=value`` overrides.
-
-    Overrides are ``section.key=value`` with values parsed as YAML, applied in that order.
-
-    Raises ``ValueError`` for a malformed override, a key the defaults do not have or an unknown
-    profile.
+    Raises ``ValueError`` with one line naming the key for a malformed override, a key that
+    ``config.yaml`` does not have (also in a profile), an unknown profile or a bad value.
     """
-    config = yaml.safe_load(Path(path).read_text())
-    pairs = []
+    from hydra import compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException, MissingConfigException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    overrides = list(overrides)
     for override in overrides:
-        key, sep, raw = override.lstrip("-").partition("=")
-        if not sep or not key:
+        key, sep, _ = override.partition("=")
+        if not sep or not key or override.startswith("-"):
             raise ValueError(f"overrides look like section.key=value, got {override!r}")
-        pairs.append((key, yaml.safe_load(raw)))
-    chosen = [value for key, value in pairs if key == "profile"]
-    if chosen and chosen[-1] is not None:
-        name = str(chosen[-1])
-        if name not in profiles():
-            raise ValueError(f"profile must be one of {profiles()}, got {name!r}")
-        profile = yaml.safe_load((PROFILES_DIR / f"{name}.yaml").read_text()) or {}
-        for key, value in _flatten(profile):
-            _set(config, key, value, f"profile {name!r}: ")
-        config["profile"] = name
-    for key, value in pairs:
-        if key != "profile":
-            _set(config, key, value)
+        try:
+            OverridesParser.create().parse_override(override)
+        except HydraException as error:
+            raise ValueError(f"cannot parse {override!r}: {_first_line(error)}") from None
+    with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base="1.3"):
+        try:
+            composed = compose(config_name="config", overrides=overrides)
+        except MissingConfigException as error:
+            chosen = [o.partition("=")[2] for o in overrides if o.partition("=")[0] == "profile"]
+            if chosen and chosen[-1] not in profiles(config_dir):
+                raise ValueError(
+                    f"profile must be one of {profiles(config_dir)}, got {chosen[-1]!r}"
+                ) from None
+            raise ValueError(_first_line(error)) from None
+        except (HydraException, OmegaConfBaseException) as error:
+            raise ValueError(_override_error(error)) from None
+    return checked_config(OmegaConf.to_container(composed, resolve=True), config_dir)
+
+
+def checked_config(config: dict, config_dir: Path | str = CONFIG_DIR) -> dict:
+    """``config`` (a composed config as a plain dict) after every check of :func:`load_config`.
+
+    ``@hydra.main`` apps pass ``OmegaConf.to_container(cfg, resolve=True)``.
+    """
+    base = yaml.safe_load((Path(config_dir) / "config.yaml").read_text())
+    base.pop("defaults", None)
+    base.pop("hydra", None)
+    where = f"profile {config['profile']!r}: " if config.get("profile") else ""
+    _check_known_keys(config, base, where)
     validate_config(config)
     return config
 
 
-def _flatten(tree: dict, prefix: str = ""):
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            yield from _flatten(value, f"{prefix}{key}.")
+def grid_points(overrides: list[str]) -> list[list[str]]:
+    """The override lists of a Hydra multirun (``loss.eps=0.02,0.1 seed=0,1``: 4 lists).
+
+    Sweeps over ``a,b``, ``range(...)`` and ``choice(...)`` expand in Hydra's order (the last
+    key varies fastest); plain overrides are kept in every list.
+    """
+    import itertools
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    axes = []
+    for override in overrides:
+        try:
+            parsed = OverridesParser.create().parse_override(override)
+        except HydraException as error:
+            raise ValueError(f"cannot parse {override!r}: {_first_line(error)}") from None
+        if parsed.is_sweep_override():
+            key = parsed.get_key_element()
+            axes.append([f"{key}={value}" for value in parsed.sweep_string_iterator()])
         else:
-            yield f"{prefix}{key}", value
+            axes.append([override])
+    return [list(point) for point in itertools.product(*axes)]
 
 
-def _set(config: dict, key: str, value, where: str = "") -> None:
-    target, parts = config, key.split(".")
-    for part in parts[:-1]:
-        if not isinstance(target.get(part), dict):
-            raise ValueError(f"{where}unknown config key {key!r}")
-        target = target[part]
-    if parts[-1] not in target:
-        raise ValueError(f"{where}unknown config key {key!r}")
-    target[parts[-1]] = value
+def _first_line(error: Exception) -> str:
+    return str(error).strip().splitlines()[0]
+
+
+def _override_error(error: Exception) -> str:
+    """Hydra's multi-line composition errors as one line."""
+    message = _first_line(error)
+    if message.startswith(("Could not override '", "Could not append to config")):
+        key = getattr(error.__cause__, "full_key", None) or message.split("'")[1]
+        return f"unknown config key {key!r} (the keys: python recipes/cat_frm.py --cfg job)"
+    return message
+
+
+def _check_known_keys(config: dict, base: dict, where: str, prefix: str = "") -> None:
+    """Raise for a key that ``base`` does not have, or a section replaced by a value.
+
+    ``config``: the composed config (a profile or ``+key=value`` may add keys; ``loss=3`` may
+    replace a section).
+    """
+    for key, value in config.items():
+        if key not in base:
+            raise ValueError(f"{where}unknown config key {prefix + key!r}")
+        if isinstance(base[key], dict) and not isinstance(value, dict):
+            raise ValueError(f"{where}{prefix + key!r} is a section, set its keys: got {value!r}")
+        if isinstance(value, dict) and isinstance(base[key], dict) and key != "reward":
+            _check_known_keys(value, base[key], where, f"{prefix}{key}.")
 
 
 def validate_config(cfg: dict) -> None:
@@ -172,6 +226,10 @@ def validate_config(cfg: dict) -> None:
         ),
         (cfg["optim"]["updates_per_batch"] >= 1, "optim.updates_per_batch must be >= 1"),
         (cfg["optim"]["policy_delay"] >= 1, "optim.policy_delay must be >= 1"),
+        (
+            _number(cfg["optim"]["lr_end_factor"]) and 0 < cfg["optim"]["lr_end_factor"] <= 1,
+            f"optim.lr_end_factor must be in (0, 1], got {cfg['optim']['lr_end_factor']!r}",
+        ),
         (isinstance(cfg["optim"]["fused"], bool), "optim.fused must be true or false"),
         (isinstance(cfg["compile"]["compile"], bool), "compile.compile must be true or false"),
         (
@@ -351,19 +409,24 @@ def make_optimizers(cfg: dict, loss) -> dict[str, torch.optim.Optimizer]:
     """Separate Adam optimisers for the actor and the critic (and SAC's temperature).
 
     ``optim.fused``: one fused kernel per step instead of a loop of small ops per tensor (the
-    same update rule; on a CPU it is most of an Adam step's cost).
+    same update rule; on a CPU it is most of an Adam step's cost). The recipe sets the learning
+    rate of every batch with :func:`set_lr` and :func:`lr_at`.
     """
-    kwargs = {"lr": cfg["optim"]["lr"], "fused": cfg["optim"]["fused"]}
+    lr = float(cfg["optim"]["lr"])
+    # with a decaying lr a compiled step recompiles for every new float, not for a tensor's value
+    tensor_lr = cfg["compile"]["compile"] and cfg["optim"]["lr_end_factor"] != 1.0
+
+    def adam(params: list[Tensor]) -> torch.optim.Adam:
+        return torch.optim.Adam(
+            params, lr=torch.tensor(lr) if tensor_lr else lr, fused=cfg["optim"]["fused"]
+        )
+
     optimizers = {
-        "actor": torch.optim.Adam(
-            list(loss.actor_network_params.flatten_keys().values()), **kwargs
-        ),
-        "critic": torch.optim.Adam(
-            list(loss.qvalue_network_params.flatten_keys().values()), **kwargs
-        ),
+        "actor": adam(list(loss.actor_network_params.flatten_keys().values())),
+        "critic": adam(list(loss.qvalue_network_params.flatten_keys().values())),
     }
     if cfg["loss"]["algorithm"] == "sac":
-        optimizers["alpha"] = torch.optim.Adam([loss.log_alpha], **kwargs)
+        optimizers["alpha"] = adam([loss.log_alpha])
     return optimizers
 
 
@@ -610,6 +673,28 @@ def eps_at(cfg: dict, frames: int) -> float:
     warmup = cfg["loss"]["eps_warmup_frames"]
     scale = 1.0 if warmup == 0 else min(1.0, frames / warmup)
     return float(cfg["loss"]["eps"]) * scale
+
+
+def lr_at(cfg: dict, frames: int) -> float:
+    """The learning rate at ``frames`` collected.
+
+    ``optim.lr`` through the random warm-up, then linear to ``optim.lr * optim.lr_end_factor`` at
+    ``collector.total_frames`` (factor 1.0: constant, CAT's).
+    """
+    col, optim = cfg["collector"], cfg["optim"]
+    start, end = col["init_random_frames"], col["total_frames"]
+    progress = min(1.0, max(0.0, (frames - start) / (end - start)))
+    return float(optim["lr"]) * (1.0 - (1.0 - optim["lr_end_factor"]) * progress)
+
+
+def set_lr(optimizers: dict[str, torch.optim.Optimizer], lr: float) -> None:
+    """Set every parameter group of ``optimizers`` to ``lr`` (a tensor lr is filled in place)."""
+    for optimizer in optimizers.values():
+        for group in optimizer.param_groups:
+            if isinstance(group["lr"], Tensor):
+                group["lr"].fill_(lr)
+            else:
+                group["lr"] = lr
 
 
 def adversary_probability_at(cfg: dict, frames: int) -> float:

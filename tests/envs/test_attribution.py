@@ -37,6 +37,7 @@ def full_throttle():
     return attribute(1.0)
 
 
+@pytest.mark.slow
 def test_replays_reproduce_every_crash(full_throttle):
     evaluation, report = full_throttle
     for outcomes, attributed in (
@@ -64,6 +65,7 @@ def test_a_flat_out_ego_drives_into_the_car_ahead_and_braking_would_avoid_it(ful
     assert summary["normal/crashes/unavoidable_share"] == pytest.approx(unavoidable / len(crashes))
 
 
+@pytest.mark.slow
 def test_an_ego_that_stops_is_hit_never_drives_into_anyone():
     _, report = attribute(-1.0)
     crashes = report.normal.crashes

@@ -67,6 +67,7 @@ def test_partial_reset_touches_only_masked_envs(keeper):
     assert torch.equal(out["observation"][[0, 2]], now[[0, 2]])
 
 
+@pytest.mark.slow
 def test_seeded_runs_repeat(keeper):
     def run(seed):
         env = BatchedDrivingEnv(4, adversarial_probability=0.5)
@@ -81,6 +82,7 @@ def test_seeded_runs_repeat(keeper):
     assert not torch.equal(a["scenario_id"], c["scenario_id"])
 
 
+@pytest.mark.slow
 def test_batch_equals_envs_run_one_by_one(keeper):
     ids, modes = [400, 405, 403, 411], [0, 1, 1, 0]
     together = BatchedDrivingEnv(4)
@@ -152,6 +154,7 @@ def test_bad_requests_and_actions_raise():
         env.step(TensorDict(action=torch.full((2, 2), torch.nan), batch_size=[2]))
 
 
+@pytest.mark.slow
 def test_collector_feeds_a_replay_buffer_with_auto_resets(keeper):
     env = make_driving_env("batched", num_envs=64, adversarial_probability=0.5)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000))

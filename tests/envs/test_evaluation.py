@@ -23,6 +23,7 @@ def test_factory_rejects_bad_arguments():
         make_driving_env("highway", adversarial_probability=-0.1)
 
 
+@pytest.mark.slow
 def test_batched_episodes_equal_one_by_one(keeper):
     ids = [400, 403, 407]
     single = run_episodes(

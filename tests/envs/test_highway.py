@@ -33,6 +33,7 @@ def test_gymnasium_make_and_env_checker():
     assert env.action_space.shape == (2,)
 
 
+@pytest.mark.slow
 def test_same_scenario_same_episode():
     keeper = IDMLaneKeeper()
     a = drive(CATHighwayEnv(), keeper, {"scenario_id": 410, "adversarial": True})

@@ -130,7 +130,7 @@ def test_gradients_reach_the_right_parameters(batch, side):
 
 
 def test_critic_side_target_is_td3loss_target_from_the_same_draw(batch):
-    # The Pendulum check (docs/index.md): the adversarial critic regresses onto the clean TD3
+    # The Pendulum check (docs/library.md): the adversarial critic regresses onto the clean TD3
     # target, drawn as TD3Loss draws it, and the RNG ends where TD3Loss leaves it.
     nets = make_td3_nets()
     plain, frm = build(TD3Loss, nets), build(FRMTD3Loss, nets, frm_side="critic", eps=0.1)

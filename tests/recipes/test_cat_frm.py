@@ -3,6 +3,8 @@
 import importlib.util
 import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -11,7 +13,9 @@ from pathlib import Path
 
 import pytest
 import sweeps
+import torch
 import yaml
+from tensordict import TensorDict
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 TINY = [
@@ -65,7 +69,8 @@ def utils():
         ("eval.policy=best", "eval.policy"),
         ("eval.final_window=0", "eval.final_window"),
         ("threads=0", "threads"),
-        ("env.reward={speed: 1.0}", "unknown reward terms"),
+        ("optim.lr_end_factor=0", "optim.lr_end_factor"),
+        ("optim.lr_end_factor=1.5", "optim.lr_end_factor"),
     ],
 )
 def test_bad_config_fails_before_training(utils, override, match):
@@ -100,6 +105,33 @@ def test_defaults_are_cat_td3_hyperparameters(utils):
     assert utils.eps_at({"loss": {"eps": 0.05, "eps_warmup_frames": 100}}, 50) == pytest.approx(
         0.025
     )
+
+
+def test_lr_decays_linearly_after_the_warm_up(utils):
+    cfg = utils.load_config(
+        ["collector.total_frames=1100", "collector.init_random_frames=100", "optim.lr=1.0"]
+    )
+    assert [utils.lr_at(cfg, f) for f in (0, 100, 1100)] == [1.0, 1.0, 1.0]
+    cfg["optim"]["lr_end_factor"] = 0.1
+    assert [utils.lr_at(cfg, f) for f in (0, 100, 600, 1100, 2000)] == pytest.approx(
+        [1.0, 1.0, 0.55, 0.1, 0.1]
+    )
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_set_lr_scales_adams_first_step(utils, compiled):
+    # Adam's first step is lr * sign(grad): the step taken shows the lr in force
+    cfg = utils.load_config(["optim.lr_end_factor=0.5", f"compile.compile={str(compiled).lower()}"])
+    loss = torch.nn.Module()
+    loss.actor_network_params = TensorDict({"w": torch.nn.Parameter(torch.zeros(3))})
+    loss.qvalue_network_params = TensorDict({"w": torch.nn.Parameter(torch.zeros(3))})
+    optimizers = utils.make_optimizers(cfg, loss)
+    assert isinstance(optimizers["actor"].param_groups[0]["lr"], torch.Tensor) == compiled
+    utils.set_lr(optimizers, 0.25)
+    weight = loss.actor_network_params["w"]
+    weight.grad = torch.tensor([1.0, -2.0, 3.0])
+    optimizers["actor"].step()
+    assert torch.allclose(weight.detach(), torch.tensor([-0.25, 0.25, -0.25]), atol=1e-6)
 
 
 @pytest.mark.slow
@@ -257,17 +289,137 @@ def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
 
 def test_a_profile_applies_before_the_command_line(utils):
     cfg = utils.load_config(["profile=driver", "collector.total_frames=30000"])
-    profile = yaml.safe_load((RECIPES / "profiles" / "driver.yaml").read_text())
+    profile = yaml.safe_load((RECIPES / "profile" / "driver.yaml").read_text())
     assert cfg["profile"] == "driver" and cfg["loss"]["variant"] == profile["loss"]["variant"]
     assert cfg["optim"]["updates_per_batch"] == profile["optim"]["updates_per_batch"]
     assert cfg["collector"]["total_frames"] == 30000  # the command line wins
     assert utils.load_config([])["loss"]["variant"] != profile["loss"]["variant"]
 
 
-def test_unknown_profiles_and_profile_keys_are_refused(utils, tmp_path, monkeypatch):
-    with pytest.raises(ValueError, match="profile must be one of"):
+def test_unknown_profiles_and_profile_keys_are_refused(utils, tmp_path):
+    with pytest.raises(ValueError, match=r"profile must be one of \['driver'\], got 'fast'"):
         utils.load_config(["profile=fast"])
-    (tmp_path / "broken.yaml").write_text("loss:\n  epsilon: 0.1\n")
-    monkeypatch.setattr(utils, "PROFILES_DIR", tmp_path)
+    shutil.copytree(RECIPES / "profile", tmp_path / "profile")
+    shutil.copy(RECIPES / "config.yaml", tmp_path)
+    (tmp_path / "profile" / "broken.yaml").write_text(
+        "# @package _global_\nprofile: broken\nloss:\n  epsilon: 0.1\n"
+    )
+    assert utils.profiles(tmp_path) == ["broken", "driver"]
     with pytest.raises(ValueError, match="profile 'broken': unknown config key 'loss.epsilon'"):
-        utils.load_config(["profile=broken"])
+        utils.load_config(["profile=broken"], config_dir=tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("+loss.foo=1", "unknown config key 'loss.foo'"),
+        ("env.reward={speed: 1.0}", "unknown config key 'env.reward.speed'"),
+        ("loss=3", "'loss' is a section"),
+        ("loss.eps=[1,2", "cannot parse 'loss.eps=\\[1,2'"),
+    ],
+)
+def test_hydra_grammar_errors_are_one_line_naming_the_key(utils, override, match):
+    with pytest.raises(ValueError, match=match) as error:
+        utils.load_config([override])
+    assert "\n" not in str(error.value)
+
+
+def test_hydra_overrides_keep_types_and_merge_sections(utils):
+    cfg = utils.load_config(
+        [
+            "optim.lr=1e-4",
+            "network.hidden=[64,64]",
+            "compile.compile_mode=null",
+            "env.reward={progress: 1.0}",
+            "output.dir=/tmp/a/b",
+        ]
+    )
+    assert cfg["optim"]["lr"] == 1e-4 and cfg["network"]["hidden"] == [64, 64]
+    assert cfg["compile"]["compile_mode"] is None and cfg["output"]["dir"] == "/tmp/a/b"
+    assert cfg["env"]["reward"] == {
+        "progress": 1.0,
+        "arrival": 10.0,
+        "off_road": -10.0,
+        "crash": -5.0,
+    }
+    assert "hydra" not in cfg and "defaults" not in cfg
+
+
+def test_grid_points_expand_like_hydras_multirun(utils):
+    assert utils.grid_points(["seed=0,1", "loss.eps=0.02,0.1", "threads=1"]) == [
+        ["seed=0", "loss.eps=0.02", "threads=1"],
+        ["seed=0", "loss.eps=0.1", "threads=1"],
+        ["seed=1", "loss.eps=0.02", "threads=1"],
+        ["seed=1", "loss.eps=0.1", "threads=1"],
+    ]
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["loss.epsilon=0.1"], "unknown config key 'loss.epsilon'"),
+        (["loss.variant=robust"], "loss.variant must be one of"),
+        (["env.backend=metadrive"], "env.backend must be one of"),
+        (["loss.eps=-0.1"], "loss.eps must be >= 0"),
+        (["collector.total_frames=5000"], "must exceed the random warm-up"),
+        (["-m", "seed=0,1", "loss.eps=0.05,-1"], "loss.eps must be >= 0, got -1"),
+    ],
+)
+def test_bad_command_lines_exit_2_with_one_line(recipe, tmp_path, capsys, args, match):
+    with pytest.raises(SystemExit) as exit_:
+        recipe.check_command_line([*args, f"output.dir={tmp_path}"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and re.search(match, err)
+    assert not list(tmp_path.iterdir()), "a run folder was made for a bad command line"
+
+
+def test_unwritable_output_folder_exits_2(recipe, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(SystemExit) as exit_:
+        recipe.check_command_line([f"output.dir={blocker}"])
+    assert exit_.value.code == 2 and "not writable" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_help_prints_the_config_and_bad_input_exits_2_from_the_shell(tmp_path):
+    script = [sys.executable, str(RECIPES / "cat_frm.py")]
+    shown = subprocess.run([*script, "--help"], capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0 and "profile: driver" in shown.stdout
+    assert (
+        yaml.safe_load(
+            shown.stdout.split("== Config ==")[1].split("\n", 2)[2].split("Use --hydra-help")[0]
+        )["optim"]["lr"]
+        == 3e-4
+    )
+    job = subprocess.run(
+        [*script, "--cfg", "job", "profile=driver"], capture_output=True, text=True, timeout=120
+    )
+    assert yaml.safe_load(job.stdout)["loss"]["variant"] == "cat"
+    bad = subprocess.run(
+        [*script, "loss.eps=-1", f"output.dir={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and bad.stderr == "error: loss.eps must be >= 0, got -1\n"
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_multirun_trains_each_point_into_its_run_folder(tmp_path):
+    command = [
+        sys.executable,
+        str(RECIPES / "cat_frm.py"),
+        "-m",
+        *TINY,
+        "loss.variant=cat",
+        "seed=0,1",
+        f"output.dir={tmp_path}",
+    ]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    runs = sorted(p for p in tmp_path.iterdir() if p.is_dir())
+    assert [json.loads((r / "record.json").read_text())["config"]["seed"] for r in runs] == [0, 1]
+    assert {p.name for p in tmp_path.iterdir() if not p.is_dir()} == {"multirun.yaml"}

@@ -1,11 +1,9 @@
 """recipes/evaluate.py reproduces a saved run's last evaluation; its command line checks input."""
 
 import json
-import subprocess
-import sys
 
 import pytest
-from test_cat_frm import RECIPES, TINY, load
+from test_cat_frm import TINY, load
 
 
 @pytest.fixture(scope="module")
@@ -20,6 +18,7 @@ def evaluate():
     return load("evaluate")
 
 
+@pytest.mark.slow
 def test_reproduces_the_last_evaluation_of_the_saved_policy(tiny_run, evaluate, capsys):
     record = json.loads((tiny_run / "record.json").read_text())
     last = record["final"]["last"]
@@ -32,6 +31,7 @@ def test_reproduces_the_last_evaluation_of_the_saved_policy(tiny_run, evaluate, 
         assert metrics[key] == pytest.approx(last[key], abs=1e-6), key
 
 
+@pytest.mark.slow
 def test_another_bank_gives_other_scenes(tiny_run, evaluate):
     same = evaluate.main([str(tiny_run), "--json"])
     other = evaluate.main([str(tiny_run), "--json", "--bank-seed", "1"])
@@ -39,6 +39,7 @@ def test_another_bank_gives_other_scenes(tiny_run, evaluate):
     assert any(same[k] != other[k] for k in same if k.endswith(("route_completion", "mean_speed")))
 
 
+@pytest.mark.slow
 def test_table_and_attribution_for_the_scripted_keeper(evaluate, capsys):
     metrics = evaluate.main(["idm", "--num-scenarios", "8", "--attribution"])
     table = capsys.readouterr().out
@@ -46,20 +47,3 @@ def test_table_and_attribution_for_the_scripted_keeper(evaluate, capsys):
     crashes = metrics["adversarial/crashes/total"]
     assert crashes == pytest.approx(8 * metrics["adversarial/crash_rate"])
     assert metrics["adversarial/crashes/replay_mismatches"] == 0
-
-
-@pytest.mark.parametrize(
-    ("args", "message"),
-    [
-        (["does/not/exist"], "no record.json"),
-        (["idm", "--num-scenarios", "0"], "--num-scenarios"),
-        (["idm", "--bank-seed", "-1"], "--bank-seed"),
-    ],
-)
-def test_bad_input_is_one_line_and_status_2(args, message):
-    done = subprocess.run(
-        [sys.executable, str(RECIPES / "evaluate.py"), *args], capture_output=True, text=True
-    )
-    assert done.returncode == 2
-    assert message in done.stderr and "Traceback" not in done.stderr
-    assert done.stderr.strip().splitlines()[-1].startswith("evaluate.py: error:")

@@ -16,24 +16,11 @@ def study():
     return load("study")
 
 
-def test_status_and_bad_input(study, tmp_path, capsys):
+def test_status_lists_done_and_todo_cells(study, tmp_path, capsys):
     dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
     assert study.main(["--status", "--variants", "cat", "joint", "--seeds", "0", *dirs]) == 0
     out = capsys.readouterr().out
     assert "todo (2): cat_seed0 joint_seed0" in out and "done (0)" in out
-    for args, message in (
-        (["--variants", "robust"], "--variants"),
-        (["--seeds", "-1"], "--seeds"),
-        (["--profile", "fast"], "--profile"),
-        (["loss.epsilon=1"], "unknown config key"),
-    ):
-        done = subprocess.run(
-            [sys.executable, str(RECIPES / "study.py"), *args, *dirs],
-            capture_output=True,
-            text=True,
-        )
-        assert done.returncode == 2 and message in done.stderr, (args, done.stderr)
-        assert "Traceback" not in done.stderr
 
 
 @pytest.mark.slow

@@ -59,3 +59,18 @@ def test_targets_are_met_or_missed_with_the_unseen_bank_beside(summarize, tmp_pa
     assert "0.200 missed" in lines[3]  # normal crash (0.1 + 0.3) / 2 > 0.15
     assert "0.400 missed" in lines[3] and "0.800 missed" in lines[3]
     assert lines[-1].startswith("| mean +- std (2 runs) | 0.150 +- 0.071 |")
+
+
+def test_stopped_runs_only_on_request_with_the_frames_they_reached(summarize, tmp_path):
+    done = write_run(tmp_path, "a_seed0", [0.5, 0.3], 0.9)
+    stopped = write_run(tmp_path, "a_seed1", [0.9, 0.1, 0.3], 0.8)
+    record = json.loads((stopped / "record.json").read_text())
+    record["finished"] = False
+    del record["final"]
+    for row in record["history"]:
+        row["train/updates"] = row["frames"] // 4
+    (stopped / "record.json").write_text(json.dumps(record))
+    assert "(stopped)" not in summarize.table([done, stopped])
+    text = summarize.table([done, stopped], unfinished=True)
+    assert "| a | 1 | 2000 | 10 | 0.400 +- 0.000 |" in text
+    assert "| a (stopped) | 1 | 3000 | 750 | 0.200 +- 0.000 |" in text

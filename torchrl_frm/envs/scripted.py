@@ -27,9 +27,12 @@ class IDMLaneKeeper(nn.Module):
 
     Args:
         target_speed: IDM desired speed [m/s].
-        time_gap, min_gap: IDM desired time headway [s] and jam distance [m].
-        max_accel, comfort_decel: IDM a and b [m/s^2].
-        lateral_gain, heading_gain: lane keeping gains [1/s].
+        time_gap: IDM desired time headway [s].
+        min_gap: IDM jam distance [m].
+        max_accel: IDM maximum acceleration a [m/s^2].
+        comfort_decel: IDM comfortable deceleration b [m/s^2].
+        lateral_gain: lane keeping gain on the lateral offset [1/s].
+        heading_gain: lane keeping gain on the heading error [1/s].
 
     Shapes: ``observation [..., 101] -> action [..., 2]`` (acceleration, steering) in [-1, 1].
     """

@@ -36,7 +36,9 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
     target encoder that :class:`~torchrl.objectives.SoftUpdate` updates with the other targets.
 
     Args:
-        actor_network, qvalue_network: as :class:`~torchrl.objectives.TD3Loss`.
+        actor_network: the deterministic actor, as :class:`~torchrl.objectives.TD3Loss`.
+        qvalue_network: the Q network (or list of them), as
+            :class:`~torchrl.objectives.TD3Loss`.
 
     Keyword Args:
         frm_side: ``"none"``, ``"actor"``, ``"critic"`` or ``"both"`` (default, the paper).

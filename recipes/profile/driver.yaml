@@ -1,6 +1,8 @@
+# @package _global_
 # The driver profile: TD3 without FRM (variant cat) in CAT's adversarial traffic, on the budget
 # that met (or came nearest) the driver targets (docs/recipes.md, "A driver at CAT's level").
 # The study selects it and sets loss.variant: `python recipes/cat_frm.py profile=driver seed=1`.
+profile: driver
 loss:
   variant: cat
 collector:

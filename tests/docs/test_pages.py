@@ -1,0 +1,45 @@
+"""The docs site's pages: the nav covers them and the getting-started commands are the README's."""
+
+import re
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def commands(page: Path) -> list[str]:
+    return [
+        line.strip()
+        for line in page.read_text().splitlines()
+        if line.startswith("    python3 -m venv")
+    ]
+
+
+def test_getting_started_shows_the_readmes_two_commands():
+    readme = commands(ROOT / "README.md")
+    assert len(readme) == 2 and commands(ROOT / "docs" / "getting-started.md") == readme
+    assert readme[0].endswith("python recipes/cat_frm.py") and readme[1].endswith(
+        "python -m pytest -q"
+    )
+
+
+def test_the_nav_lists_every_page_and_only_existing_ones():
+    # mkdocs.yml's python tags are not used: plain YAML is enough
+    nav = yaml.safe_load((ROOT / "mkdocs.yml").read_text())["nav"]
+    pages = [next(iter(entry.values())) for entry in nav]
+    on_disk = sorted(p.name for p in (ROOT / "docs").glob("*.md"))
+    assert sorted(pages) == on_disk
+
+
+def test_every_ci_step_is_in_ci_run():
+    script = (ROOT / ".ci" / "run").read_text()
+    for step in (
+        "ruff check .",
+        "mkdocs build --strict",
+        "cffconvert --validate -i CITATION.cff",
+        "python -m pytest -q\n",
+        "python -m pytest -q -m slow",
+    ):
+        assert step in script, step
+    assert re.search(r'pip install -q -c constraints.txt -e "\.\[test,recipes,docs\]"', script)
