@@ -61,6 +61,7 @@ from utils import (
     resolve_device,
     save_checkpoint,
     set_lr,
+    timeout_as_terminal,
 )
 
 
@@ -187,6 +188,8 @@ def train(cfg: dict) -> Path:
             frames += batch.numel()
             guard.check_batch(batch, frames)
             with timeit("buffer/extend"):
+                if cfg["env"]["timeout_terminal"]:
+                    batch = timeout_as_terminal(batch)
                 stored = batch if n_step is None else n_step.transitions(batch)
                 if stored is not None:  # n-step: nothing until n_steps + 1 frames per env
                     buffer.extend(stored.reshape(-1))

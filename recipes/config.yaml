@@ -39,6 +39,8 @@ env:
   device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
   terminate_on_crash: true  # CAT: false; here a crashed car stops, the rest of its episode is dead
                             # time (docs/recipes.md, driver ablation)
+  timeout_terminal: false   # CAT: true. The TD target treats running out of the time budget as
+                            # the task's end (no bootstrap); the env still reports a truncation
   bank_seed: 0
   reward:                   # per decision step (CAT: 1 per metre, +10 arrival, -10 off road, -1 crash)
     progress: 0.1           # per metre of route progress

@@ -75,8 +75,10 @@ def table(run_dirs: list[Path], policy: str = "online", unfinished: bool = False
         for key, _ in COLUMNS:
             values = np.array([r[key] for r in runs])
             digits = 1 if "speed" in key else 3
-            std = values.std(ddof=1) if len(values) > 1 else 0.0
-            cells.append(f"{values.mean():.{digits}f} +- {std:.{digits}f}")
+            cell = f"{values.mean():.{digits}f}"
+            if len(values) > 1:  # one run has no spread to show
+                cell += f" +- {values.std(ddof=1):.{digits}f}"
+            cells.append(cell)
         frames, updates = budgets[name]
         lines.append(f"| {name} | {len(runs)} | {frames} | {updates} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -231,6 +231,10 @@ def validate_config(cfg: dict) -> None:
             f"optim.lr_end_factor must be in (0, 1], got {cfg['optim']['lr_end_factor']!r}",
         ),
         (isinstance(cfg["optim"]["fused"], bool), "optim.fused must be true or false"),
+        (
+            isinstance(env["timeout_terminal"], bool),
+            f"env.timeout_terminal must be true or false, got {env['timeout_terminal']!r}",
+        ),
         (isinstance(cfg["compile"]["compile"], bool), "compile.compile must be true or false"),
         (
             cfg["compile"]["compile_mode"] in COMPILE_MODES,
@@ -614,6 +618,18 @@ class NStepReturns:
                 out.set(("next", key), out.get(("next", f"{key}_at_window_end")))
                 del out["next", f"{key}_at_window_end"]
         return out
+
+
+def timeout_as_terminal(batch: TensorDictBase) -> TensorDictBase:
+    """A copy of ``batch`` with ``("next", "terminated")`` also set where time ran out.
+
+    The driving task is to arrive within the time budget, and the observation holds the time
+    left, so a time-out ends the task: the TD target then does not bootstrap the unfinished
+    route (CAT's choice). Without it a time-out is a truncation and the target bootstraps
+    beyond the budget, into states with no time left that no transition starts from.
+    """
+    terminated = batch["next", "terminated"] | batch["next", "truncated"]
+    return batch.clone(recurse=False).set(("next", "terminated"), terminated)
 
 
 def make_n_step(cfg: dict) -> NStepReturns | None:

@@ -70,6 +70,7 @@ def utils():
         ("eval.final_window=0", "eval.final_window"),
         ("threads=0", "threads"),
         ("optim.lr_end_factor=0", "optim.lr_end_factor"),
+        ("env.timeout_terminal=yes", "env.timeout_terminal"),
         ("optim.lr_end_factor=1.5", "optim.lr_end_factor"),
     ],
 )
@@ -414,6 +415,8 @@ def test_multirun_trains_each_point_into_its_run_folder(tmp_path):
         str(RECIPES / "cat_frm.py"),
         "-m",
         *TINY,
+        "collector.total_frames=320",  # one evaluation per point, before the first update
+        "eval.num_scenarios=2",
         "loss.variant=cat",
         "seed=0,1",
         f"output.dir={tmp_path}",
@@ -421,5 +424,6 @@ def test_multirun_trains_each_point_into_its_run_folder(tmp_path):
     done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     runs = sorted(p for p in tmp_path.iterdir() if p.is_dir())
-    assert [json.loads((r / "record.json").read_text())["config"]["seed"] for r in runs] == [0, 1]
+    records = [json.loads((r / "record.json").read_text()) for r in runs]
+    assert [r["config"]["seed"] for r in records] == [0, 1] and all(r["finished"] for r in records)
     assert {p.name for p in tmp_path.iterdir() if not p.is_dir()} == {"multirun.yaml"}

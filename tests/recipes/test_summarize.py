@@ -72,5 +72,5 @@ def test_stopped_runs_only_on_request_with_the_frames_they_reached(summarize, tm
     (stopped / "record.json").write_text(json.dumps(record))
     assert "(stopped)" not in summarize.table([done, stopped])
     text = summarize.table([done, stopped], unfinished=True)
-    assert "| a | 1 | 2000 | 10 | 0.400 +- 0.000 |" in text
-    assert "| a (stopped) | 1 | 3000 | 750 | 0.200 +- 0.000 |" in text
+    assert "| a | 1 | 2000 | 10 | 0.400 | 0.800 |" in text  # one run: no +- std
+    assert "| a (stopped) | 1 | 3000 | 750 | 0.200 |" in text

@@ -249,3 +249,26 @@ def test_n_step_returns_are_discounted_sums_and_the_target_uses_gamma_to_the_n()
         torch.testing.assert_close(
             metadata["target_value"].reshape(-1), reward + gamma**3 * bootstrap
         )
+
+
+@pytest.mark.parametrize("variant", ["cat", "critic"])
+def test_a_timeout_made_terminal_is_not_bootstrapped(variant):
+    cfg = utils.load_config(["network.hidden=[32,32]", f"loss.variant={variant}"])
+    cfg["loss"]["policy_noise"] = 0.0
+    torch.manual_seed(0)
+    env, device = FakeEnv(), torch.device("cpu")
+    actor, qvalue = utils.make_networks(cfg, env, device)
+    loss, _ = utils.make_loss(cfg, actor, qvalue, env, device)
+    sample = batch(0, size=8)
+    truncated = torch.tensor([True, False] * 4).unsqueeze(-1)
+    sample["next", "truncated"] = truncated
+    sample["next", "done"] = truncated.clone()
+    _, kept = loss.value_loss(sample.clone())
+    ended_batch = utils.timeout_as_terminal(sample)
+    assert not sample["next", "terminated"].any()  # the input batch is left as it was
+    _, ended = loss.value_loss(ended_batch)
+    reward = sample["next", "reward"].squeeze(-1)
+    target, bootstrapped = ended["target_value"].reshape(-1), kept["target_value"].reshape(-1)
+    torch.testing.assert_close(target[0::2], reward[0::2])  # time-outs: the reward alone
+    torch.testing.assert_close(target[1::2], bootstrapped[1::2])  # other steps unchanged
+    assert not torch.allclose(bootstrapped[0::2], reward[0::2])  # truncation does bootstrap
