@@ -5,6 +5,8 @@
 profile: driver
 loss:
   variant: cat
+env:
+  timeout_terminal: true    # CAT's: without it the policy turns timid late in training (ablation)
 collector:
   total_frames: 250000      # CAT: 1M; 240k frames after the 10k random warm-up
 optim:
