@@ -47,7 +47,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--attribution", action="store_true", help="classify every crash and test avoidability"
     )
+    parser.add_argument(
+        "--reaction-steps",
+        type=int,
+        nargs="+",
+        default=[1, 2, 3, 4],
+        help="--attribution: decisions (0.5 s each) before a crash that manoeuvres may start at",
+    )
     args = parser.parse_args(argv)
+    if min(args.reaction_steps) < 1:
+        parser.error(f"--reaction-steps must be >= 1, got {args.reaction_steps}")
     if args.num_scenarios is not None and not 1 <= args.num_scenarios <= len(TEST_IDS):
         parser.error(f"--num-scenarios must be in [1, {len(TEST_IDS)}], got {args.num_scenarios}")
     if args.bank_seed is not None and args.bank_seed < 0:
@@ -96,7 +105,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     evaluation = cat_evaluation(env, policy, list(TEST_IDS)[: cfg["eval"]["num_scenarios"]])
     metrics = evaluation.summary()
     if args.attribution:
-        metrics.update(crash_attribution(env, policy, evaluation).summary())
+        attribution = crash_attribution(
+            env, policy, evaluation, reaction_steps=tuple(args.reaction_steps)
+        )
+        metrics.update(attribution.summary())
     if args.json:
         print(json.dumps(metrics, sort_keys=True))
     else:

@@ -10,6 +10,7 @@ from test_cat_frm import load
         ("evaluate", ["does/not/exist"], "does/not/exist has no record.json"),
         ("evaluate", ["idm", "--bank-seed", "-1"], "--bank-seed must be >= 0"),
         ("evaluate", ["idm", "--num-scenarios", "0"], "--num-scenarios must be in [1, 100]"),
+        ("evaluate", ["idm", "--reaction-steps", "0"], "--reaction-steps must be >= 1"),
         ("evaluate", ["idm", "--bogus"], "unrecognized arguments: --bogus"),
         ("plot", ["nowhere"], "nowhere has no record.json"),
         ("report", ["--study", "nowhere"], "no study folder at nowhere"),
