@@ -7,6 +7,7 @@ replay buffer -> collector -> logger.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import os
@@ -64,7 +65,6 @@ def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) 
     ``config.yaml`` does not have (also in a profile), an unknown profile or a bad value.
     """
     from hydra import compose, initialize_config_dir
-    from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException, MissingConfigException
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
@@ -74,10 +74,7 @@ def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) 
         key, sep, _ = override.partition("=")
         if not sep or not key or override.startswith("-"):
             raise ValueError(f"overrides look like section.key=value, got {override!r}")
-        try:
-            OverridesParser.create().parse_override(override)
-        except HydraException as error:
-            raise ValueError(f"cannot parse {override!r}: {_first_line(error)}") from None
+        _parse_override(override)
     with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base="1.3"):
         try:
             composed = compose(config_name="config", overrides=overrides)
@@ -98,9 +95,7 @@ def checked_config(config: dict, config_dir: Path | str = CONFIG_DIR) -> dict:
 
     ``@hydra.main`` apps pass ``OmegaConf.to_container(cfg, resolve=True)``.
     """
-    base = yaml.safe_load((Path(config_dir) / "config.yaml").read_text())
-    base.pop("defaults", None)
-    base.pop("hydra", None)
+    base = _base_config(Path(config_dir).resolve())
     where = f"profile {config['profile']!r}: " if config.get("profile") else ""
     _check_known_keys(config, base, where)
     validate_config(config)
@@ -115,21 +110,35 @@ def grid_points(overrides: list[str]) -> list[list[str]]:
     """
     import itertools
 
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
     axes = []
     for override in overrides:
-        try:
-            parsed = OverridesParser.create().parse_override(override)
-        except HydraException as error:
-            raise ValueError(f"cannot parse {override!r}: {_first_line(error)}") from None
+        parsed = _parse_override(override)
         if parsed.is_sweep_override():
             key = parsed.get_key_element()
             axes.append([f"{key}={value}" for value in parsed.sweep_string_iterator()])
         else:
             axes.append([override])
     return [list(point) for point in itertools.product(*axes)]
+
+
+@functools.lru_cache(maxsize=4)
+def _base_config(config_dir: Path) -> dict:
+    """``config.yaml`` without Hydra's own entries: the keys a composed config may have."""
+    base = yaml.safe_load((config_dir / "config.yaml").read_text())
+    base.pop("defaults", None)
+    base.pop("hydra", None)
+    return base
+
+
+def _parse_override(override: str):
+    """Hydra's parse of one override; ``ValueError`` naming it when it does not parse."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        return OverridesParser.create().parse_override(override)
+    except HydraException as error:
+        raise ValueError(f"cannot parse {override!r}: {_first_line(error)}") from None
 
 
 def _first_line(error: Exception) -> str:
