@@ -9,8 +9,10 @@ evaluation attack (20-step PGD, 2 restarts), on one fixed set of states shared b
 visits in the 100 test scenes, with the actions it took there). Fig. 3a: mean action deviation
 under the critic-targeted attack at eps in ``--curve-eps``; Fig. 3b: crash rate and route
 completion in closed loop, one episode per test scene in normal traffic, with every observation
-attacked the same way.
-Writes ``<run>/robustness.json`` (skipped when it exists, unless ``--force``).
+attacked the same way. Value bias: the critic against the discounted returns its policy earns in
+those episodes (:func:`torchrl_frm.metrics.value_bias`).
+Writes ``<run>/robustness.json``; a run measured before is skipped (``--force`` measures it again),
+or given only the sections its file lacks.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from torchrl_frm.metrics import (
     action_deviation_curve,
     closed_loop_attack_curve,
     robustness_metrics,
+    value_bias,
 )
 
 from cli import ArgumentParser
@@ -80,8 +83,20 @@ def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
     return states.select("observation", "action").clone()
 
 
+def measure_value_bias(run_dir: Path) -> dict:
+    """The run's value bias in the test scenes, normal traffic (one episode each)."""
+    cfg, _, loss, env = load_run(run_dir)
+    return value_bias(
+        env,
+        loss,
+        gamma=cfg["optim"]["gamma"],
+        max_steps=MAX_EPISODE_STEPS,
+        truncation_is_terminal=cfg["env"].get("timeout_terminal", False),
+    )
+
+
 def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float]) -> dict:
-    """Table II at ``eps`` and the Fig. 3 curves of one saved run."""
+    """Table II at ``eps``, the Fig. 3 curves and the value bias of one saved run."""
     _, _, loss, env = load_run(run_dir)
     table = robustness_metrics(loss, states, eps=eps)
     curve = action_deviation_curve(loss, states, curve_eps, attack="critic")
@@ -104,6 +119,7 @@ def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float
             }
             for row in closed
         ],
+        "value_bias": measure_value_bias(run_dir),
     }
 
 
@@ -139,7 +155,13 @@ def main(argv: list[str] | None = None) -> None:
     for run in args.run_dirs:
         out = run / "robustness.json"
         if out.exists() and not args.force:
-            print(f"measured before: {out}")
+            measured = json.loads(out.read_text())
+            if "value_bias" in measured:
+                print(f"measured before: {out}")
+                continue
+            torch.manual_seed(0)
+            write_json(out, {**measured, "value_bias": measure_value_bias(run)})
+            print(f"added value_bias to {out}")
             continue
         torch.manual_seed(0)
         write_json(out, measure(run, states, args.eps, list(args.curve_eps)))

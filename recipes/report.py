@@ -36,6 +36,13 @@ TABLE2 = (
     ("policy_kl_mean", "mean KL(pi)"),
     ("grad_norm_mean", "mean grad_f Q"),
 )
+CALIBRATION = (
+    ("q_mean", "Q(f, a)"),
+    ("return_mean", "return-to-go"),
+    ("value_bias_mean", "value bias"),
+    ("td_residual_mean", "TD residual mean"),
+    ("td_residual_median", "TD residual median"),
+)
 RESAMPLES = 10_000
 SEED = 0
 ROOT = Path(__file__).resolve().parents[1]
@@ -337,6 +344,23 @@ def table2(runs: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def calibration_table(runs: dict[str, list[dict]]) -> list[str]:
+    """The critics against the returns their policies earn (``value_bias`` of robustness.json)."""
+    lines = [
+        "| variant | seeds | " + " | ".join(title for _, title in CALIBRATION) + " |",
+        "|---|---|" + "---|" * len(CALIBRATION),
+    ]
+    for variant in VARIANTS:
+        group = [
+            run["robustness"]["value_bias"]
+            for run in runs.get(variant, [])
+            if run["robustness"] is not None and "value_bias" in run["robustness"]
+        ]
+        cells = [mean_std([float(bias[key]) for bias in group]) for key, _ in CALIBRATION]
+        lines.append(f"| {variant} | {len(group)} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
     """Fig. 3a (action deviation vs eps) and 3b (closed-loop route completion drop vs eps)."""
     import matplotlib.pyplot as plt
@@ -442,6 +466,21 @@ def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) 
         "## Table II: robustness at eps 0.05 (shared states, evaluation attack)",
         "",
         *table2(runs),
+        "",
+        "## Critic calibration (not in the paper)",
+        "",
+        "Each run's critic (head 0) on its own policy's clean episodes, one per test scene in",
+        "normal traffic (`torchrl_frm.metrics.value_bias`): Q at the action taken, the discounted",
+        "return-to-go actually earned, their difference (value bias: positive = overestimation)",
+        "and the one-step TD residual Q - (r + gamma Q(s', mu(s'))), mean and median. A critic",
+        "fit to the mean of its targets has a mean residual near 0. Critic-side FRM regresses Q",
+        "at the worst point of the ball: to first order the loss is (|Q - y| + L)^2 with",
+        "L = 0.03 |grad_f Q|_1, whose sign term pulls Q towards the median of its targets; with",
+        "rare crashes (a target far below the rest) the median lies above the mean, so Q",
+        "overestimates, and the TD bootstrap carries the excess on (the closed form is",
+        "`tests/objectives/test_td3.py::test_critic_side_fits_between_mean_and_median_of_skewed_targets`).",
+        "",
+        *calibration_table(runs),
         "",
     ]
     if records:

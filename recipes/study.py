@@ -53,6 +53,11 @@ def cell_overrides(
     ]
 
 
+def grid_cells(variants: list[str], seeds: list[int]) -> list[tuple[str, int]]:
+    """The cells in run order, seed by seed: a grid stopped part way has every variant alike."""
+    return [(variant, seed) for seed in seeds for variant in variants]
+
+
 def cell_state(variant: str, seed: int, work: Path, results: Path) -> str:
     """``done`` (a finished record in ``results``), ``partial`` (a checkpoint) or ``todo``."""
     name = cell_name(variant, seed)
@@ -153,7 +158,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     """Print the grid's state, train what is left (unless ``--status``), print it again."""
     args = parse_args(argv)
-    cells = [(variant, seed) for variant in args.variants for seed in args.seeds]
+    cells = grid_cells(args.variants, args.seeds)
     args.work.mkdir(parents=True, exist_ok=True)
     for line in status_lines(cells, args.work, args.results):
         print(line)

@@ -18,6 +18,7 @@ from torchrl_frm.metrics import (
     gradient_norm,
     policy_divergence,
     robustness_metrics,
+    value_bias,
     value_deviation,
 )
 
@@ -193,6 +194,51 @@ def test_closed_loop_attack_curve_on_toy_road():
     assert attacked["crash_rate"] == 1 and attacked["route_completion"] == pytest.approx(0.1)
     assert attacked["route_completion_drop"] == pytest.approx(0.9)
     assert attacked["crash_rate_increase"] == 1 and attacked["episodes"] == 8
+
+
+def _standing_still_on_toy_road(c: float):
+    """a = 0 keeps x at 0.5 (reward -0.5 a step until the route's end); Q = c everywhere."""
+    loss = td3_linear(torch.zeros(1, 1), torch.zeros(1), torch.zeros(1))
+    loss.qvalue_network_params["module", "lin", "bias"].data.fill_(c)
+    return loss
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.9, 1.0])
+def test_value_bias_of_a_constant_critic_closed_form(gamma):
+    c, horizon = -2.0, 10
+    loss = _standing_still_on_toy_road(c)
+    out = value_bias(ToyRoadEnv(num_envs=3, horizon=horizon), loss, gamma=gamma, max_steps=20)
+    steps_left = torch.arange(horizon, 0, -1, dtype=torch.float64)
+    returns = -0.5 * sum(gamma**k * (steps_left > k) for k in range(horizon))
+    assert out["states"] == 3 * horizon and out["episodes"] == 3
+    assert out["q_mean"] == pytest.approx(c)
+    assert out["return_mean"] == pytest.approx(returns.mean().item(), rel=1e-5)
+    assert out["value_bias_mean"] == pytest.approx(c - returns.mean().item(), rel=1e-5)
+    # residual: c - (-0.5 + gamma c) before the end, c + 0.5 on the last step
+    residual = torch.tensor([c + 0.5 - gamma * c] * (horizon - 1) + [c + 0.5])
+    assert out["td_residual_mean"] == pytest.approx(residual.mean().item(), rel=1e-5)
+    assert out["td_residual_median"] == pytest.approx(residual.median().item(), rel=1e-5)
+
+
+def test_value_bias_with_time_outs_that_bootstrap():
+    c = 1.0
+    loss = _standing_still_on_toy_road(c)
+    env = ToyRoadEnv(num_envs=2, horizon=4, arrival_truncates=True)
+    ended = value_bias(env, loss, gamma=0.5, max_steps=8)
+    assert ended["episodes"] == 2 and ended["td_residual_median"] == pytest.approx(
+        c + 0.5 - 0.5 * c
+    )
+    assert ended["td_residual_mean"] == pytest.approx((3 * (c + 0.5 - 0.5 * c) + c + 0.5) / 4)
+    with pytest.raises(ValueError, match="no episode ended"):
+        value_bias(env, loss, gamma=0.5, max_steps=8, truncation_is_terminal=False)
+
+
+def test_value_bias_leaves_out_episodes_that_did_not_end():
+    loss = _standing_still_on_toy_road(1.0)
+    with pytest.raises(ValueError, match="no episode ended"):
+        value_bias(ToyRoadEnv(num_envs=2, horizon=10), loss, gamma=0.9, max_steps=5)
+    with pytest.raises(ValueError, match="gamma"):
+        value_bias(ToyRoadEnv(num_envs=2, horizon=10), loss, gamma=1.5)
 
 
 @pytest.mark.parametrize(

@@ -1,7 +1,8 @@
 """A batched 1-D toy task with the driving envs' outcome keys, for closed-loop metric tests.
 
 x starts at 0.5; each step x <- x + a (unclipped); |x| > 1 is a crash; after ``horizon``
-steps the route is complete. route_completion = steps survived / horizon.
+steps the route is complete (terminated, or truncated with ``arrival_truncates``: a time-out).
+route_completion = steps survived / horizon.
 """
 
 import torch
@@ -11,9 +12,10 @@ from torchrl.envs import EnvBase
 
 
 class ToyRoadEnv(EnvBase):
-    def __init__(self, num_envs: int = 8, horizon: int = 10):
+    def __init__(self, num_envs: int = 8, horizon: int = 10, arrival_truncates: bool = False):
         super().__init__(batch_size=[num_envs])
         self.horizon = horizon
+        self.arrival_truncates = arrival_truncates
         n = num_envs
         self.observation_spec = Composite(
             observation=Unbounded((n, 1)),
@@ -48,8 +50,8 @@ class ToyRoadEnv(EnvBase):
             observation=self.x.clone(),
             reward=-self.x.abs(),
             done=crashed | arrived,
-            terminated=crashed | arrived,
-            truncated=torch.zeros_like(crashed),
+            terminated=crashed if self.arrival_truncates else crashed | arrived,
+            truncated=arrived & ~crashed if self.arrival_truncates else torch.zeros_like(crashed),
             crashed=crashed,
             route_completion=self.t / self.horizon,
             batch_size=self.batch_size,

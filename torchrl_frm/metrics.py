@@ -19,6 +19,9 @@ the head TD3's actor maximises); every ``delta`` is the attack's worst case in
   (SAC: the tanh of the Normal's mean) and ``delta`` from ``attack``: ``"action"`` maximises
   ``|mu(f + delta) - mu(f)|^2`` (eq. 16), ``"critic"`` minimises ``Q(f + delta, mu(f + delta))``
   (the actor-side FRM objective), ``"random"`` draws ``delta`` uniformly in the ball.
+
+Beside them, :func:`value_bias` checks the critic against the returns its policy earns in closed
+loop (overestimation, and whether Q tracks the mean or the median of its TD targets).
 """
 
 from __future__ import annotations
@@ -394,3 +397,88 @@ def closed_loop_attack_curve(
         row["crash_rate_increase"] = row["crash_rate"] - clean["crash_rate"]
         row["route_completion_drop"] = clean["route_completion"] - row["route_completion"]
     return results
+
+
+def _first_episode_mask(done: Tensor) -> Tensor:
+    """``[*env_batch, time]`` bool: the steps up to and including each row's first ``done``."""
+    before = done.cumsum(-1) - done.long()
+    return before == 0
+
+
+def value_bias(
+    env: EnvBase,
+    loss: LossModule,
+    *,
+    gamma: float,
+    max_steps: int = 1000,
+    truncation_is_terminal: bool = True,
+    **probe_kwargs,
+) -> dict[str, float]:
+    """How far the critic's values are from what its own policy earns, on its own trajectories.
+
+    Runs one clean episode per sub-environment of ``env`` with the deterministic policy and
+    compares, at every state ``f_t`` of an episode that ended within ``max_steps``, Q head
+    ``qvalue_head`` (0) at the action taken with
+
+    - the discounted return-to-go ``G_t = sum_k gamma^k r_{t+k}`` to the episode's end
+      (``value_bias = Q(f_t, a_t) - G_t``; positive: the critic overestimates), and
+    - the one-step Bellman target ``y_t = r_t + gamma (1 - d_t) Q(f_{t+1}, mu(f_{t+1}))``
+      (``td_residual = Q(f_t, a_t) - y_t``, with ``d_t`` the end flag). A critic fit to the mean of
+      its targets has mean residual near 0; one fit nearer their median has a mean residual
+      away from 0 with a median near 0, the sign of a skewed target (rare crashes).
+
+    Args:
+        env: a batched env with ``("next", "done")`` and ``("next", "terminated")``.
+        loss: a trained ``TD3Loss`` / ``SACLoss`` (or FRM subclass).
+        gamma: the discount the critic was trained with.
+        max_steps: the rollout length; episodes still running at its end are left out.
+        truncation_is_terminal: ``True`` when the critic was trained with time-outs as the task's
+            end (``env.timeout_terminal``); with ``False`` only episodes that ended by
+            ``terminated`` count, and a truncated step bootstraps.
+        **probe_kwargs: :class:`PolicyProbe` keyword arguments.
+
+    Returns:
+        ``q_mean``, ``return_mean``, ``value_bias_mean``, ``value_bias_median``,
+        ``td_residual_mean``, ``td_residual_median`` (over the counted states), ``states`` and
+        ``episodes`` (counted).
+    """
+    if not 0 <= gamma <= 1:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}.")
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+    probe = PolicyProbe(loss, **probe_kwargs)
+    policy = AttackedPolicy(probe, PGDConfig(eps=0.0), "random")
+    with torch.no_grad():
+        rollout = env.rollout(
+            max_steps, policy, break_when_any_done=False, break_when_all_done=True
+        )
+        q = probe.qvalue(rollout, probe.features(rollout), rollout.get(probe.action_key))
+        nxt = rollout.get("next")
+        next_features = probe.features(nxt)
+        next_q = probe.qvalue(nxt, next_features, probe.action(nxt, next_features))
+    reward = rollout.get(("next", "reward")).squeeze(-1)
+    done = rollout.get(("next", "done")).squeeze(-1)
+    end = done if truncation_is_terminal else rollout.get(("next", "terminated")).squeeze(-1)
+    returns = torch.zeros_like(reward)
+    running = torch.zeros_like(reward[..., 0])
+    for t in reversed(range(reward.shape[-1])):
+        running = reward[..., t] + gamma * (~done[..., t]).to(reward.dtype) * running
+        returns[..., t] = running
+    first = _first_episode_mask(done)
+    ended = (first & done & end).any(-1, keepdim=True)  # the first episode ended, and counts
+    counted = first & ended
+    if not counted.any():
+        raise ValueError(f"no episode ended within max_steps={max_steps}: nothing to compare.")
+    residual = q - (reward + gamma * (~end).to(reward.dtype) * next_q)
+    bias = (q - returns)[counted]
+    residual = residual[counted]
+    return {
+        "q_mean": q[counted].mean().item(),
+        "return_mean": returns[counted].mean().item(),
+        "value_bias_mean": bias.mean().item(),
+        "value_bias_median": bias.median().item(),
+        "td_residual_mean": residual.mean().item(),
+        "td_residual_median": residual.median().item(),
+        "states": int(counted.sum()),
+        "episodes": int(ended.sum()),
+    }

@@ -104,6 +104,36 @@ def test_linear_actor_and_critic_closed_form(batch):
     torch.testing.assert_close(out["loss_qvalue"], expected, rtol=1e-5, atol=1e-6)
 
 
+def test_critic_side_fits_between_mean_and_median_of_skewed_targets():
+    # Terminal targets y = r: nine 1s and one -9 (mean 0, median 1), a "rare crash". At f = 0
+    # a linear critic Q = c + w.f + u.a has |dQ/df|_1 = |w|_1 everywhere, so the worst case in
+    # the ball is |c - y| + L with L = 3 steps * 0.01 * |w|_1, and the loss mean((|c - y| + L)^2)
+    # is stationary where mean(c - y) = -L mean(sign(c - y)): c* = 0.8 L, above the mean target
+    # (plain TD3's fixed point, 0) towards the median. With PGD the other way it would be -0.8 L.
+    n = 10
+    w_obs = torch.full((OBS_DIM,), 0.5)
+    nets = _linear_nets(w_obs, torch.zeros(ACT_DIM), torch.zeros(ACT_DIM, OBS_DIM))
+    batch = make_batch(batch=n)
+    batch["observation"] = torch.zeros(n, OBS_DIM)
+    batch["next", "reward"] = torch.tensor([1.0] * 9 + [-9.0])[:, None]
+    batch["next", "done"] = batch["next", "terminated"] = torch.ones(n, 1, dtype=torch.bool)
+    L = 0.03 * w_obs.abs().sum().item()
+    for cls, kwargs, fixed_point in (
+        (TD3Loss, {}, 0.0),
+        (FRMTD3Loss, {"frm_side": "critic"}, 0.8 * L),
+    ):
+        loss = build(cls, nets=nets, num_qvalue_nets=1, loss_function="l2", **kwargs)
+        weight = loss.qvalue_network_params["module", "lin", "weight"]
+        weight.data.copy_(torch.cat([w_obs, torch.zeros(ACT_DIM)])[None, None])
+        bias = loss.qvalue_network_params["module", "lin", "bias"]
+        for c, slope in ((fixed_point, 0.0), (fixed_point - 0.1, -0.2), (fixed_point + 0.1, 0.2)):
+            bias.data.fill_(c)
+            loss.zero_grad()
+            loss.value_loss(batch.clone())[0].backward()
+            # d/dc mean((|c - y| + L)^2) = 2 mean(c - y + L sign(c - y)): linear near c*
+            torch.testing.assert_close(bias.grad.sum(), torch.tensor(slope), atol=1e-4, rtol=0)
+
+
 def _grad_owners(loss, name):
     actor = [
         p.grad is not None and p.grad.abs().sum() > 0

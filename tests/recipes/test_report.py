@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 from test_cat_frm import load
 
+CALIBRATION = load("report").CALIBRATION
+
 CRASH = {"cat": 0.10, "actor": 0.12, "critic": 0.11, "joint": 0.09}
 RC = {"cat": 0.90, "actor": 0.65, "critic": 0.80, "joint": 0.84}
 VALUE = {"cat": 13.0, "actor": 12.0, "critic": 1.5, "joint": 2.5}
@@ -47,6 +49,10 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False):
                 for e in (0, 0.05)
             ]
             robustness = {"table2": table2, "action_deviation": curve, "closed_loop": closed}
+            if variant != "actor":  # runs measured before value_bias existed lack it
+                bias = {key: 0.0 for key, _ in CALIBRATION}
+                bias["value_bias_mean"] = VALUE[variant] + seed
+                robustness["value_bias"] = bias
             (folder / "robustness.json").write_text(json.dumps(robustness))
             if sweep and variant == "joint" and seed < 3:
                 for eps in (0.02, 0.1):
@@ -78,6 +84,17 @@ def test_tables_hold_the_means_and_sample_stds(report, tmp_path):
     assert "(-0.250)" in actor  # RC 0.65 against cat's 0.90
     table2 = "\n".join(report.table2(runs))
     assert "| critic | 5 | 1.500 +- " in table2
+
+
+def test_calibration_table_skips_runs_without_value_bias(report, tmp_path):
+    write_study(tmp_path / "study", seeds=(0, 1))
+    rows = report.calibration_table(report.load_study(tmp_path / "study"))
+    critic = next(line for line in rows if line.startswith("| critic |"))
+    assert critic.split(" | ")[1] == "2"
+    assert f"| {np.mean([1.5, 2.5]):.3f} +- {np.std([1.5, 2.5], ddof=1):.3f} |" in critic
+    assert next(line for line in rows if line.startswith("| actor |")).startswith(
+        "| actor | 0 | - |"
+    )
 
 
 def test_verdicts_follow_the_data_and_flip_when_it_flips(report, tmp_path):

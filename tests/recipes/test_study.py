@@ -23,6 +23,14 @@ def test_status_lists_done_and_todo_cells(study, tmp_path, capsys):
     assert "todo (2): cat_seed0 joint_seed0" in out and "done (0)" in out
 
 
+def test_cells_run_seed_by_seed(study, tmp_path, capsys):
+    cells = study.grid_cells(["cat", "joint"], [3, 1])
+    assert cells == [("cat", 3), ("joint", 3), ("cat", 1), ("joint", 1)]
+    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    study.main(["--status", "--variants", "cat", "joint", "--seeds", "0", "1", *dirs])
+    assert "todo (4): cat_seed0 joint_seed0 cat_seed1 joint_seed1" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
