@@ -44,6 +44,7 @@ CALIBRATION = (
     ("td_residual_median", "TD residual median"),
 )
 RESAMPLES = 10_000
+MARGIN = 0.04  # the paper's "within about +-0.04 of CAT", in crash rate and RC
 SEED = 0
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -230,7 +231,7 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
         verdict, ours = "inconclusive", "-"
     add("4. actor FRM raises policy KL", "+3.54", ours, "95% CI of actor - cat above 0", verdict)
     # 5: no FRM variant lowers crash rates clearly (all within +-0.04 of cat)
-    rows, states = [], []
+    rows, states, better = [], [], []
     for variant in FRM:
         for mode in MODES:
             samples = {
@@ -238,18 +239,27 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
                 variant: cl(variant, mode, "crash_rate"),
             }
             if not enough(samples):
-                states.append("inconclusive")
+                states.append("unclear")
+                better.append((f"{variant} crash {mode[:3]}", "unclear"))
                 continue
             low, high = interval(bootstrap(samples, lambda m, v=variant: m[v] - m["cat"], rng))
             rows.append(f"{variant} {mode[:3]} [{low:+.3f}, {high:+.3f}]")
             states.append(
-                "not held" if high < -0.04 else "held" if -0.04 <= low and high <= 0.04 else "?"
+                "lower"
+                if high < -MARGIN
+                else "higher"
+                if low > MARGIN
+                else "within"
+                if -MARGIN <= low and high <= MARGIN
+                else "unclear"
             )
+            state = "yes" if high < -MARGIN else "no" if low > -MARGIN else "unclear"
+            better.append((f"{variant} crash {mode[:3]}", state))
     verdict = (
-        "not held"
-        if "not held" in states
-        else "held"
-        if states and all(s == "held" for s in states)
+        "held"
+        if states and all(s == "within" for s in states)
+        else "not held"
+        if {"lower", "higher"} & set(states)
         else "inconclusive"
     )
     add(
@@ -257,7 +267,7 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
         "-0.025 to +0.041",
         "; ".join(rows) or "-",
         "95% CI of (variant - cat) inside [-0.04, 0.04] for every variant and mode; "
-        "not held if one lies below -0.04",
+        "not held if one lies wholly below -0.04 or above +0.04",
         verdict,
     )
     # 6: every FRM variant lowers route completion; actor the most, joint the least
@@ -269,10 +279,14 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
         }
         if not enough(samples):
             states.append("inconclusive")
+            better.append((f"{variant} RC", "unclear"))
             continue
         low, high = interval(bootstrap(samples, lambda m, v=variant: m[v] - m["cat"], rng))
         drops[variant] = (np.mean(samples[variant]) - np.mean(samples["cat"]), low, high)
         states.append("held" if high < 0 else "not held" if low > 0 else "inconclusive")
+        better.append(
+            (f"{variant} RC", "yes" if low > MARGIN else "no" if high < MARGIN else "unclear")
+        )
     order_ok = len(drops) == 3 and drops["actor"][0] < drops["critic"][0] < drops["joint"][0]
     verdict = (
         "held"
@@ -290,20 +304,24 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
         "actor < critic < joint",
         verdict,
     )
-    # 7: the thesis
+    # 7: the thesis: the robustness of 1-2 comes without better closed-loop behaviour
     first = [c["verdict"] for c in out[:2]]
-    closed = [c["verdict"] for c in out[4:6]]
-    if all(v == "held" for v in first + closed):
-        verdict = "held"
-    elif "held" in first and out[4]["verdict"] == "not held":
+    if first != ["held", "held"]:
+        verdict = "inconclusive"  # its premise (1-2) is not established
+    elif any(state == "yes" for _, state in better):
         verdict = "not held"
     else:
-        verdict = "inconclusive"
+        verdict = "held" if all(state == "no" for _, state in better) else "inconclusive"
+    clearly = [label for label, state in better if state == "yes"]
+    undecided = [label for label, state in better if state == "unclear"]
     add(
-        "7. better value robustness (1-2) does not bring better closed-loop behaviour (5-6)",
+        "7. better value robustness (1-2) does not bring better closed-loop behaviour",
         "yes",
-        f"claims 1-2: {', '.join(first)}; 5-6: {', '.join(closed)}",
-        "held when 1, 2, 5 and 6 hold; not held when FRM improves robustness and lowers crashes",
+        f"claims 1-2: {', '.join(first)}; clearly better than cat: "
+        f"{', '.join(clearly) or 'none'}; undecided: {', '.join(undecided) or 'none'}",
+        "with 1 and 2 held: held when no FRM variant is clearly better than cat (95% CI of its "
+        "crash change above -0.04 in both modes and of its normal RC change below +0.04), not "
+        "held when one is (crash CI wholly below -0.04 or RC CI wholly above +0.04)",
         verdict,
     )
     return out
