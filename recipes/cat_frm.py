@@ -61,6 +61,7 @@ from utils import (
     resolve_device,
     save_checkpoint,
     set_lr,
+    step_size_at,
     timeout_as_terminal,
 )
 
@@ -196,6 +197,7 @@ def train(cfg: dict) -> Path:
             if frames < col["total_frames"]:  # the collector closes its env after the last batch
                 env.set_adversarial_probability(adversary_probability_at(cfg, frames))
             loss.eps = eps_at(cfg, frames)
+            loss.step_size = step_size_at(cfg, loss.eps)
             set_lr(optimizers, lr_at(cfg, frames))
             if frames >= col["init_random_frames"]:
                 for _ in range(cfg["optim"]["updates_per_batch"]):

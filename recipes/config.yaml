@@ -78,6 +78,9 @@ loss:
   variant: joint            # cat (no FRM) | actor | critic | joint
   eps: 0.05                 # l_inf radius of the feature perturbation (paper: 0.05)
   step_size: 0.01           # PGD alpha (paper: 0.01)
+  step_ratio: null          # if set, alpha = eps / step_ratio (the paper's 0.05 / 0.01 = 5), also
+                            # under the eps warm-up; from a zero start K sign steps move a feature
+                            # at most K alpha, so with a fixed alpha every eps >= 0.03 trains alike
   num_steps: 3              # PGD steps K (paper: 3)
   kappa: 1.0                # weight of the adversarial loss against the clean one
   eps_warmup_frames: 0      # ramp eps linearly from 0 over this many frames (0: off)

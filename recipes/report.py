@@ -425,6 +425,13 @@ def load_sweep(study: Path, runs: dict[str, list[dict]]) -> dict[float, list[dic
     return dict(sorted(by_eps.items()))
 
 
+def pgd_step(config: dict) -> float:
+    """A run's PGD step: ``loss.step_size``, or ``eps / loss.step_ratio`` when that was set."""
+    loss = config["loss"]
+    ratio = loss.get("step_ratio")
+    return float(loss["step_size"]) if ratio is None else float(loss["eps"]) / ratio
+
+
 def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> list[str]:
     """Closed-loop figures of joint FRM against eps: a table and a PNG."""
     import matplotlib.pyplot as plt
@@ -434,8 +441,9 @@ def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> lis
     lines = [
         "## The eps sweep (joint FRM)",
         "",
-        "| eps | seeds | crash normal | crash adversarial | RC normal | RC adversarial |",
-        "|---|---|---|---|---|---|",
+        "| eps | PGD step | seeds | crash normal | crash adversarial | RC normal "
+        "| RC adversarial |",
+        "|---|---|---|---|---|---|---|",
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     eps = list(by_eps)
@@ -458,7 +466,8 @@ def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> lis
             for metric in ("crash_rate", "route_completion")
             for mode in MODES
         ]
-        lines.append(f"| {e:g} | {len(records)} | " + " | ".join(cells) + " |")
+        steps = ", ".join(f"{step:g}" for step in sorted({pgd_step(r["config"]) for r in records}))
+        lines.append(f"| {e:g} | {steps} | {len(records)} | " + " | ".join(cells) + " |")
     return [*lines, "", f"![eps sweep]({_relative(out, page)})", ""]
 
 

@@ -11,6 +11,9 @@ metric:
 parameters:
   loss.eps:
     values: [0.0, 0.02, 0.05, 0.1]
+  loss.step_ratio:
+    value: 5                # PGD step eps / 5 (0.01 at the paper's 0.05); a fixed step of 0.01
+                            # reaches 0.03 in 3 steps, so 0.05 and 0.1 would train alike
   loss.variant:
     values: [critic, joint]
 command:

@@ -188,6 +188,10 @@ def validate_config(cfg: dict) -> None:
         (_number(loss["eps"]) and loss["eps"] >= 0, f"loss.eps must be >= 0, got {loss['eps']!r}"),
         (_number(loss["step_size"]) and loss["step_size"] > 0, "loss.step_size must be > 0"),
         (
+            loss["step_ratio"] is None or (_number(loss["step_ratio"]) and loss["step_ratio"] > 0),
+            f"loss.step_ratio must be null or > 0, got {loss['step_ratio']!r}",
+        ),
+        (
             isinstance(loss["num_steps"], int) and loss["num_steps"] >= 0,
             "loss.num_steps must be an int >= 0",
         ),
@@ -398,7 +402,7 @@ def make_loss(
     frm = {
         "frm_side": VARIANTS[loss_cfg["variant"]],
         "eps": float(loss_cfg["eps"]),
-        "step_size": float(loss_cfg["step_size"]),
+        "step_size": step_size_at(cfg, float(loss_cfg["eps"])),
         "num_steps": int(loss_cfg["num_steps"]),
         "kappa": float(loss_cfg["kappa"]),
     }
@@ -691,6 +695,18 @@ def _wandb_configured() -> bool:
         return True
     netrc = Path.home() / ".netrc"
     return netrc.exists() and "api.wandb.ai" in netrc.read_text()
+
+
+def step_size_at(cfg: dict, eps: float) -> float:
+    """The PGD step at radius ``eps``: ``loss.step_size``, or ``eps / loss.step_ratio`` if set.
+
+    A zero ``eps`` (the warm-up's start) keeps the step of the final eps: PGD does not run then.
+    """
+    loss = cfg["loss"]
+    ratio = loss.get("step_ratio")  # records made before the key existed lack it
+    if ratio is None or (eps == 0 and loss["eps"] == 0):
+        return float(loss["step_size"])
+    return (eps if eps > 0 else float(loss["eps"])) / ratio
 
 
 def eps_at(cfg: dict, frames: int) -> float:

@@ -228,9 +228,21 @@ def test_eps_schedule_and_state_dict(batch):
     assert out["frm_delta_linf_actor"] == pytest.approx(0.01)
     other = build()
     other.load_state_dict(loss.state_dict())
-    assert other.eps == 0.01
+    assert other.eps == 0.01 and other.step_size == 0.02
     with pytest.raises(ValueError, match="eps"):
         loss.eps = -1.0
+
+
+def test_step_size_schedule_moves_delta_and_survives_state_dict(batch):
+    loss = build(eps=0.1)  # 3 steps of 0.01 reach 0.03, not the ball's 0.1
+    assert run(loss, batch)["frm_delta_linf_qvalue"] == pytest.approx(0.03)
+    loss.step_size = 0.02
+    assert run(loss, batch)["frm_delta_linf_qvalue"] == pytest.approx(0.06)
+    other = build()
+    other.load_state_dict(loss.state_dict())
+    assert other.step_size == 0.02 and other.eps == 0.1
+    with pytest.raises(ValueError, match="step_size"):
+        loss.step_size = 0.0
 
 
 def test_reduction_none_keeps_per_sample_diagnostics(batch):

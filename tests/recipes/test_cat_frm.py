@@ -72,6 +72,7 @@ def utils():
         ("optim.lr_end_factor=0", "optim.lr_end_factor"),
         ("env.timeout_terminal=yes", "env.timeout_terminal"),
         ("optim.lr_end_factor=1.5", "optim.lr_end_factor"),
+        ("loss.step_ratio=0", "loss.step_ratio"),
     ],
 )
 def test_bad_config_fails_before_training(utils, override, match):
@@ -237,11 +238,24 @@ def test_study_sweep_proposes_the_six_joint_runs_on_the_driver_profile(utils):
     while (proposal := sweeps.next_run(config, finished)) is not None:
         cfg = utils.load_config(sweep_local.trial_overrides(proposal))
         assert cfg["profile"] == "driver" and cfg["loss"]["variant"] == "joint"
-        cells.add((cfg["loss"]["eps"], cfg["seed"]))
+        cells.add((cfg["loss"]["eps"], cfg["seed"], utils.step_size_at(cfg, cfg["loss"]["eps"])))
         finished.append(
             sweeps.SweepRun(name=str(len(finished)), config=proposal.config, state="finished")
         )
-    assert cells == {(eps, seed) for eps in (0.02, 0.1) for seed in (0, 1, 2)}
+    assert cells == {(eps, seed, eps / 5) for eps in (0.02, 0.1) for seed in (0, 1, 2)}
+
+
+def test_step_ratio_ties_the_pgd_step_to_eps(utils):
+    fixed = utils.load_config(["loss.eps=0.1"])
+    assert utils.step_size_at(fixed, 0.1) == 0.01  # the paper's fixed alpha
+    tied = utils.load_config(["loss.eps=0.1", "loss.step_ratio=5", "loss.eps_warmup_frames=100"])
+    assert utils.step_size_at(tied, utils.eps_at(tied, 50)) == pytest.approx(0.05 / 5)
+    assert utils.step_size_at(tied, 0.0) == pytest.approx(0.02)  # warm-up start: PGD is off
+    assert utils.step_size_at(utils.load_config(["loss.step_ratio=5"]), 0.05) == 0.01
+    env = utils.make_env(utils.load_config(["env.num_envs=2"]), torch.device("cpu"))
+    actor, qvalue = utils.make_networks(tied, env, torch.device("cpu"))
+    loss, _ = utils.make_loss(tied, actor, qvalue, env, torch.device("cpu"))
+    assert loss.step_size == pytest.approx(0.02) and loss.eps == 0.1
 
 
 @pytest.mark.slow

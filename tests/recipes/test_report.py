@@ -30,7 +30,10 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRA
             folder = root / f"{variant}_seed{seed}"
             folder.mkdir(parents=True)
             record = {
-                "config": {"seed": seed, "loss": {"variant": variant, "eps": 0.05}},
+                "config": {
+                    "seed": seed,
+                    "loss": {"variant": variant, "eps": 0.05, "step_size": 0.01},
+                },
                 "history": history,
                 "final": final,
                 "finished": True,
@@ -58,7 +61,7 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRA
                 for eps in (0.02, 0.1):
                     other = root / "sweep" / f"td3_joint_eps{eps}_seed{seed}_x"
                     other.mkdir(parents=True)
-                    record["config"]["loss"]["eps"] = eps
+                    record["config"]["loss"].update(eps=eps, step_ratio=5)
                     record["final"] = {k: v + eps for k, v in final.items()}
                     (other / "record.json").write_text(json.dumps(record))
 
@@ -130,5 +133,6 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
     again = {p.name: p.read_bytes() for p in (tmp_path / "docs" / "figures").iterdir()}
     assert again == figures
     assert set(figures) == {"study_fig2.png", "study_fig3.png", "study_eps_sweep.png"}
-    assert "| 0.1 | 3 | 0.188 +- " in first  # sweep crash at eps 0.1: 0.09 + 0.1, seeds 0-2
+    assert "| 0.1 | 0.02 | 3 | 0.188 +- " in first  # sweep crash at 0.1: 0.09 + 0.1, seeds 0-2
+    assert "| 0.05 | 0.01 | 5 | " in first  # the grid's joint runs, the paper's fixed step
     assert "](figures/study_fig2.png)" in first and "**held**" in first

@@ -118,13 +118,23 @@ class FRMMixin:
     def eps(self, value: float) -> None:
         self.pgd_config = dataclasses.replace(self.pgd_config, eps=value)
 
+    @property
+    def step_size(self) -> float:
+        """The PGD step (the paper's alpha); assign a float to schedule it, e.g. with eps."""
+        return self.pgd_config.step_size
+
+    @step_size.setter
+    def step_size(self, value: float) -> None:
+        self.pgd_config = dataclasses.replace(self.pgd_config, step_size=value)
+
     def get_extra_state(self) -> dict:
-        """Saved in ``state_dict``: the current eps, so a resumed run keeps its schedule."""
-        return {"eps": self.eps}
+        """Saved in ``state_dict``: the current eps and step (a resumed run keeps its schedule)."""
+        return {"eps": self.eps, "step_size": self.step_size}
 
     def set_extra_state(self, state: dict) -> None:
-        """Restore what :meth:`get_extra_state` saved."""
+        """Restore what :meth:`get_extra_state` saved (states without a step keep the current)."""
         self.eps = state["eps"]
+        self.step_size = state.get("step_size", self.step_size)
 
     @property
     @_cache_values
