@@ -225,9 +225,10 @@ def test_kill_and_resume_reaches_the_same_total(tmp_path):
 def test_sweep_config_is_a_valid_wandb_sweep():
     config = yaml.safe_load((RECIPES / "sweep_eps.yaml").read_text())
     assert sweeps.schema_violations_from_proposed_config(config) == []
-    assert set(config["parameters"]) == {"loss.eps", "loss.variant"}
+    assert set(config["parameters"]) == {"loss.eps", "loss.variant", "loss.step_ratio"}
     proposal = sweeps.next_run(config, [])
-    assert set(proposal.config) == {"loss.eps", "loss.variant"}
+    assert set(proposal.config) == {"loss.eps", "loss.variant", "loss.step_ratio"}
+    assert proposal.config["loss.step_ratio"]["value"] == 5
 
 
 def test_study_sweep_proposes_the_six_joint_runs_on_the_driver_profile(utils):
