@@ -29,6 +29,7 @@ from cli import ArgumentParser
 
 VARIANTS = ("cat", "actor", "critic", "joint")
 FRM = ("actor", "critic", "joint")
+COLORS = {"actor": "C0", "cat": "C1", "critic": "C2", "joint": "C3"}  # as Fig. 2 (plot.py)
 MODES = ("normal", "adversarial")
 TABLE2 = (
     ("value_deviation_mean", "mean abs Q(f)-Q(f')"),
@@ -240,7 +241,7 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
             }
             if not enough(samples):
                 states.append("unclear")
-                better.append((f"{variant} crash {mode[:3]}", "unclear"))
+                better.append((f"{variant} crash {mode}", "unclear"))
                 continue
             low, high = interval(bootstrap(samples, lambda m, v=variant: m[v] - m["cat"], rng))
             rows.append(f"{variant} {mode[:3]} [{low:+.3f}, {high:+.3f}]")
@@ -254,7 +255,7 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
                 else "unclear"
             )
             state = "yes" if high < -MARGIN else "no" if low > -MARGIN else "unclear"
-            better.append((f"{variant} crash {mode[:3]}", state))
+            better.append((f"{variant} crash {mode}", state))
     verdict = (
         "held"
         if states and all(s == "within" for s in states)
@@ -379,6 +380,37 @@ def calibration_table(runs: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def q_growth(runs: dict[str, list[dict]], out: Path) -> Path | None:
+    """The critic's Q at the actor's action over training (``-train/loss_actor``) per variant."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    drawn = False
+    for variant in VARIANTS:
+        group = [run["record"]["history"] for run in runs.get(variant, [])]
+        group = [[row for row in history if "train/loss_actor" in row] for history in group]
+        group = [history for history in group if history]
+        if not group:
+            continue
+        length = min(len(history) for history in group)
+        frames = [row["frames"] for row in group[0][:length]]
+        values = np.array([[-row["train/loss_actor"] for row in h[:length]] for h in group])
+        mean, std = values.mean(0), values.std(0)
+        (line,) = ax.plot(frames, mean, color=COLORS[variant], label=f"{variant} ({len(group)})")
+        ax.fill_between(frames, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set(xlabel="frames", ylabel="-(actor loss) = Q(f, pi(f))", title="Q in training batches")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
 def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
     """Fig. 3a (action deviation vs eps) and 3b (closed-loop route completion drop vs eps)."""
     import matplotlib.pyplot as plt
@@ -399,7 +431,9 @@ def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
             eps = [row["eps"] for row in group[0][key]]
             values = np.array([[row[metric] for row in run[key]] for run in group])
             mean, std = values.mean(0), values.std(0)
-            (line,) = ax.plot(eps, mean, marker="o", label=f"{variant} ({len(group)})")
+            (line,) = ax.plot(
+                eps, mean, marker="o", color=COLORS[variant], label=f"{variant} ({len(group)})"
+            )
             ax.fill_between(eps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     axes[0].set(xlabel="eps", ylabel="mean |mu(f+delta) - mu(f)|", title="3a: action deviation")
     axes[1].set(xlabel="eps", ylabel="route completion drop", title="3b: closed loop, normal")
@@ -510,6 +544,15 @@ def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) 
         *calibration_table(runs),
         "",
     ]
+    growth = q_growth(runs, figures / "study_q_growth.png")
+    if growth is not None:
+        lines += [
+            "Q at the actor's action in the training batches, as the actor loss logs it (for the",
+            "actor-side variants at the actor-side perturbed features, so a little lower):",
+            "",
+            f"![Q in training]({_relative(growth, page)})",
+            "",
+        ]
     if records:
         fig2 = curves_plot.plot(records, figures / "study_fig2.png")
         lines += ["## Fig. 2: learning curves", "", f"![Fig. 2]({_relative(fig2, page)})", ""]

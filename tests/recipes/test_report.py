@@ -24,7 +24,11 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRA
                 final[f"{mode}/crash_rate"] = crash[variant] + wobble
                 final[f"{mode}/route_completion"] = RC[variant] + wobble
             history = [
-                {"frames": 1000 * (i + 1), **{f"eval/{k}": v for k, v in final.items()}}
+                {
+                    "frames": 1000 * (i + 1),
+                    "train/loss_actor": -VALUE[variant] * (i + 1),
+                    **{f"eval/{k}": v for k, v in final.items()},
+                }
                 for i in range(3)
             ]
             folder = root / f"{variant}_seed{seed}"
@@ -132,7 +136,12 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
     assert page.read_text() == first
     again = {p.name: p.read_bytes() for p in (tmp_path / "docs" / "figures").iterdir()}
     assert again == figures
-    assert set(figures) == {"study_fig2.png", "study_fig3.png", "study_eps_sweep.png"}
+    assert set(figures) == {
+        "study_fig2.png",
+        "study_fig3.png",
+        "study_eps_sweep.png",
+        "study_q_growth.png",
+    }
     assert "| 0.1 | 0.02 | 3 | 0.188 +- " in first  # sweep crash at 0.1: 0.09 + 0.1, seeds 0-2
     assert "| 0.05 | 0.01 | 5 | " in first  # the grid's joint runs, the paper's fixed step
     assert "](figures/study_fig2.png)" in first and "**held**" in first
