@@ -134,6 +134,40 @@ def test_critic_side_fits_between_mean_and_median_of_skewed_targets():
             torch.testing.assert_close(bias.grad.sum(), torch.tensor(slope), atol=1e-4, rtol=0)
 
 
+def test_critic_side_bias_is_amplified_by_the_bootstrap():
+    # One recurring state (f = 0): reward 1 and back with probability 1 - p, a crash (-9,
+    # terminal) with p. TD3's fixed point is V = ((1 - p) - 9 p) / (1 - gamma (1 - p)). With the
+    # critic side each step adds L (1 - 2 p) (the sign term, Q being below every non-crash target
+    # and above the crash's), and the bootstrap sums it: c* = V + L (1 - 2 p) / (1 - gamma (1 - p)),
+    # about 49 L here.
+    n, p, gamma = 100, 0.01, 0.99
+    w_obs = torch.full((OBS_DIM,), 0.5)
+    nets = _linear_nets(w_obs, torch.zeros(ACT_DIM), torch.zeros(ACT_DIM, OBS_DIM))
+    batch = make_batch(batch=n)
+    batch["observation"] = torch.zeros(n, OBS_DIM)
+    batch["next", "observation"] = torch.zeros(n, OBS_DIM)
+    crash = torch.arange(n)[:, None] < n * p
+    batch["next", "reward"] = torch.where(crash, -9.0, 1.0)
+    batch["next", "done"] = batch["next", "terminated"] = crash
+    L = 0.03 * w_obs.abs().sum().item()
+    value = ((1 - p) - 9 * p) / (1 - gamma * (1 - p))
+    for cls, kwargs, fixed_point in (
+        (TD3Loss, {}, value),
+        (FRMTD3Loss, {"frm_side": "critic"}, value + L * (1 - 2 * p) / (1 - gamma * (1 - p))),
+    ):
+        loss = build(cls, nets=nets, num_qvalue_nets=1, loss_function="l2", **kwargs)
+        for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+            weight = torch.cat([w_obs, torch.zeros(ACT_DIM)])
+            params["module", "lin", "weight"].data.copy_(weight[None, None])
+            params["module", "lin", "bias"].data.fill_(
+                fixed_point
+            )  # target = online: a TD fixed point
+        loss.zero_grad()
+        loss.value_loss(batch.clone())[0].backward()
+        grad = loss.qvalue_network_params["module", "lin", "bias"].grad.sum()
+        torch.testing.assert_close(grad, torch.tensor(0.0), atol=2e-4, rtol=0)
+
+
 def _grad_owners(loss, name):
     actor = [
         p.grad is not None and p.grad.abs().sum() > 0
