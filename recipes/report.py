@@ -288,10 +288,22 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
         better.append(
             (f"{variant} RC", "yes" if low > MARGIN else "no" if high < MARGIN else "unclear")
         )
-    order_ok = len(drops) == 3 and drops["actor"][0] < drops["critic"][0] < drops["joint"][0]
+    order = "inconclusive"
+    if len(drops) == 3:
+        rc = {v: cl(v, "normal", "route_completion") for v in FRM}
+        pairs = [  # the claimed order, as "first - second < 0" in RC change
+            interval(bootstrap(rc, lambda m, a=a, b=b: m[a] - m[b], rng))
+            for a, b in (("actor", "critic"), ("critic", "joint"))
+        ]
+        reversed_ = interval(bootstrap(rc, lambda m: m["actor"] - m["joint"], rng))
+        if all(high < 0 for _, high in pairs):
+            order = "held"
+        elif reversed_[0] > 0 or any(low > 0 for low, _ in pairs):
+            order = "not held"
+    states.append(order)
     verdict = (
         "held"
-        if states and all(s == "held" for s in states) and order_ok
+        if all(s == "held" for s in states)
         else "not held"
         if "not held" in states
         else "inconclusive"
@@ -301,8 +313,8 @@ def claims(runs: dict[str, list[dict]]) -> list[dict]:
         "-0.287 / -0.103 / -0.081 (normal)",
         "; ".join(f"{v} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for v, (d, lo, hi) in drops.items())
         or "-",
-        "95% CI of (variant - cat) normal RC below 0 for each, point estimates ordered "
-        "actor < critic < joint",
+        "95% CI of (variant - cat) normal RC below 0 for each, and of actor - critic and "
+        "critic - joint below 0 (the order); not held if one lies above 0, or actor - joint does",
         verdict,
     )
     # 7: the thesis: the robustness of 1-2 comes without better closed-loop behaviour

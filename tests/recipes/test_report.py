@@ -15,14 +15,14 @@ KL = {"cat": 4.0, "actor": 8.0, "critic": 2.0, "joint": 0.5}
 GRAD = {"cat": 0.085, "actor": 0.07, "critic": 0.018, "joint": 0.023}
 
 
-def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRASH):
+def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRASH, rc=RC):
     for variant in CRASH:
         for seed in seeds:
             wobble = 0.002 * (seed - 2)
             final = {}
             for mode in ("normal", "adversarial"):
                 final[f"{mode}/crash_rate"] = crash[variant] + wobble
-                final[f"{mode}/route_completion"] = RC[variant] + wobble
+                final[f"{mode}/route_completion"] = rc[variant] + wobble
             history = [
                 {
                     "frames": 1000 * (i + 1),
@@ -121,6 +121,9 @@ def test_verdicts_follow_the_data_and_flip_when_it_flips(report, tmp_path):
     write_study(tmp_path / "safer", crash=dict(CRASH, joint=0.02))
     out = verdicts(report, tmp_path / "safer")
     assert out["5"] == "not held" and out["7"] == "not held"
+    # every variant still lowers RC, but in the reverse order: claim 6 fails
+    write_study(tmp_path / "reversed", rc=dict(RC, actor=0.85, joint=0.65))
+    assert verdicts(report, tmp_path / "reversed")["6"] == "not held"
     # one seed per variant: nothing can be decided
     write_study(tmp_path / "one", seeds=(0,))
     assert set(verdicts(report, tmp_path / "one").values()) == {"inconclusive"}
