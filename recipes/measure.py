@@ -83,11 +83,10 @@ def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
     return states.select("observation", "action").clone()
 
 
-def measure_value_bias(run_dir: Path) -> dict:
-    """The run's value bias in the test scenes, normal traffic (one episode each)."""
-    cfg, _, loss, env = load_run(run_dir)
+def measure_value_bias(cfg: dict, loss) -> dict:
+    """A loaded run's value bias in a fresh :func:`test_scene_env` (normal traffic)."""
     return value_bias(
-        env,
+        test_scene_env(cfg),
         loss,
         gamma=cfg["optim"]["gamma"],
         max_steps=MAX_EPISODE_STEPS,
@@ -97,7 +96,7 @@ def measure_value_bias(run_dir: Path) -> dict:
 
 def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float]) -> dict:
     """Table II at ``eps``, the Fig. 3 curves and the value bias of one saved run."""
-    _, _, loss, env = load_run(run_dir)
+    cfg, _, loss, env = load_run(run_dir)
     table = robustness_metrics(loss, states, eps=eps)
     curve = action_deviation_curve(loss, states, curve_eps, attack="critic")
     closed = closed_loop_attack_curve(
@@ -119,7 +118,7 @@ def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float
             }
             for row in closed
         ],
-        "value_bias": measure_value_bias(run_dir),
+        "value_bias": measure_value_bias(cfg, loss),
     }
 
 
@@ -160,7 +159,8 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"measured before: {out}")
                 continue
             torch.manual_seed(0)
-            write_json(out, {**measured, "value_bias": measure_value_bias(run)})
+            cfg, _, loss, _ = load_run(run)
+            write_json(out, {**measured, "value_bias": measure_value_bias(cfg, loss)})
             print(f"added value_bias to {out}")
             continue
         torch.manual_seed(0)

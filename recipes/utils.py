@@ -704,9 +704,8 @@ def step_size_at(cfg: dict, eps: float) -> float:
     """
     loss = cfg["loss"]
     ratio = loss.get("step_ratio")  # records made before the key existed lack it
-    if ratio is None or (eps == 0 and loss["eps"] == 0):
-        return float(loss["step_size"])
-    return (eps if eps > 0 else float(loss["eps"])) / ratio
+    radius = eps if eps > 0 else float(loss["eps"])
+    return float(loss["step_size"]) if ratio is None or radius == 0 else radius / ratio
 
 
 def eps_at(cfg: dict, frames: int) -> float:
