@@ -2,6 +2,7 @@
 
     python recipes/sweep_local.py                                   # recipes/sweep_eps.yaml
     python recipes/sweep_local.py --sweep my.yaml collector.total_frames=20000
+    python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --jobs 2 threads=1
 
 ``sweeps.next_run`` (the engine behind ``wandb sweep``) proposes the next point from the finished
 trials; each trial is ``recipes/cat_frm.py`` with the proposed ``key=value`` overrides plus the
@@ -15,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import sweeps
@@ -24,6 +26,7 @@ from cli import ArgumentParser
 from utils import load_config, run_name, write_json
 
 HERE = Path(__file__).parent
+POLL_SECONDS = 1.0
 
 
 def trial_overrides(proposal: sweeps.SweepRun) -> list[str]:
@@ -31,8 +34,39 @@ def trial_overrides(proposal: sweeps.SweepRun) -> list[str]:
     return [f"{key}={value['value']}" for key, value in proposal.config.items()]
 
 
-def run_sweep(sweep_path: Path, extra: list[str], max_trials: int | None = None) -> list[dict]:
-    """Run the sweep's trials one after another; returns one summary dict per trial."""
+def trial_summary(
+    proposal: sweeps.SweepRun, cfg: dict, overrides: list[str], code: int, metric: str
+) -> tuple[sweeps.SweepRun, dict]:
+    """The finished trial as W&B's engine sees it, and its summary for ``sweep_<name>.json``."""
+    record_path = Path(cfg["output"]["dir"]) / run_name(cfg) / "record.json"
+    record = json.loads(record_path.read_text()) if record_path.exists() else {}
+    # the run's final figure: the mean of its last evaluations, keyed without "eval/"
+    value = (record.get("final") or {}).get(metric.removeprefix("eval/"))
+    run = sweeps.SweepRun(
+        name=run_name(cfg),
+        config=proposal.config,
+        state=sweeps.RunState.finished if code == 0 else sweeps.RunState.failed,
+        summaryMetrics={} if value is None else {metric: value},
+    )
+    return run, {
+        "overrides": overrides,
+        "exit_code": code,
+        "record": str(record_path),
+        metric: value,
+    }
+
+
+def run_sweep(
+    sweep_path: Path, extra: list[str], max_trials: int | None = None, jobs: int = 1
+) -> list[dict]:
+    """Run the sweep's trials, ``jobs`` at a time; returns one summary dict per trial, in order.
+
+    A trial proposed while others run sees them as running (the grid skips their points). A
+    trial whose run already finished is skipped by the recipe, and an interrupted one resumes
+    from its checkpoint, so a stopped sweep goes on when started again.
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
     sweep_config = yaml.safe_load(sweep_path.read_text())
     violations = sweeps.schema_violations_from_proposed_config(sweep_config)
     if violations:
@@ -40,38 +74,46 @@ def run_sweep(sweep_path: Path, extra: list[str], max_trials: int | None = None)
     metric = sweep_config.get("metric", {}).get("name")
     program = HERE / Path(sweep_config["program"]).name
     env = {**os.environ, "WANDB_MODE": os.environ.get("WANDB_MODE", "offline")}
-    finished, summaries = [], []
-    while max_trials is None or len(finished) < max_trials:
-        proposal = sweeps.next_run(sweep_config, finished)
-        if proposal is None:
-            break
-        overrides = trial_overrides(proposal) + list(extra)
-        cfg = load_config(overrides)  # fails here, before the trial, on a bad key or value
-        print(f"trial {len(finished) + 1}: {' '.join(overrides)}", flush=True)
-        code = subprocess.run([sys.executable, str(program), *overrides], env=env).returncode
-        record_path = Path(cfg["output"]["dir"]) / run_name(cfg) / "record.json"
-        record = json.loads(record_path.read_text()) if record_path.exists() else {}
-        # the run's final figure: the mean of its last evaluations, keyed without "eval/"
-        value = (record.get("final") or {}).get(metric.removeprefix("eval/"))
-        state = sweeps.RunState.finished if code == 0 else sweeps.RunState.failed
-        finished.append(
-            sweeps.SweepRun(
-                name=run_name(cfg),
-                config=proposal.config,
-                state=state,
-                summaryMetrics={} if value is None else {metric: value},
+    finished: list[sweeps.SweepRun] = []
+    summaries: dict[int, dict] = {}
+    running: dict[int, tuple[subprocess.Popen, sweeps.SweepRun, dict, list[str]]] = {}
+    exhausted = False
+    while running or not exhausted:
+        while not exhausted and len(running) < jobs:
+            if max_trials is not None and len(finished) + len(running) >= max_trials:
+                exhausted = True
+                break
+            pending = [
+                sweeps.SweepRun(name=str(i), config=p.config, state=sweeps.RunState.running)
+                for i, (_, p, _, _) in running.items()
+            ]
+            proposal = sweeps.next_run(sweep_config, finished + pending)
+            if proposal is None:
+                exhausted = True
+                break
+            overrides = trial_overrides(proposal) + list(extra)
+            cfg = load_config(overrides)  # fails here, before the trial, on a bad key or value
+            index = len(finished) + len(running)
+            print(f"trial {index + 1}: {' '.join(overrides)}", flush=True)
+            process = subprocess.Popen([sys.executable, str(program), *overrides], env=env)
+            running[index] = (process, proposal, cfg, overrides)
+        done = [i for i, (process, *_) in running.items() if process.poll() is not None]
+        if not done:
+            time.sleep(POLL_SECONDS)
+        for index in done:
+            process, proposal, cfg, overrides = running.pop(index)
+            run, summaries[index] = trial_summary(
+                proposal, cfg, overrides, process.returncode, metric
             )
-        )
-        summaries.append(
-            {"overrides": overrides, "exit_code": code, "record": str(record_path), metric: value}
-        )
+            finished.append(run)
+    ordered = [summaries[i] for i in sorted(summaries)]
     name = sweep_config.get("name", sweep_path.stem)
     out_dir = Path(load_config(list(extra))["output"]["dir"])
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / f"sweep_{name}.json", {"sweep": sweep_config, "trials": summaries})
-    for summary in summaries:
+    write_json(out_dir / f"sweep_{name}.json", {"sweep": sweep_config, "trials": ordered})
+    for summary in ordered:
         print(f"{metric}={summary[metric]}  {' '.join(summary['overrides'])}")
-    return summaries
+    return ordered
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -79,16 +121,23 @@ def main(argv: list[str] | None = None) -> None:
     parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweep", type=Path, default=HERE / "sweep_eps.yaml")
     parser.add_argument("--max-trials", type=int, default=None)
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="trials at once (with threads=1: one per core)"
+    )
     parser.add_argument("overrides", nargs="*", help="section.key=value passed to every trial")
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
         parser.error(f"no sweep file at {args.sweep}")
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
     try:
         load_config(args.overrides)
     except ValueError as error:
         parser.error(str(error))
     failed = [
-        s for s in run_sweep(args.sweep, args.overrides, args.max_trials) if s["exit_code"] != 0
+        s
+        for s in run_sweep(args.sweep, args.overrides, args.max_trials, args.jobs)
+        if s["exit_code"] != 0
     ]
     sys.exit(1 if failed else 0)
 

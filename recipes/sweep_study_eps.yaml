@@ -2,7 +2,7 @@
 # driver profile, the PGD step scaled with eps (eps 0.05 comes from the study grid,
 # recipes/study.py, whose step 0.01 is 0.05 / 5). Runs land in
 # results/study/sweep/ (checkpoints there are git-ignored); recipes/report.py plots them.
-#   python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml threads=1
+#   python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --jobs 2 threads=1
 #   wandb sweep recipes/sweep_study_eps.yaml   # or with a W&B server, then `wandb agent ...`
 program: recipes/cat_frm.py
 name: study_eps

@@ -259,6 +259,53 @@ def test_step_ratio_ties_the_pgd_step_to_eps(utils):
     assert loss.step_size == pytest.approx(0.02) and loss.eps == 0.1
 
 
+PAIRED_TRIAL = """
+import os, pathlib, sys, time
+out = pathlib.Path(next(a for a in sys.argv if a.startswith("output.dir=")).split("=", 1)[1])
+eps = next(a for a in sys.argv if a.startswith("loss.eps="))
+marker = out / ("running_" + eps)
+marker.touch()
+seen = len(list(out.glob("running_*")))
+deadline = time.time() + float(os.environ["PAIR_WAIT"])
+while len(list(out.glob("running_*"))) < 2 and time.time() < deadline:
+    time.sleep(0.02)
+paired = len(list(out.glob("running_*"))) >= 2
+(out / ("seen_" + eps)).write_text(str(seen))
+time.sleep(1.0)  # stay long enough for the partner to see this one too
+marker.unlink()
+sys.exit(0 if paired else 3)
+"""
+
+
+def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path, monkeypatch):
+    sweep_local = load("sweep_local")
+    (tmp_path / "paired.py").write_text(PAIRED_TRIAL)  # exits 3 unless a partner runs beside it
+    monkeypatch.setattr(sweep_local, "HERE", tmp_path)
+    monkeypatch.setattr(sweep_local, "POLL_SECONDS", 0.02)
+    sweep = {
+        "program": "paired.py",
+        "method": "grid",
+        "metric": {"name": "eval/adversarial/crash_rate", "goal": "minimize"},
+        "parameters": {"loss.eps": {"values": [0.0, 0.01, 0.02, 0.05]}},
+    }
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    out = tmp_path / "out"
+    out.mkdir()
+    monkeypatch.setenv("PAIR_WAIT", "30")
+    summaries = sweep_local.run_sweep(path, [f"output.dir={out}"], jobs=2)
+    assert [s["exit_code"] for s in summaries] == [0, 0, 0, 0]
+    assert sorted(s["overrides"][0] for s in summaries) == [
+        f"loss.eps={eps}" for eps in (0.0, 0.01, 0.02, 0.05)
+    ]
+    assert max(int(f.read_text()) for f in out.glob("seen_*")) <= 2  # never more than jobs
+    monkeypatch.setenv("PAIR_WAIT", "1")
+    alone = sweep_local.run_sweep(path, [f"output.dir={out}"], max_trials=1, jobs=1)
+    assert [s["exit_code"] for s in alone] == [3]  # one at a time: no partner
+    with pytest.raises(ValueError, match="jobs"):
+        sweep_local.run_sweep(path, [f"output.dir={out}"], jobs=0)
+
+
 @pytest.mark.slow
 def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
     sweep = {
