@@ -3,8 +3,8 @@
     python recipes/report.py [--study results/study] [--out docs/results.md]
 
 Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (``recipes/measure.py``)
-and, when present, the eps sweep's ``<study>/sweep/*/record.json``; trains
-nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``). Deterministic: the
+and, when present, the eps sweep's ``<study>/sweep/*/record.json`` (and ``robustness.json``,
+from ``python recipes/measure.py results/study/sweep/*``); trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``). Deterministic: the
 same records give the same page byte for byte (fixed bootstrap seed, no timestamps).
 
 Statistics: per run, the closed-loop figure is the mean of its last 5 evaluations
@@ -460,15 +460,44 @@ def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
 
 
 def load_sweep(study: Path, runs: dict[str, list[dict]]) -> dict[float, list[dict]]:
-    """``eps -> [record]`` of joint runs: the sweep's (``<study>/sweep/``) and the grid's."""
+    """``eps -> [run]`` of joint runs, the sweep's (``<study>/sweep/``) and the grid's.
+
+    Each run is ``{"record", "robustness"}`` as in :func:`load_study` (``robustness`` is None
+    for a run ``measure.py`` has not measured).
+    """
     by_eps: dict[float, list[dict]] = defaultdict(list)
     for path in sorted((study / "sweep").glob("*/record.json")):
         record = json.loads(path.read_text())
         if record.get("finished") and record["config"]["loss"]["variant"] == "joint":
-            by_eps[float(record["config"]["loss"]["eps"])].append(record)
+            robustness = path.parent / "robustness.json"
+            by_eps[float(record["config"]["loss"]["eps"])].append(
+                {
+                    "record": record,
+                    "robustness": json.loads(robustness.read_text())
+                    if robustness.exists()
+                    else None,
+                }
+            )
     for run in runs.get("joint", []):
-        by_eps[float(run["record"]["config"]["loss"]["eps"])].append(run["record"])
+        by_eps[float(run["record"]["config"]["loss"]["eps"])].append(run)
     return dict(sorted(by_eps.items()))
+
+
+def sweep_values(runs: list[dict], metric: str) -> list[float]:
+    """One sweep metric over runs (measured runs only for the robustness metrics).
+
+    ``mode/metric`` comes from the record's final figures, ``value_deviation_mean`` from
+    Table II and ``value_bias_mean`` from the calibration of ``robustness.json``.
+    """
+    if metric == "value_deviation_mean":
+        return [v for v in (table2_value(run, metric) for run in runs) if v is not None]
+    if metric == "value_bias_mean":
+        return [
+            float(run["robustness"]["value_bias"][metric])
+            for run in runs
+            if run["robustness"] is not None and "value_bias" in run["robustness"]
+        ]
+    return [float(run["record"]["final"][metric]) for run in runs]
 
 
 def pgd_step(config: dict) -> float:
@@ -478,42 +507,60 @@ def pgd_step(config: dict) -> float:
     return float(loss["step_size"]) if ratio is None else float(loss["eps"]) / ratio
 
 
+SWEEP_PANELS = (
+    ("crash rate", ("normal/crash_rate", "adversarial/crash_rate")),
+    ("route completion", ("normal/route_completion", "adversarial/route_completion")),
+    ("value deviation (attack eps 0.05)", ("value_deviation_mean",)),
+    ("value bias (Q - return earned)", ("value_bias_mean",)),
+)
+
+
 def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> list[str]:
-    """Closed-loop figures of joint FRM against eps: a table and a PNG."""
+    """Joint FRM against its training eps: closed loop, value deviation and value bias."""
     import matplotlib.pyplot as plt
 
     if len(by_eps) < 2:
         return []
+    metrics = [metric for _, group in SWEEP_PANELS for metric in group]
     lines = [
         "## The eps sweep (joint FRM)",
         "",
-        "| eps | PGD step | seeds | crash normal | crash adversarial | RC normal "
-        "| RC adversarial |",
-        "|---|---|---|---|---|---|---|",
+        "Value deviation is Table II's (evaluation attack at eps 0.05 on the shared states) and "
+        "value bias is the critic's Q minus the discounted return its policy earns (the "
+        "calibration table's mean); both over the runs `measure.py` has measured (their count "
+        "after the closed-loop seeds).",
+        "",
+        "| eps | PGD step | seeds (measured) | crash normal | crash adversarial | RC normal "
+        "| RC adversarial | value deviation | value bias |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     eps = list(by_eps)
-    for ax, metric in zip(axes, ("crash_rate", "route_completion"), strict=True):
-        for mode in MODES:
-            values = [[r["final"][f"{mode}/{metric}"] for r in by_eps[e]] for e in eps]
-            mean = np.array([np.mean(v) for v in values])
-            std = np.array([np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in values])
-            (line,) = ax.plot(eps, mean, marker="o", label=mode)
-            ax.fill_between(eps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-        ax.set(xlabel="eps", title=metric.replace("_", " "))
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    for ax, (title, group) in zip(axes.flat, SWEEP_PANELS, strict=True):
+        for metric in group:
+            values = [sweep_values(by_eps[e], metric) for e in eps]
+            xs = [e for e, v in zip(eps, values, strict=True) if v]
+            kept = [v for v in values if v]
+            if not kept:
+                continue
+            mean = np.array([np.mean(v) for v in kept])
+            std = np.array([np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in kept])
+            label = metric.split("/")[0] if "/" in metric else None
+            (line,) = ax.plot(xs, mean, marker="o", label=label)
+            ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set(xlabel="training eps", title=title)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("joint FRM, PGD step eps / 5 (0.05: the grid); band: mean +- std over seeds")
     fig.tight_layout()
     fig.savefig(out, dpi=120, metadata={"Software": None})
     plt.close(fig)
-    for e, records in by_eps.items():
-        cells = [
-            mean_std([r["final"][f"{mode}/{metric}"] for r in records])
-            for metric in ("crash_rate", "route_completion")
-            for mode in MODES
-        ]
-        steps = ", ".join(f"{step:g}" for step in sorted({pgd_step(r["config"]) for r in records}))
-        lines.append(f"| {e:g} | {steps} | {len(records)} | " + " | ".join(cells) + " |")
+    for e, group in by_eps.items():
+        cells = [mean_std(sweep_values(group, metric)) for metric in metrics]
+        measured = len(sweep_values(group, "value_deviation_mean"))
+        pgd_steps = sorted({pgd_step(run["record"]["config"]) for run in group})
+        steps = ", ".join(f"{x:g}" for x in pgd_steps)
+        lines.append(f"| {e:g} | {steps} | {len(group)} ({measured}) | " + " | ".join(cells) + " |")
     return [*lines, "", f"![eps sweep]({_relative(out, page)})", ""]
 
 

@@ -68,6 +68,12 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRA
                     record["config"]["loss"].update(eps=eps, step_ratio=5)
                     record["final"] = {k: v + eps for k, v in final.items()}
                     (other / "record.json").write_text(json.dumps(record))
+                    if seed < 2:  # seed 2 of the sweep is not measured yet
+                        swept = {
+                            "table2": dict(table2, value_deviation_mean=10 * eps),
+                            "value_bias": {"value_bias_mean": 100 * eps + seed},
+                        }
+                        (other / "robustness.json").write_text(json.dumps(swept))
 
 
 @pytest.fixture(scope="module")
@@ -145,6 +151,9 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
         "study_eps_sweep.png",
         "study_q_growth.png",
     }
-    assert "| 0.1 | 0.02 | 3 | 0.188 +- " in first  # sweep crash at 0.1: 0.09 + 0.1, seeds 0-2
-    assert "| 0.05 | 0.01 | 5 | " in first  # the grid's joint runs, the paper's fixed step
+    assert "| 0.1 | 0.02 | 3 (2) | 0.188 +- " in first  # sweep crash at 0.1: 0.09 + 0.1
+    bias = f"{np.mean([10.0, 11.0]):.3f} +- {np.std([10.0, 11.0], ddof=1):.3f}"
+    row = next(line for line in first.splitlines() if line.startswith("| 0.1 |"))
+    assert row.endswith(f"| 1.000 +- 0.000 | {bias} |")  # the measured seeds 0-1 only
+    assert "| 0.05 | 0.01 | 5 (5) | " in first  # the grid's joint runs, the paper's fixed step
     assert "](figures/study_fig2.png)" in first and "**held**" in first
