@@ -3,6 +3,7 @@
     python recipes/sweep_local.py                                   # recipes/sweep_eps.yaml
     python recipes/sweep_local.py --sweep my.yaml collector.total_frames=20000
     python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --jobs 2 threads=1
+    python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --status threads=1
 
 ``sweeps.next_run`` (the engine behind ``wandb sweep``) proposes the next point from the finished
 trials; each trial is ``recipes/cat_frm.py`` with the proposed ``key=value`` overrides plus the
@@ -32,6 +33,40 @@ POLL_SECONDS = 1.0
 def trial_overrides(proposal: sweeps.SweepRun) -> list[str]:
     """``key=value`` overrides of a proposed trial."""
     return [f"{key}={value['value']}" for key, value in proposal.config.items()]
+
+
+def grid_trials(sweep_config: dict, extra: list[str]) -> list[list[str]]:
+    """Every trial of a grid sweep, in the engine's order: each one's ``key=value`` overrides."""
+    if sweep_config.get("method") != "grid":
+        raise ValueError(
+            f"only a grid sweep has a fixed list of trials, not {sweep_config.get('method')!r}"
+        )
+    proposed: list[sweeps.SweepRun] = []
+    while (proposal := sweeps.next_run(sweep_config, proposed)) is not None:
+        proposed.append(
+            sweeps.SweepRun(
+                name=str(len(proposed)), config=proposal.config, state=sweeps.RunState.finished
+            )
+        )
+    return [trial_overrides(run) + list(extra) for run in proposed]
+
+
+def trial_state(cfg: dict) -> str:
+    """``done`` (a finished record), ``partial`` (a checkpoint to resume) or ``todo``."""
+    run_dir = Path(cfg["output"]["dir"]) / run_name(cfg)
+    record = run_dir / "record.json"
+    if record.is_file() and json.loads(record.read_text()).get("finished"):
+        return "done"
+    return "partial" if (run_dir / "checkpoint.pt").is_file() else "todo"
+
+
+def status_lines(sweep_path: Path, extra: list[str]) -> list[str]:
+    """One line per state of a grid sweep's trials: their run names."""
+    states: dict[str, list[str]] = {"done": [], "partial": [], "todo": []}
+    for overrides in grid_trials(yaml.safe_load(sweep_path.read_text()), extra):
+        cfg = load_config(overrides)
+        states[trial_state(cfg)].append(run_name(cfg))
+    return [f"{state} ({len(names)}): {' '.join(names) or '-'}" for state, names in states.items()]
 
 
 def trial_summary(
@@ -124,6 +159,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--jobs", type=int, default=1, help="trials at once (with threads=1: one per core)"
     )
+    parser.add_argument(
+        "--status", action="store_true", help="print which trials are done, partial, left; run none"
+    )
     parser.add_argument("overrides", nargs="*", help="section.key=value passed to every trial")
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
@@ -134,6 +172,12 @@ def main(argv: list[str] | None = None) -> None:
         load_config(args.overrides)
     except ValueError as error:
         parser.error(str(error))
+    if args.status:
+        try:
+            print("\n".join(status_lines(args.sweep, args.overrides)))
+        except ValueError as error:
+            parser.error(str(error))
+        return
     failed = [
         s
         for s in run_sweep(args.sweep, args.overrides, args.max_trials, args.jobs)

@@ -306,6 +306,30 @@ def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path,
         sweep_local.run_sweep(path, [f"output.dir={out}"], jobs=0)
 
 
+def test_local_sweep_status_sorts_trials_into_done_partial_and_todo(tmp_path, utils):
+    sweep_local = load("sweep_local")
+    sweep = {
+        "program": "recipes/cat_frm.py",
+        "method": "grid",
+        "parameters": {"loss.eps": {"values": [0.0, 0.02, 0.05]}},
+    }
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    extra = [f"output.dir={tmp_path}", "threads=1"]
+    names = [utils.run_name(utils.load_config([f"loss.eps={e}", *extra])) for e in (0.0, 0.02)]
+    (tmp_path / names[0]).mkdir()
+    (tmp_path / names[0] / "record.json").write_text(json.dumps({"finished": True}))
+    (tmp_path / names[1]).mkdir()
+    (tmp_path / names[1] / "checkpoint.pt").write_bytes(b"")
+    (tmp_path / names[1] / "record.json").write_text(json.dumps({"finished": False}))
+    lines = sweep_local.status_lines(path, extra)
+    assert lines[0] == f"done (1): {names[0]}" and lines[1] == f"partial (1): {names[1]}"
+    assert lines[2].startswith("todo (1): td3_") and "_eps0.05_seed0_" in lines[2]
+    path.write_text(yaml.safe_dump({**sweep, "method": "random"}))
+    with pytest.raises(ValueError, match="grid"):
+        sweep_local.status_lines(path, extra)
+
+
 @pytest.mark.slow
 def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
     sweep = {
