@@ -3,9 +3,10 @@
     python recipes/report.py [--study results/study] [--out docs/results.md]
 
 Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (``recipes/measure.py``)
-and, when present, the eps sweep's ``<study>/sweep/*/record.json`` (and ``robustness.json``,
-from ``python recipes/measure.py results/study/sweep/*``); trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``). Deterministic: the
-same records give the same page byte for byte (fixed bootstrap seed, no timestamps).
+and, when present, the eps sweep's ``<study>/sweep/*/record.json`` (and ``robustness.json``, from
+``python recipes/measure.py results/study/sweep/*``); trains nothing. Writes the Markdown page and
+its PNGs (``docs/figures/study_*.png``). Deterministic: the same records give the same page byte
+for byte (fixed bootstrap seed, no timestamps).
 
 Statistics: per run, the closed-loop figure is the mean of its last 5 evaluations
 (``record.json``'s ``final``); across seeds, mean +- sample std. A claim's verdict comes from a
@@ -528,7 +529,9 @@ def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> lis
         "Value deviation is Table II's (evaluation attack at eps 0.05 on the shared states) and "
         "value bias is the critic's Q minus the discounted return its policy earns (the "
         "calibration table's mean); both over the runs `measure.py` has measured (their count "
-        "after the closed-loop seeds).",
+        "after the closed-loop seeds). The sweep tests the calibration section's account: the",
+        "pull L = K alpha |grad_f Q|_1 grows with K alpha = 3 eps / 5, so if the account is",
+        "right the value bias grows with the training eps.",
         "",
         "| eps | PGD step | seeds (measured) | crash normal | crash adversarial | RC normal "
         "| RC adversarial | value deviation | value bias |",
