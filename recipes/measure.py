@@ -136,6 +136,8 @@ def main(argv: list[str] | None = None) -> None:
         for name in ("record.json", "policy.pt", "critic.pt"):
             if not (run / name).is_file():
                 parser.error(f"{run} has no {name}")
+        if not json.loads((run / "record.json").read_text()).get("finished"):
+            parser.error(f"{run} has not finished training (its policy.pt is a mid-run one)")
     if args.eps <= 0 or any(e < 0 for e in args.curve_eps):
         parser.error("--eps must be > 0 and --curve-eps >= 0")
     torch.manual_seed(0)

@@ -4,7 +4,7 @@
 
 Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (``recipes/measure.py``)
 and, when present, the eps sweep's ``<study>/sweep/*/record.json`` (and ``robustness.json``, from
-``python recipes/measure.py results/study/sweep/*``); trains nothing. Writes the Markdown page and
+``python recipes/measure.py results/study/sweep/*/``); trains nothing. Writes the Markdown page and
 its PNGs (``docs/figures/study_*.png``). Deterministic: the same records give the same page byte
 for byte (fixed bootstrap seed, no timestamps).
 

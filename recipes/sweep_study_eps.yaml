@@ -3,7 +3,7 @@
 # recipes/study.py, whose step 0.01 is 0.05 / 5). Runs land in
 # results/study/sweep/ (checkpoints there are git-ignored); recipes/report.py plots them.
 #   python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --jobs 2 threads=1
-#   python recipes/measure.py results/study/sweep/*    # value deviation and bias per run
+#   python recipes/measure.py results/study/sweep/*/   # value deviation and bias per run
 #   wandb sweep recipes/sweep_study_eps.yaml   # or with a W&B server, then `wandb agent ...`
 program: recipes/cat_frm.py
 name: study_eps

@@ -32,3 +32,12 @@ def test_measures_a_run_then_adds_only_missing_sections(tmp_path, capsys):
     capsys.readouterr()
     measure.main([str(run), "--states", str(states)])
     assert "measured before" in capsys.readouterr().out
+
+
+def test_refuses_a_run_that_has_not_finished(tmp_path, capsys):
+    for name in ("policy.pt", "critic.pt"):
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "record.json").write_text(json.dumps({"finished": False}))
+    with pytest.raises(SystemExit):
+        load("measure").main([str(tmp_path)])
+    assert "has not finished training" in capsys.readouterr().err
