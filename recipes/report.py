@@ -51,6 +51,20 @@ SEED = 0
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def run_files(folder: Path, record: dict) -> dict:
+    """``{"record", "robustness"}`` of a run folder (``robustness`` None if not measured)."""
+    robustness = folder / "robustness.json"
+    return {
+        "record": record,
+        "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
+    }
+
+
+def value_bias_of(run: dict) -> dict | None:
+    """The run's ``value_bias`` section, or None (not measured, or measured before it existed)."""
+    return (run["robustness"] or {}).get("value_bias")
+
+
 def load_study(study: Path) -> dict[str, list[dict]]:
     """``variant -> [run]`` with each run's ``record`` and (if measured) ``robustness``."""
     runs: dict[str, list[dict]] = defaultdict(list)
@@ -64,14 +78,7 @@ def load_study(study: Path) -> dict[str, list[dict]]:
         record = json.loads(record_path.read_text())
         if not record.get("finished"):
             continue
-        robustness = folder / "robustness.json"
-        runs[match.group(1)].append(
-            {
-                "seed": int(match.group(2)),
-                "record": record,
-                "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
-            }
-        )
+        runs[match.group(1)].append({"seed": int(match.group(2)), **run_files(folder, record)})
     for variant in runs:
         runs[variant].sort(key=lambda run: run["seed"])
     return dict(runs)
@@ -383,11 +390,7 @@ def calibration_table(runs: dict[str, list[dict]]) -> list[str]:
         "|---|---|" + "---|" * len(CALIBRATION),
     ]
     for variant in VARIANTS:
-        group = [
-            run["robustness"]["value_bias"]
-            for run in runs.get(variant, [])
-            if run["robustness"] is not None and "value_bias" in run["robustness"]
-        ]
+        group = [bias for run in runs.get(variant, []) if (bias := value_bias_of(run))]
         cells = [mean_std([float(bias[key]) for bias in group]) for key, _ in CALIBRATION]
         lines.append(f"| {variant} | {len(group)} | " + " | ".join(cells) + " |")
     return lines
@@ -470,15 +473,7 @@ def load_sweep(study: Path, runs: dict[str, list[dict]]) -> dict[float, list[dic
     for path in sorted((study / "sweep").glob("*/record.json")):
         record = json.loads(path.read_text())
         if record.get("finished") and record["config"]["loss"]["variant"] == "joint":
-            robustness = path.parent / "robustness.json"
-            by_eps[float(record["config"]["loss"]["eps"])].append(
-                {
-                    "record": record,
-                    "robustness": json.loads(robustness.read_text())
-                    if robustness.exists()
-                    else None,
-                }
-            )
+            by_eps[float(record["config"]["loss"]["eps"])].append(run_files(path.parent, record))
     for run in runs.get("joint", []):
         by_eps[float(run["record"]["config"]["loss"]["eps"])].append(run)
     return dict(sorted(by_eps.items()))
@@ -493,11 +488,7 @@ def sweep_values(runs: list[dict], metric: str) -> list[float]:
     if metric == "value_deviation_mean":
         return [v for v in (table2_value(run, metric) for run in runs) if v is not None]
     if metric == "value_bias_mean":
-        return [
-            float(run["robustness"]["value_bias"][metric])
-            for run in runs
-            if run["robustness"] is not None and "value_bias" in run["robustness"]
-        ]
+        return [float(bias[metric]) for run in runs if (bias := value_bias_of(run))]
     return [float(run["record"]["final"][metric]) for run in runs]
 
 

@@ -28,7 +28,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
 from cli import ArgumentParser  # noqa: E402
-from utils import VARIANTS, load_config, profiles  # noqa: E402
+from utils import VARIANTS, load_config, profiles, run_state, state_lines  # noqa: E402
 
 ARTIFACTS = ("record.json", "policy.pt", "critic.pt")
 
@@ -61,10 +61,7 @@ def grid_cells(variants: list[str], seeds: list[int]) -> list[tuple[str, int]]:
 def cell_state(variant: str, seed: int, work: Path, results: Path) -> str:
     """``done`` (a finished record in ``results``), ``partial`` (a checkpoint) or ``todo``."""
     name = cell_name(variant, seed)
-    record = results / name / "record.json"
-    if record.is_file() and json.loads(record.read_text()).get("finished"):
-        return "done"
-    return "partial" if (work / name / "checkpoint.pt").is_file() else "todo"
+    return run_state(results / name / "record.json", work / name / "checkpoint.pt")
 
 
 def publish(variant: str, seed: int, work: Path, results: Path) -> Path:
@@ -83,10 +80,7 @@ def publish(variant: str, seed: int, work: Path, results: Path) -> Path:
 
 def status_lines(cells: list[tuple[str, int]], work: Path, results: Path) -> list[str]:
     """One line per state: which cells are done, partial (resumable) and left."""
-    states: dict[str, list[str]] = {"done": [], "partial": [], "todo": []}
-    for variant, seed in cells:
-        states[cell_state(variant, seed, work, results)].append(cell_name(variant, seed))
-    return [f"{state} ({len(names)}): {' '.join(names) or '-'}" for state, names in states.items()]
+    return state_lines([(cell_name(*cell), cell_state(*cell, work, results)) for cell in cells])
 
 
 def run_grid(

@@ -24,7 +24,7 @@ import sweeps
 import yaml
 
 from cli import ArgumentParser
-from utils import load_config, run_name, write_json
+from utils import load_config, run_name, run_state, state_lines, write_json
 
 HERE = Path(__file__).parent
 POLL_SECONDS = 1.0
@@ -51,22 +51,14 @@ def grid_trials(sweep_config: dict, extra: list[str]) -> list[list[str]]:
     return [trial_overrides(run) + list(extra) for run in proposed]
 
 
-def trial_state(cfg: dict) -> str:
-    """``done`` (a finished record), ``partial`` (a checkpoint to resume) or ``todo``."""
-    run_dir = Path(cfg["output"]["dir"]) / run_name(cfg)
-    record = run_dir / "record.json"
-    if record.is_file() and json.loads(record.read_text()).get("finished"):
-        return "done"
-    return "partial" if (run_dir / "checkpoint.pt").is_file() else "todo"
-
-
 def status_lines(sweep_path: Path, extra: list[str]) -> list[str]:
-    """One line per state of a grid sweep's trials: their run names."""
-    states: dict[str, list[str]] = {"done": [], "partial": [], "todo": []}
+    """One line per state of a grid sweep's trials (done, partial, left): their run names."""
+    states = []
     for overrides in grid_trials(yaml.safe_load(sweep_path.read_text()), extra):
         cfg = load_config(overrides)
-        states[trial_state(cfg)].append(run_name(cfg))
-    return [f"{state} ({len(names)}): {' '.join(names) or '-'}" for state, names in states.items()]
+        run_dir = Path(cfg["output"]["dir"]) / run_name(cfg)
+        states.append((run_dir.name, run_state(run_dir / "record.json", run_dir / "checkpoint.pt")))
+    return state_lines(states)
 
 
 def trial_summary(

@@ -789,6 +789,22 @@ def write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+def run_state(record: Path, checkpoint: Path) -> str:
+    """``done`` (``record`` says finished), ``partial`` (a ``checkpoint`` to resume) or ``todo``."""
+    if record.is_file() and json.loads(record.read_text()).get("finished"):
+        return "done"
+    return "partial" if checkpoint.is_file() else "todo"
+
+
+def state_lines(states: list[tuple[str, str]]) -> list[str]:
+    """``done (n): names``, then ``partial`` and ``todo``, from ``(name, state)`` pairs."""
+    lines = []
+    for state in ("done", "partial", "todo"):
+        names = [name for name, s in states if s == state]
+        lines.append(f"{state} ({len(names)}): {' '.join(names) or '-'}")
+    return lines
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     """``torch.save`` atomically."""
     tmp = path.with_suffix(path.suffix + ".tmp")
