@@ -133,6 +133,7 @@ def train(cfg: dict) -> Path:
             env.memory.load_state_dict(state["memory"])
         torch.set_rng_state(state["rng"])
         print(f"resuming {run_dir} at {frames} frames")
+    record.rewind(frames)
     record.start_segment(frames)
     logger = make_logger(cfg, run_dir)
     baselines = {"random": RandomPolicy(eval_env.action_spec), "idm": IDMLaneKeeper().as_policy()}

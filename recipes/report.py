@@ -13,7 +13,9 @@ Statistics: per run, the closed-loop figure is the mean of its last 5 evaluation
 percentile bootstrap (10,000 resamples of the seeds of each variant, independently) of the
 statistic the claim is about: *held* when the 95% interval lies on the claimed side of its
 threshold, *not held* when it lies on the other side, *inconclusive* otherwise or when fewer than
-2 seeds of a variant exist.
+2 seeds of a variant exist. Beyond the paper: the critics' calibration (value bias), the eps
+sweep against its training eps, and Spearman's rank correlation of each run's crash rate with its
+speed, value bias and gradient norm (a bootstrap over runs).
 """
 
 from __future__ import annotations
@@ -558,6 +560,114 @@ def sweep_section(by_eps: dict[float, list[dict]], out: Path, page: Path) -> lis
     return [*lines, "", f"![eps sweep]({_relative(out, page)})", ""]
 
 
+CRASH_FACTORS = (
+    ("normal/mean_speed", "mean speed, normal traffic (m/s)"),
+    ("value_bias_mean", "value bias (Q - return earned)"),
+    ("grad_norm_mean", "gradient norm of Q in the features (Table II)"),
+)
+SWEEP_MARKERS = {0.02: "v", 0.05: "o", 0.1: "^"}  # training eps of a run (the grid's: 0.05)
+
+
+def run_factor(run: dict, metric: str) -> float:
+    """A run's ``normal/mean_speed`` (record), ``value_bias_mean`` or a Table II metric."""
+    if metric == "value_bias_mean":
+        return float(value_bias_of(run)[metric])
+    if "/" in metric:
+        return float(run["record"]["final"][metric])
+    return float(table2_value(run, metric))
+
+
+def average_ranks(values: np.ndarray) -> np.ndarray:
+    """Ranks (0-based) along the last axis, ties sharing their mean rank."""
+    ordered = np.sort(values, axis=-1)
+    ranks = np.empty_like(values, dtype=float)
+    for row in np.ndindex(values.shape[:-1]):
+        low = np.searchsorted(ordered[row], values[row], side="left")
+        high = np.searchsorted(ordered[row], values[row], side="right")
+        ranks[row] = (low + high - 1) / 2
+    return ranks
+
+
+def rank_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman's rho along the last axis (nan where one side is constant)."""
+    rx, ry = average_ranks(x), average_ranks(y)
+    rx, ry = rx - rx.mean(-1, keepdims=True), ry - ry.mean(-1, keepdims=True)
+    scale = np.sqrt((rx**2).sum(-1) * (ry**2).sum(-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (rx * ry).sum(-1) / scale
+
+
+def correlation_cell(x: list[float], y: list[float], rng: np.random.Generator) -> str:
+    """``rho [low, high]``: Spearman's rho and a percentile bootstrap over runs."""
+    x_arr, y_arr = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if len(x_arr) < 3:
+        return "-"
+    picks = rng.integers(0, len(x_arr), size=(RESAMPLES, len(x_arr)))
+    draws = rank_correlation(x_arr[picks], y_arr[picks])
+    low, high = np.nanpercentile(draws, [2.5, 97.5])
+    return f"{float(rank_correlation(x_arr, y_arr)):+.2f} [{low:+.2f}, {high:+.2f}]"
+
+
+def crash_section(runs: list[dict], out: Path, page: Path) -> list[str]:
+    """What normal-traffic crash rate goes with, over the measured runs of grid and sweep."""
+    import matplotlib.pyplot as plt
+
+    runs = [run for run in runs if value_bias_of(run) is not None]
+    if len(runs) < 3:
+        return []
+    side = [r for r in runs if r["record"]["config"]["loss"]["variant"] in ("critic", "joint")]
+    rng = np.random.default_rng(SEED)
+    lines = [
+        "## What goes with crashing (not in the paper)",
+        "",
+        "Spearman's rank correlation between a run's normal-traffic crash rate and three of its",
+        "figures, over the measured runs of the grid and the eps sweep, with a 95% bootstrap",
+        "interval over runs. The calibration account predicts that among critic-side runs",
+        "(critic and joint, any eps) crash rate rises with value bias; a critic that is flat in",
+        "the features (a small gradient norm) would predict that it falls as the gradient norm",
+        "grows.",
+        "",
+        f"| figure | all runs ({len(runs)}) | critic-side runs ({len(side)}) |",
+        "|---|---|---|",
+    ]
+    for metric, title in CRASH_FACTORS:
+        cells = [
+            correlation_cell(
+                [run_factor(run, metric) for run in group],
+                [closed_loop(run, "normal", "crash_rate") for run in group],
+                rng,
+            )
+            for group in (runs, side)
+        ]
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    fig, axes = plt.subplots(1, len(CRASH_FACTORS), figsize=(13, 4), sharey=True)
+    for ax, (metric, title) in zip(axes, CRASH_FACTORS, strict=True):
+        for run in runs:
+            loss = run["record"]["config"]["loss"]
+            ax.scatter(
+                run_factor(run, metric),
+                closed_loop(run, "normal", "crash_rate"),
+                color=COLORS[loss["variant"]],
+                marker=SWEEP_MARKERS.get(float(loss["eps"]), "s"),
+                alpha=0.8,
+            )
+        ax.set(xlabel=title)
+        ax.grid(alpha=0.3)
+    axes[0].set(ylabel="crash rate, normal traffic")
+    handles = [
+        plt.Line2D([], [], color=COLORS[v], marker="o", linestyle="", label=v) for v in VARIANTS
+    ] + [
+        plt.Line2D([], [], color="gray", marker=m, linestyle="", label=f"train eps {e:g}")
+        for e, m in SWEEP_MARKERS.items()
+    ]
+    axes[-1].legend(handles=handles, fontsize=8)
+    fig.suptitle("one point per run (mean of its last 5 evaluations; its critic's figures)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return [*lines, "", f"![crash factors]({_relative(out, page)})", ""]
+
+
 def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) -> str:
     """The Markdown page; writes the figures next to it."""
     figures.mkdir(parents=True, exist_ok=True)
@@ -620,7 +730,11 @@ def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) 
             f"![Fig. 3]({_relative(fig3_path, page)})",
             "",
         ]
-    lines += sweep_section(load_sweep(study, runs), figures / "study_eps_sweep.png", page)
+    by_eps = load_sweep(study, runs)
+    lines += sweep_section(by_eps, figures / "study_eps_sweep.png", page)
+    grid_and_sweep = [run for v in VARIANTS if v != "joint" for run in runs.get(v, [])]
+    grid_and_sweep += [run for group in by_eps.values() for run in group]
+    lines += crash_section(grid_and_sweep, figures / "study_crash_factors.png", page)
     lines += [
         "## The paper's claims",
         "",

@@ -834,6 +834,15 @@ class RunRecord:
         """Whether the run completed."""
         return bool(self.data["finished"])
 
+    def rewind(self, frames: int) -> None:
+        """Drop the evaluations logged after ``frames``: a restart replays them from its checkpoint.
+
+        A run killed between an evaluation and the next checkpoint (or before any checkpoint,
+        ``frames=0``) would otherwise log the same stretch twice.
+        """
+        self.data["history"] = [h for h in self.data["history"] if h["frames"] <= frames]
+        self.save()
+
     def start_segment(self, frames: int) -> None:
         """Note that a (re)start began at ``frames``."""
         self.data["segments"].append({"start_frames": frames, "started_at": time.time()})

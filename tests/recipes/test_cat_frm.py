@@ -218,8 +218,35 @@ def test_kill_and_resume_reaches_the_same_total(tmp_path):
     record = json.loads((run_dir / "record.json").read_text())
     assert record["finished"] and record["final"]["frames"] == 2400
     assert len(record["segments"]) == 2 and record["segments"][1]["start_frames"] > 0
+    assert [h["frames"] for h in record["history"]] == [1200, 2400]
     again = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert "already finished" in again.stdout
+
+
+def test_rewind_drops_the_evaluations_after_the_resume_point(utils, tmp_path):
+    record = utils.RunRecord(tmp_path / "record.json", {})
+    for frames in (320, 640, 960):
+        record.log(frames, {"eval/normal/crash_rate": frames / 1000})
+    record.rewind(640)
+    on_disk = json.loads((tmp_path / "record.json").read_text())
+    assert [h["frames"] for h in on_disk["history"]] == [320, 640]
+    record.rewind(0)
+    assert record.data["history"] == []
+
+
+def test_a_restart_without_checkpoint_does_not_keep_the_stale_history(recipe, tmp_path):
+    stale = {"frames": 320, "eval/normal/crash_rate": -1.0}
+    overrides = [*TINY, f"output.dir={tmp_path}", "output.checkpoint_interval_frames=640"]
+    run_dir = recipe.main(overrides)
+    record_path = run_dir / "record.json"
+    record = json.loads(record_path.read_text())
+    record.update(finished=False, history=[stale, *record["history"]])
+    record_path.write_text(json.dumps(record))
+    (run_dir / "checkpoint.pt").unlink()
+    recipe.main(overrides)
+    history = json.loads(record_path.read_text())["history"]
+    assert [h["frames"] for h in history] == [320, 640]
+    assert all(h["eval/normal/crash_rate"] >= 0 for h in history)
 
 
 def test_sweep_config_is_a_valid_wandb_sweep():

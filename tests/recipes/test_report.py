@@ -23,6 +23,7 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRA
             for mode in ("normal", "adversarial"):
                 final[f"{mode}/crash_rate"] = crash[variant] + wobble
                 final[f"{mode}/route_completion"] = rc[variant] + wobble
+                final[f"{mode}/mean_speed"] = 20.0 + wobble
             history = [
                 {
                     "frames": 1000 * (i + 1),
@@ -150,6 +151,7 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
         "study_fig3.png",
         "study_eps_sweep.png",
         "study_q_growth.png",
+        "study_crash_factors.png",
     }
     assert "| 0.1 | 0.02 | 3 (2) | 0.188 +- " in first  # sweep crash at 0.1: 0.09 + 0.1
     bias = f"{np.mean([10.0, 11.0]):.3f} +- {np.std([10.0, 11.0], ddof=1):.3f}"
@@ -157,3 +159,50 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
     assert row.endswith(f"| 1.000 +- 0.000 | {bias} |")  # the measured seeds 0-1 only
     assert "| 0.05 | 0.01 | 5 (5) | " in first  # the grid's joint runs, the paper's fixed step
     assert "](figures/study_fig2.png)" in first and "**held**" in first
+    # measured runs with a value bias: cat, critic, joint 5 each, sweep seeds 0-1 at 2 eps
+    assert "| figure | all runs (19) | critic-side runs (14) |" in first
+
+
+def test_rank_correlation_matches_spearmans_closed_form_with_ties(report):
+    # no ties: 1 - 6 sum d^2 / (n (n^2 - 1)) = 1 - 12 / 60
+    assert report.rank_correlation(np.array([1.0, 2, 3, 4]), np.array([1.0, 3, 2, 4])) == (
+        pytest.approx(0.8)
+    )
+    # x ties at its two lowest: ranks (0.5, 0.5, 2) against (0, 1, 2): 1.5 / sqrt(1.5 * 2)
+    batch = report.rank_correlation(
+        np.array([[1.0, 1, 2], [3.0, 2, 1]]), np.array([[1.0, 2, 3], [1.0, 2, 3]])
+    )
+    assert batch == pytest.approx([1.5 / np.sqrt(3.0), -1.0])
+
+
+def crash_runs(crash_of_bias):
+    runs = []
+    for i, variant in enumerate(["cat", "critic", "joint", "critic", "joint", "cat"]):
+        bias, speed = 10.0 * i, 20.0 + i
+        runs.append(
+            {
+                "record": {
+                    "config": {"loss": {"variant": variant, "eps": 0.05}},
+                    "final": {"normal/crash_rate": crash_of_bias(bias), "normal/mean_speed": speed},
+                },
+                "robustness": {
+                    "table2": {"grad_norm_mean": 1.0 + (i % 2)},
+                    "value_bias": {"value_bias_mean": bias},
+                },
+            }
+        )
+    runs.append({**runs[0], "robustness": None})  # not measured: left out
+    return runs
+
+
+@pytest.mark.parametrize(("sign", "rho"), [(1, "+1.00"), (-1, "-1.00")])
+def test_crash_section_correlates_crash_rate_with_each_figure(report, tmp_path, sign, rho):
+    lines = report.crash_section(
+        crash_runs(lambda bias: 0.5 + sign * bias / 100), tmp_path / "f.png", tmp_path / "p.md"
+    )
+    assert "| figure | all runs (6) | critic-side runs (4) |" in lines
+    bias_row = next(line for line in lines if line.startswith("| value bias"))
+    speed_row = next(line for line in lines if line.startswith("| mean speed"))
+    assert bias_row.count(f"| {rho} [{rho}, {rho}]") == 2  # a perfect ranking in every resample
+    assert speed_row.count(f"| {rho} [") == 2
+    assert (tmp_path / "f.png").exists()
