@@ -135,7 +135,13 @@ def run_sweep(
             finished.append(run)
     ordered = [summaries[i] for i in sorted(summaries)]
     name = sweep_config.get("name", sweep_path.stem)
-    out_dir = Path(load_config(list(extra))["output"]["dir"])
+    # beside the trials' runs (output.dir may be a sweep parameter), else in the default folder
+    trial_dirs = {Path(summary["record"]).parents[1] for summary in ordered}
+    out_dir = (
+        trial_dirs.pop()
+        if len(trial_dirs) == 1
+        else Path(load_config(list(extra))["output"]["dir"])
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / f"sweep_{name}.json", {"sweep": sweep_config, "trials": ordered})
     for summary in ordered:

@@ -316,12 +316,13 @@ def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path,
         "parameters": {"loss.eps": {"values": [0.0, 0.01, 0.02, 0.05]}},
     }
     path = tmp_path / "sweep.yaml"
-    path.write_text(yaml.safe_dump(sweep))
     out = tmp_path / "out"
     out.mkdir()
+    path.write_text(yaml.safe_dump(sweep))
     monkeypatch.setenv("PAIR_WAIT", "30")
     summaries = sweep_local.run_sweep(path, [f"output.dir={out}"], jobs=2)
     assert [s["exit_code"] for s in summaries] == [0, 0, 0, 0]
+    assert len(json.loads((out / "sweep_sweep.json").read_text())["trials"]) == 4
     assert sorted(s["overrides"][0] for s in summaries) == [
         f"loss.eps={eps}" for eps in (0.0, 0.01, 0.02, 0.05)
     ]
@@ -331,6 +332,13 @@ def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path,
     assert [s["exit_code"] for s in alone] == [3]  # one at a time: no partner
     with pytest.raises(ValueError, match="jobs"):
         sweep_local.run_sweep(path, [f"output.dir={out}"], jobs=0)
+    # output.dir as a sweep parameter: the summary still lands beside the trials' runs
+    other = tmp_path / "other"
+    other.mkdir()
+    sweep["parameters"]["output.dir"] = {"value": str(other)}
+    path.write_text(yaml.safe_dump(sweep))
+    sweep_local.run_sweep(path, [], max_trials=1, jobs=1)
+    assert len(json.loads((other / "sweep_sweep.json").read_text())["trials"]) == 1
 
 
 def test_local_sweep_status_sorts_trials_into_done_partial_and_todo(tmp_path, utils):
