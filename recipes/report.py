@@ -579,13 +579,9 @@ def run_factor(run: dict, metric: str) -> float:
 
 def average_ranks(values: np.ndarray) -> np.ndarray:
     """Ranks (0-based) along the last axis, ties sharing their mean rank."""
-    ordered = np.sort(values, axis=-1)
-    ranks = np.empty_like(values, dtype=float)
-    for row in np.ndindex(values.shape[:-1]):
-        low = np.searchsorted(ordered[row], values[row], side="left")
-        high = np.searchsorted(ordered[row], values[row], side="right")
-        ranks[row] = (low + high - 1) / 2
-    return ranks
+    below = (values[..., None, :] < values[..., :, None]).sum(-1)
+    at_most = (values[..., None, :] <= values[..., :, None]).sum(-1)
+    return (below + at_most - 1) / 2
 
 
 def rank_correlation(x: np.ndarray, y: np.ndarray) -> np.ndarray:

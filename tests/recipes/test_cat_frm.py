@@ -234,6 +234,7 @@ def test_rewind_drops_the_evaluations_after_the_resume_point(utils, tmp_path):
     assert record.data["history"] == []
 
 
+@pytest.mark.slow
 def test_a_restart_without_checkpoint_does_not_keep_the_stale_history(recipe, tmp_path):
     stale = {"frames": 320, "eval/normal/crash_rate": -1.0}
     overrides = [*TINY, f"output.dir={tmp_path}", "output.checkpoint_interval_frames=640"]
