@@ -8,7 +8,8 @@
 ``sweeps.next_run`` (the engine behind ``wandb sweep``) proposes the next point from the finished
 trials; each trial is ``recipes/cat_frm.py`` with the proposed ``key=value`` overrides plus the
 extra ones given here, in W&B offline mode unless ``WANDB_MODE`` says otherwise. A summary of
-every trial goes to ``<output.dir>/sweep_<name>.json``.
+every trial goes to ``<output.dir>/sweep_<name>.json``, beside the trials' runs (``output.dir``
+may be a sweep parameter, as in ``sweep_study_eps.yaml``).
 """
 
 from __future__ import annotations
