@@ -481,17 +481,22 @@ def load_sweep(study: Path, runs: dict[str, list[dict]]) -> dict[float, list[dic
     return dict(sorted(by_eps.items()))
 
 
-def sweep_values(runs: list[dict], metric: str) -> list[float]:
-    """One sweep metric over runs (measured runs only for the robustness metrics).
-
-    ``mode/metric`` comes from the record's final figures, ``value_deviation_mean`` from
-    Table II and ``value_bias_mean`` from the calibration of ``robustness.json``.
-    """
-    if metric == "value_deviation_mean":
-        return [v for v in (table2_value(run, metric) for run in runs) if v is not None]
+def run_factor(run: dict, metric: str) -> float:
+    """A run's ``mode/metric`` (record), ``value_bias_mean`` (calibration) or Table II metric."""
     if metric == "value_bias_mean":
-        return [float(bias[metric]) for run in runs if (bias := value_bias_of(run))]
-    return [float(run["record"]["final"][metric]) for run in runs]
+        return float(value_bias_of(run)[metric])
+    if "/" in metric:
+        return float(run["record"]["final"][metric])
+    return float(table2_value(run, metric))
+
+
+def sweep_values(runs: list[dict], metric: str) -> list[float]:
+    """One sweep metric (see :func:`run_factor`) over runs, measured ones only for the critic's."""
+    if metric == "value_bias_mean":
+        runs = [run for run in runs if value_bias_of(run) is not None]
+    elif "/" not in metric:
+        runs = [run for run in runs if run["robustness"] is not None]
+    return [run_factor(run, metric) for run in runs]
 
 
 def pgd_step(config: dict) -> float:
@@ -566,15 +571,6 @@ CRASH_FACTORS = (
     ("grad_norm_mean", "gradient norm of Q in the features (Table II)"),
 )
 SWEEP_MARKERS = {0.02: "v", 0.05: "o", 0.1: "^"}  # training eps of a run (the grid's: 0.05)
-
-
-def run_factor(run: dict, metric: str) -> float:
-    """A run's ``normal/mean_speed`` (record), ``value_bias_mean`` or a Table II metric."""
-    if metric == "value_bias_mean":
-        return float(value_bias_of(run)[metric])
-    if "/" in metric:
-        return float(run["record"]["final"][metric])
-    return float(table2_value(run, metric))
 
 
 def average_ranks(values: np.ndarray) -> np.ndarray:
