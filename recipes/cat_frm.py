@@ -30,7 +30,8 @@ from tqdm.auto import tqdm
 
 from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.batched import BatchedDrivingEnv
-from torchrl_frm.metrics import robustness_metrics
+from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
+from torchrl_frm.metrics import gradient_profile, robustness_metrics
 
 from utils import (
     CONFIG_DIR,
@@ -71,7 +72,8 @@ def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
 
     ``eval/*``: the online actor; TD3 also logs ``eval_target/*``, its target (Polyak-averaged)
     actor. The robustness metrics are measured on states the online actor visits in the test
-    scenes.
+    scenes; ``grad/<block>`` is the critic's mean ``|dQ/df|`` over each observation block there
+    (``grad/dead_features``: how many features are below 0.05).
     """
     scenarios = eval_scenarios(cfg)
     online = cat_evaluation(eval_env, actor, scenarios).summary()
@@ -84,10 +86,13 @@ def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
     steps = max(1, -(-cfg["eval"]["robustness_batch"] // width))
     with torch.no_grad():
         states = eval_env.rollout(steps, actor, break_when_any_done=False).reshape(-1)
-    robust = robustness_metrics(
-        loss, states[: cfg["eval"]["robustness_batch"]], eps=cfg["eval"]["robustness_eps"]
-    )
+    states = states[: cfg["eval"]["robustness_batch"]]
+    robust = robustness_metrics(loss, states, eps=cfg["eval"]["robustness_eps"])
     metrics.update({f"robust/{k}": v for k, v in robust.items() if isinstance(v, float)})
+    profile = gradient_profile(loss, states, OBSERVATION_LAYOUT)
+    metrics.update({f"grad/{name}": value for name, value in profile["blocks"].items()})
+    metrics["grad/dead_features"] = float(profile["dead_features"])
+    metrics["grad/l1_over_l2"] = profile["l1_over_l2"]
     return metrics
 
 

@@ -6,6 +6,8 @@ defaults:
   - _self_
   - profile: null           # a named profile of recipes/profile/ (profile=driver): over these
                             # defaults, under the command line
+  - robust: null            # a robust-FRM preset of recipes/robust/ (robust=critic_smooth_l2):
+                            # the loss settings of one variant beyond the paper, over the profile
   - override hydra/job_logging: none
   - override hydra/hydra_logging: none
 
@@ -31,6 +33,7 @@ hydra:                      # no dated Hydra folder: runs go to output.dir/outpu
 
 seed: 0
 profile: null               # the selected profile's name (set by the profile's file)
+robust: null                # the selected robust preset's name (set by the preset's file)
 threads: null               # torch CPU threads (null: torch's default); 1 for two runs side by side
 
 env:
@@ -82,7 +85,18 @@ loss:
                             # under the eps warm-up; from a zero start K sign steps move a feature
                             # at most K alpha, so with a fixed alpha every eps >= 0.03 trains alike
   num_steps: 3              # PGD steps K (paper: 3)
-  kappa: 1.0                # weight of the adversarial loss against the clean one
+  kappa: 1.0                # weight of the adversarial loss against the clean one (worst)
+  ball: linf                # linf (the paper) | l2: the perturbation's ball; eps is its radius
+  start: zero               # zero (the paper) | random: PGD's start (smooth objectives need random)
+  perturb_blocks: null      # null: every feature | a list of observation blocks FRM may perturb
+                            # (torchrl_frm.envs.observation.OBSERVATION_LAYOUT)
+  critic_objective: worst   # worst (the paper: TD loss at the worst features) | smooth: clean TD
+                            # loss + critic_beta * max (Q(f + d) - Q(f))^2
+  actor_objective: worst    # worst (the paper: -Q at the worst features) | smooth (SA-DDPG):
+                            # -Q(f, mu(f)) + actor_beta * max |mu(f + d) - mu(f)|^2
+  critic_beta: 1.0
+  actor_beta: 1.0
+  loss_function: smooth_l1  # the TD loss: smooth_l1 (TorchRL's default, Huber) | l2 (CAT's)
   eps_warmup_frames: 0      # ramp eps linearly from 0 over this many frames (0: off)
   policy_noise: 0.2         # TD3 target smoothing
   noise_clip: 0.5

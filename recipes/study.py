@@ -3,12 +3,15 @@
     python recipes/study.py                        # run what is left of the grid, two at a time
     python recipes/study.py --variants cat --seeds 0 1 --jobs 1
     python recipes/study.py --status               # what is done, running and left; no training
+    python recipes/study.py --variants critic_smooth_l2 cat_l2loss --seeds 0 1   # robust presets
 
 Each cell is an ordinary recipe run, ``python recipes/cat_frm.py profile=<profile>
 loss.variant=<v> seed=<k>`` (eps 0.05, PGD step 0.01, 3 steps: the recipe's defaults), trained in
 ``runs/study/<v>_seed<k>/`` (checkpoints stay there) and, once finished, copied to
 ``results/study/<v>_seed<k>/`` (``record.json``, ``policy.pt``, ``critic.pt``; never the
-checkpoint). A finished cell is skipped; an interrupted one resumes from its checkpoint (the recipe
+checkpoint). A variant is one of the paper's four (``loss.variant``) or a robust-FRM preset of
+``recipes/robust/`` (``robust=<name>``, the screening of variants beyond the paper); its name is
+the cell's. A finished cell is skipped; an interrupted one resumes from its checkpoint (the recipe
 does that when the same command is run again). ``--jobs 2`` runs two cells at once with one torch
 thread each (``benchmarks/parallel_runs.py`` measures whether that beats one two-thread run).
 """
@@ -28,7 +31,14 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
 from cli import ArgumentParser  # noqa: E402
-from utils import VARIANTS, load_config, profiles, run_state, state_lines  # noqa: E402
+from utils import (  # noqa: E402
+    VARIANTS,
+    load_config,
+    profiles,
+    robust_presets,
+    run_state,
+    state_lines,
+)
 
 ARTIFACTS = ("record.json", "policy.pt", "critic.pt")
 
@@ -44,7 +54,7 @@ def cell_overrides(
     """The recipe overrides of one cell (``threads``: torch threads, None for torch's default)."""
     return [
         f"profile={profile}",
-        f"loss.variant={variant}",
+        f"robust={variant}" if variant in robust_presets() else f"loss.variant={variant}",
         f"seed={seed}",
         *([] if threads is None else [f"threads={threads}"]),
         f"output.dir={work}",
@@ -133,9 +143,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--status", action="store_true", help="print the grid's state and stop")
     parser.add_argument("overrides", nargs="*", help="extra recipe overrides (key=value)")
     args = parser.parse_args(argv)
-    unknown = [v for v in args.variants if v not in VARIANTS]
+    known = [*VARIANTS, *robust_presets()]
+    unknown = [v for v in args.variants if v not in known]
     if unknown:
-        parser.error(f"--variants must be among {sorted(VARIANTS)}, got {unknown}")
+        parser.error(f"--variants must be among {known}, got {unknown}")
     if any(seed < 0 for seed in args.seeds):
         parser.error("--seeds must be >= 0")
     if args.profile not in profiles():

@@ -36,23 +36,52 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_frm import FRMSACLoss, FRMTD3Loss
 from torchrl_frm.envs import BACKENDS, OBS_DIM, TEST_IDS, adversarial_probability, make_driving_env
+from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.envs.rules import RewardConfig
 from torchrl_frm.envs.specs import ACTION_DIM
 
 CONFIG_DIR = Path(__file__).parent
-"""Hydra's config folder: ``config.yaml`` and the ``profile/`` config group."""
+"""Hydra's config folder: ``config.yaml`` and the ``profile/`` and ``robust/`` config groups."""
 VARIANTS = {"cat": "none", "actor": "actor", "critic": "critic", "joint": "both"}
 """Recipe variant -> ``frm_side`` of the FRM losses (``cat``: plain CAT, no FRM)."""
 ALGORITHMS = ("td3", "sac")
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 EVAL_POLICIES = ("online", "target")
+BALLS = ("linf", "l2")
+STARTS = ("zero", "random")
+OBJECTIVES = ("worst", "smooth")
+TD_LOSSES = ("smooth_l1", "l2", "l1")
+LATER_LOSS_KEYS = {
+    "ball": "linf",
+    "start": "zero",
+    "perturb_blocks": None,
+    "critic_objective": "worst",
+    "actor_objective": "worst",
+    "critic_beta": 1.0,
+    "actor_beta": 1.0,
+    "loss_function": "smooth_l1",
+}
+"""Loss keys added after the study's grid, with their defaults (the paper's behaviour, TorchRL's
+TD loss): a saved config without them means these values, and a config at these values hashes
+to the run name it had before they existed."""
+PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 # ------------------------------------------------------------------------------------- config
 def profiles(config_dir: Path | str = CONFIG_DIR) -> list[str]:
     """The named profiles: the options of the ``profile`` config group (``profile/<name>.yaml``)."""
-    return sorted(path.stem for path in (Path(config_dir) / "profile").glob("*.yaml"))
+    return group_options("profile", config_dir)
+
+
+def robust_presets(config_dir: Path | str = CONFIG_DIR) -> list[str]:
+    """The robust-FRM presets: the ``robust`` config group's options (``robust/<name>.yaml``)."""
+    return group_options("robust", config_dir)
+
+
+def group_options(group: str, config_dir: Path | str = CONFIG_DIR) -> list[str]:
+    """The options of a config group: the ``<group>/<name>.yaml`` files' names."""
+    return sorted(path.stem for path in (Path(config_dir) / group).glob("*.yaml"))
 
 
 def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) -> dict:
@@ -79,11 +108,12 @@ def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) 
         try:
             composed = compose(config_name="config", overrides=overrides)
         except MissingConfigException as error:
-            chosen = [o.partition("=")[2] for o in overrides if o.partition("=")[0] == "profile"]
-            if chosen and chosen[-1] not in profiles(config_dir):
-                raise ValueError(
-                    f"profile must be one of {profiles(config_dir)}, got {chosen[-1]!r}"
-                ) from None
+            for group in ("profile", "robust"):
+                chosen = [o.partition("=")[2] for o in overrides if o.partition("=")[0] == group]
+                options = group_options(group, config_dir)
+                if chosen and chosen[-1] not in options:
+                    message = f"{group} must be one of {options}, got {chosen[-1]!r}"
+                    raise ValueError(message) from None
             raise ValueError(_first_line(error)) from None
         except (HydraException, OmegaConfBaseException) as error:
             raise ValueError(_override_error(error)) from None
@@ -196,6 +226,38 @@ def validate_config(cfg: dict) -> None:
             "loss.num_steps must be an int >= 0",
         ),
         (_number(loss["kappa"]) and 0 <= loss["kappa"] <= 1, "loss.kappa must be in [0, 1]"),
+        (loss["ball"] in BALLS, f"loss.ball must be one of {BALLS}, got {loss['ball']!r}"),
+        (loss["start"] in STARTS, f"loss.start must be one of {STARTS}, got {loss['start']!r}"),
+        (
+            loss["critic_objective"] in OBJECTIVES and loss["actor_objective"] in OBJECTIVES,
+            f"loss.critic_objective and loss.actor_objective must be in {OBJECTIVES}",
+        ),
+        (
+            "smooth" not in (loss["critic_objective"], loss["actor_objective"])
+            or loss["start"] == "random",
+            "a smooth objective needs loss.start=random (its gradient vanishes at a zero start)",
+        ),
+        (
+            _number(loss["critic_beta"])
+            and _number(loss["actor_beta"])
+            and loss["critic_beta"] >= 0
+            and loss["actor_beta"] >= 0,
+            "loss.critic_beta and loss.actor_beta must be numbers >= 0",
+        ),
+        (
+            loss["loss_function"] in TD_LOSSES,
+            f"loss.loss_function must be one of {TD_LOSSES}, got {loss['loss_function']!r}",
+        ),
+        (
+            loss["perturb_blocks"] is None
+            or (
+                isinstance(loss["perturb_blocks"], list)
+                and len(loss["perturb_blocks"]) > 0
+                and set(loss["perturb_blocks"]) <= set(OBSERVATION_LAYOUT)
+            ),
+            f"loss.perturb_blocks must be null or a non-empty list of {list(OBSERVATION_LAYOUT)}, "
+            f"got {loss['perturb_blocks']!r}",
+        ),
         (loss["eps_warmup_frames"] >= 0, "loss.eps_warmup_frames must be >= 0"),
         (
             isinstance(env["num_envs"], int) and env["num_envs"] >= 1,
@@ -295,6 +357,11 @@ def run_name(cfg: dict) -> str:
         return str(cfg["output"]["name"])
     relevant = copy.deepcopy(cfg)
     relevant["output"].pop("name")
+    if relevant.get("robust") is None:
+        relevant.pop("robust", None)
+    for key, default in LATER_LOSS_KEYS.items():
+        if relevant["loss"].get(key, default) == default:
+            relevant["loss"].pop(key, None)
     digest = hashlib.sha1(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:8]
     loss = cfg["loss"]
     return f"{loss['algorithm']}_{loss['variant']}_eps{loss['eps']}_seed{cfg['seed']}_{digest}"
@@ -398,13 +465,21 @@ def make_loss(
     cfg: dict, actor: TensorDictModule, qvalue: TensorDictModule, env: EnvBase, device: torch.device
 ):
     """The variant's FRM loss and its target updater (``cat``: FRM off, equal to TorchRL's loss)."""
-    loss_cfg = cfg["loss"]
+    loss_cfg = {**LATER_LOSS_KEYS, **cfg["loss"]}
     frm = {
         "frm_side": VARIANTS[loss_cfg["variant"]],
         "eps": float(loss_cfg["eps"]),
         "step_size": step_size_at(cfg, float(loss_cfg["eps"])),
         "num_steps": int(loss_cfg["num_steps"]),
         "kappa": float(loss_cfg["kappa"]),
+        "norm": loss_cfg["ball"],
+        "start": loss_cfg["start"],
+        "feature_mask": feature_mask(loss_cfg["perturb_blocks"]),
+        "critic_objective": loss_cfg["critic_objective"],
+        "actor_objective": loss_cfg["actor_objective"],
+        "critic_beta": float(loss_cfg["critic_beta"]),
+        "actor_beta": float(loss_cfg["actor_beta"]),
+        "loss_function": loss_cfg["loss_function"],
     }
     if loss_cfg["algorithm"] == "td3":
         loss = FRMTD3Loss(
@@ -420,6 +495,16 @@ def make_loss(
         loss = FRMSACLoss(actor, qvalue, num_qvalue_nets=2, **frm)
     loss.make_value_estimator(gamma=cfg["optim"]["gamma"])
     return loss.to(device), SoftUpdate(loss, tau=cfg["optim"]["tau"])
+
+
+def feature_mask(blocks: list[str] | None) -> Tensor | None:
+    """The observation features of ``blocks`` (names of ``OBSERVATION_LAYOUT``) as a mask."""
+    if blocks is None:
+        return None
+    mask = torch.zeros(OBS_DIM, dtype=torch.bool)
+    for name in blocks:
+        mask[OBSERVATION_LAYOUT[name]] = True
+    return mask
 
 
 def make_optimizers(cfg: dict, loss) -> dict[str, torch.optim.Optimizer]:

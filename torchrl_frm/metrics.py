@@ -15,6 +15,8 @@ the head TD3's actor maximises); every ``delta`` is the attack's worst case in
   same). TD3 is deterministic: its distribution is the Gaussian exploration policy
   ``N(mu(f), sigma^2 I)``, so the KL is ``|mu(f) - mu(f + delta)|^2 / (2 sigma^2)``.
 - gradient norm (eq. 15): ``|grad_f Q(f, a)|_2`` at the clean features. Reported: mean.
+- gradient profile: the mean ``|dQ/df_j|`` of each feature ``j`` over the states (and per block of
+  a layout): which features the critic reads, and which it has stopped reading.
 - action deviation (eq. 16): ``|mu(f + delta) - mu(f)|_2`` with ``mu`` the deterministic action
   (SAC: the tanh of the Normal's mean) and ``delta`` from ``attack``: ``"action"`` maximises
   ``|mu(f + delta) - mu(f)|^2`` (eq. 16), ``"critic"`` minimises ``Q(f + delta, mu(f + delta))``
@@ -26,7 +28,7 @@ loop (overestimation, and whether Q tracks the mean or the median of its TD targ
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from typing import Literal
 
@@ -186,13 +188,56 @@ def policy_divergence(probe: PolicyProbe, batch: TensorDictBase, config: PGDConf
         return kl(features + delta)
 
 
-def gradient_norm(probe: PolicyProbe, batch: TensorDictBase) -> Tensor:
-    """Per-state ``|grad_f Q(f, a)|_2`` at the clean features (eq. 15), shape ``[*batch]``."""
+def input_gradient(probe: PolicyProbe, batch: TensorDictBase) -> Tensor:
+    """Per-state ``grad_f Q(f, a)`` at the clean features, shape ``[*batch, feature_dim]``."""
     features = probe.features(batch).requires_grad_(True)
     with torch.enable_grad():
         q = probe.qvalue(batch, features, batch.get(probe.action_key))
         (grad,) = torch.autograd.grad(q.sum(), features)
-    return grad.norm(dim=-1)
+    return grad
+
+
+def gradient_norm(probe: PolicyProbe, batch: TensorDictBase) -> Tensor:
+    """Per-state ``|grad_f Q(f, a)|_2`` at the clean features (eq. 15), shape ``[*batch]``."""
+    return input_gradient(probe, batch).norm(dim=-1)
+
+
+def gradient_profile(
+    loss: LossModule,
+    batch: TensorDictBase,
+    layout: Mapping[str, slice] | None = None,
+    dead_below: float = 0.05,
+    **probe_kwargs,
+) -> dict:
+    """Which features the critic reads: mean ``|dQ/df_j|`` per feature over the states.
+
+    Args:
+        loss: the trained loss module (TD3 or SAC, plain or FRM).
+        batch: states with the actions taken in them, ``batch_size=[N]``.
+        layout: optional ``{block name: slice of the feature vector}`` (the driving env's
+            ``OBSERVATION_LAYOUT``): adds each block's mean over its features.
+        dead_below: a feature whose mean ``|dQ/df_j|`` is below this counts as dead (Q units per
+            feature unit; the features of the driving env are in [0, 1]).
+        **probe_kwargs: :class:`PolicyProbe` keyword arguments (``qvalue_head``, ...).
+
+    Returns:
+        ``per_feature`` (list of ``feature_dim`` floats), ``blocks`` (``{name: float}``, empty
+        without a layout), ``dead_features`` (int), ``l1_over_l2`` (mean over states of
+        ``|grad|_1 / |grad|_2``: how many features the gradient spreads over, 1 to
+        ``sqrt(feature_dim)``) and ``num_states``.
+    """
+    _check_batch(batch)
+    grad = input_gradient(PolicyProbe(loss, **probe_kwargs), batch).flatten(0, -2)
+    per_feature = grad.abs().mean(0)
+    blocks = {} if layout is None else {n: per_feature[s].mean().item() for n, s in layout.items()}
+    ratio = grad.abs().sum(-1) / grad.norm(dim=-1).clamp_min(1e-12)
+    return {
+        "per_feature": per_feature.tolist(),
+        "blocks": blocks,
+        "dead_features": int((per_feature < dead_below).sum()),
+        "l1_over_l2": ratio.mean().item(),
+        "num_states": grad.shape[0],
+    }
 
 
 def action_deviation(

@@ -2,7 +2,8 @@
 
 Every perturbation in the package (the FRM losses, the TensorDict transform, the robustness
 metrics and the closed-loop attacks) calls :func:`feature_pgd`. It is pure torch: it knows nothing
-of TorchRL, networks or keys, only an objective of a feature tensor and an l_inf ball around it.
+of TorchRL, networks or keys, only an objective of a feature tensor and a ball around it: the
+paper's l_inf ball or an l2 ball, optionally restricted to a subset of the features (a mask).
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ from torch import Tensor
 
 StepRule = Literal["sign", "gradient"]
 Start = Literal["zero", "random"]
+Norm = Literal["linf", "l2"]
 
 _STEP_RULES = ("sign", "gradient")
 _STARTS = ("zero", "random")
+_NORMS = ("linf", "l2")
 
 
 class PGDResult(NamedTuple):
@@ -32,6 +35,9 @@ class PGDResult(NamedTuple):
             With ``start="zero"`` it is the clean objective, obtained at no extra cost.
         objective_at_end: the objective at ``features + delta`` when ``restarts > 0`` (it is
             needed to pick the best restart), else ``None``.
+
+    ``|delta|_inf <= eps`` reads ``|delta|_2 <= eps`` for ``norm="l2"``; masked-out features of
+    ``delta`` are exactly zero.
     """
 
     delta: Tensor
@@ -46,12 +52,13 @@ def check_pgd_args(
     step_rule: str = "sign",
     start: str = "zero",
     restarts: int = 0,
+    norm: str = "linf",
 ) -> None:
     """Raise ``ValueError`` unless the PGD settings are valid.
 
     Valid means: ``eps`` finite and ``>= 0``, ``step_size`` finite and ``> 0``, ``num_steps`` and
-    ``restarts`` non-negative integers, ``step_rule`` in ``{"sign", "gradient"}`` and ``start`` in
-    ``{"zero", "random"}``.
+    ``restarts`` non-negative integers, ``step_rule`` in ``{"sign", "gradient"}``, ``start`` in
+    ``{"zero", "random"}`` and ``norm`` in ``{"linf", "l2"}``.
     """
     for name, value in (("eps", eps), ("step_size", step_size)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -69,6 +76,8 @@ def check_pgd_args(
         raise ValueError(f"step_rule must be one of {_STEP_RULES}, got {step_rule!r}.")
     if start not in _STARTS:
         raise ValueError(f"start must be one of {_STARTS}, got {start!r}.")
+    if norm not in _NORMS:
+        raise ValueError(f"norm must be one of {_NORMS}, got {norm!r}.")
 
 
 def _check_features(features: Tensor, check_finite: bool) -> None:
@@ -82,11 +91,65 @@ def _check_features(features: Tensor, check_finite: bool) -> None:
         raise ValueError("features contain NaN or infinite values.")
 
 
-def _random_start(features: Tensor, eps: float, generator: torch.Generator | None) -> Tensor:
-    noise = torch.rand(
-        features.shape, generator=generator, device=features.device, dtype=features.dtype
-    )
-    return (2.0 * noise - 1.0) * eps
+def check_feature_mask(mask: Tensor | None, features: Tensor) -> Tensor | None:
+    """``mask`` as a float tensor on ``features``' device (1: perturbable, 0: fixed), or None.
+
+    Raises ``ValueError`` unless ``mask`` is a boolean tensor of shape ``[feature_dim]`` that
+    keeps at least one feature.
+    """
+    if mask is None:
+        return None
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be a boolean tensor, got {mask!r}.")
+    if mask.shape != features.shape[-1:]:
+        raise ValueError(
+            f"mask must have shape [feature_dim] = {tuple(features.shape[-1:])}, "
+            f"got {tuple(mask.shape)}."
+        )
+    if not bool(mask.any()):
+        raise ValueError("mask keeps no feature: nothing could be perturbed.")
+    return mask.to(device=features.device, dtype=features.dtype)
+
+
+def _l2_norm(x: Tensor) -> Tensor:
+    return x.norm(dim=-1, keepdim=True)
+
+
+def _project(delta: Tensor, eps: float, norm: str) -> Tensor:
+    if norm == "linf":
+        return delta.clamp_(-eps, eps)
+    return delta * (eps / _l2_norm(delta).clamp_min(eps))
+
+
+def _random_start(
+    features: Tensor,
+    eps: float,
+    norm: str,
+    mask: Tensor | None,
+    generator: torch.Generator | None,
+) -> Tensor:
+    """Uniform in the (masked) l_inf ball; for l2 a uniform direction at radius ``eps U^(1/d)``."""
+    shape, kwargs = features.shape, {"device": features.device, "dtype": features.dtype}
+    if norm == "linf":
+        start = (2.0 * torch.rand(shape, generator=generator, **kwargs) - 1.0) * eps
+        return start if mask is None else start * mask
+    direction = torch.randn(shape, generator=generator, **kwargs)
+    if mask is not None:
+        direction = direction * mask
+    dim = shape[-1] if mask is None else mask.sum()
+    radius = eps * torch.rand((*shape[:-1], 1), generator=generator, **kwargs) ** (1.0 / dim)
+    return direction / _l2_norm(direction).clamp_min(1e-12) * radius
+
+
+def _direction(grad: Tensor, step_rule: str, norm: str, mask: Tensor | None) -> Tensor:
+    """The ascent step direction: the ball's steepest ascent (``sign``) or the raw gradient."""
+    if mask is not None:
+        grad = grad * mask
+    if step_rule == "gradient":
+        return grad
+    if norm == "linf":
+        return grad.sign()
+    return grad / _l2_norm(grad).clamp_min(1e-12)
 
 
 def _single_run(
@@ -97,6 +160,8 @@ def _single_run(
     step_size: float,
     num_steps: int,
     step_rule: str,
+    norm: str,
+    mask: Tensor | None,
 ) -> tuple[Tensor, Tensor | None]:
     objective_at_start = None
     for step in range(num_steps):
@@ -105,8 +170,8 @@ def _single_run(
         if step == 0:
             objective_at_start = value.detach()
         (grad,) = torch.autograd.grad(value.sum(), delta)
-        direction = grad.sign() if step_rule == "sign" else grad
-        delta = (delta.detach() + step_size * direction).clamp_(-eps, eps)
+        direction = _direction(grad, step_rule, norm, mask)
+        delta = _project(delta.detach() + step_size * direction, eps, norm)
     return delta.detach(), objective_at_start
 
 
@@ -120,16 +185,22 @@ def feature_pgd(
     step_rule: StepRule = "sign",
     start: Start = "zero",
     restarts: int = 0,
+    norm: Norm = "linf",
+    mask: Tensor | None = None,
     generator: torch.Generator | None = None,
     check_finite: bool = True,
 ) -> PGDResult:
-    """Approximately maximise ``objective(features + delta)`` over ``|delta|_inf <= eps``.
+    """Approximately maximise ``objective(features + delta)`` over ``|delta| <= eps``.
 
     Projected gradient ascent (the paper's eq. 5): ``delta <- clip(delta + step_size * d, -eps,
     eps)`` for ``num_steps`` steps, with ``d = sign(grad)`` (``step_rule="sign"``, standard
-    l_inf PGD) or ``d = grad`` (``step_rule="gradient"``, eq. 5 literally). Samples are
-    independent: the gradient of ``objective(...).sum()`` is taken, so a per-sample objective
-    gives each sample its own ascent direction.
+    l_inf PGD) or ``d = grad`` (``step_rule="gradient"``, eq. 5 literally). With ``norm="l2"``
+    the ball is ``|delta|_2 <= eps``, ``"sign"`` steps along ``grad / |grad|_2`` (the l2 ball's
+    steepest ascent, as sign is l_inf's) and the projection rescales ``delta`` onto the ball.
+    With ``mask``, only the features where it is ``True`` move (gradient, start and steps are
+    masked; the l2 ball is the masked subspace's). Samples are independent: the gradient of
+    ``objective(...).sum()`` is taken, so a per-sample objective gives each sample its own
+    ascent direction (and, for l2, its own normalisation over the last dimension).
 
     Only the gradient with respect to ``delta`` is asked of autograd: parameters never receive
     ``.grad``, and no graph outlives the call. Works under ``torch.no_grad()`` and on any device.
@@ -138,13 +209,15 @@ def feature_pgd(
         objective: maps a feature tensor of the shape of ``features`` to either a scalar or
             per-sample values of shape ``features.shape[:-1]``. Larger is "worse" (it is maximised).
         features: the clean features, any float dtype, shape ``[*batch, feature_dim]``.
-        eps: l_inf radius, in the units of the features. ``eps == 0`` returns zeros at once.
+        eps: the ball's radius (l_inf or l2), in feature units. ``eps == 0`` returns zeros at once.
         step_size: PGD step size (the paper's alpha; 0.01 in the paper).
         num_steps: number of ascent steps K (3 in the paper).
         step_rule: ``"sign"`` (default) or ``"gradient"``.
         start: ``"zero"`` (the paper: ``delta_0 = 0``) or ``"random"`` (uniform in the ball).
         restarts: extra runs from random starts; the per-sample best run is kept. Needs a
             per-sample objective.
+        norm: ``"linf"`` (default, the paper) or ``"l2"``.
+        mask: optional boolean tensor ``[feature_dim]``: the features that may be perturbed.
         generator: optional random generator for the random starts.
         check_finite: raise on NaN or infinite features. The check reads a value back to the
             host (a device sync); the FRM losses turn it off inside a training step, where a
@@ -154,11 +227,12 @@ def feature_pgd(
         A :class:`PGDResult` ``(delta, objective_at_start, objective_at_end)``.
 
     Raises:
-        ValueError: on invalid settings, non-float or non-finite features, or a restart request
-            with an objective that is not per-sample.
+        ValueError: on invalid settings, non-float or non-finite features, a bad mask, or a
+            restart request with an objective that is not per-sample.
     """
-    check_pgd_args(eps, step_size, num_steps, step_rule, start, restarts)
+    check_pgd_args(eps, step_size, num_steps, step_rule, start, restarts, norm)
     _check_features(features, check_finite)
+    mask = check_feature_mask(mask, features)
     features = features.detach()
     if eps == 0:
         return PGDResult(torch.zeros_like(features), None, None)
@@ -167,10 +241,10 @@ def feature_pgd(
         first_start = (
             torch.zeros_like(features)
             if start == "zero"
-            else _random_start(features, eps, generator)
+            else _random_start(features, eps, norm, mask, generator)
         )
         delta, objective_at_start = _single_run(
-            objective, features, first_start, eps, step_size, num_steps, step_rule
+            objective, features, first_start, eps, step_size, num_steps, step_rule, norm, mask
         )
     if restarts == 0:
         return PGDResult(delta, objective_at_start, None)
@@ -188,11 +262,13 @@ def feature_pgd(
             candidate, _ = _single_run(
                 objective,
                 features,
-                _random_start(features, eps, generator),
+                _random_start(features, eps, norm, mask, generator),
                 eps,
                 step_size,
                 num_steps,
                 step_rule,
+                norm,
+                mask,
             )
         with torch.no_grad():
             value = objective(features + candidate)
@@ -216,21 +292,30 @@ class PGDConfig:
     step_rule: StepRule = "sign"
     start: Start = "zero"
     restarts: int = 0
+    norm: Norm = "linf"
 
     def __post_init__(self) -> None:
         check_pgd_args(
-            self.eps, self.step_size, self.num_steps, self.step_rule, self.start, self.restarts
+            self.eps,
+            self.step_size,
+            self.num_steps,
+            self.step_rule,
+            self.start,
+            self.restarts,
+            self.norm,
         )
 
     @classmethod
-    def evaluation(cls, eps: float = 0.05, num_steps: int = 20, restarts: int = 2) -> PGDConfig:
+    def evaluation(
+        cls, eps: float = 0.05, num_steps: int = 20, restarts: int = 2, norm: Norm = "linf"
+    ) -> PGDConfig:
         """A strong attack for evaluation: step ``eps / 4``, random start, ``restarts`` restarts.
 
         Random starts matter: objectives minimised at ``delta = 0`` (a KL, an action deviation)
         have a zero gradient there, so a zero start never moves.
         """
         step = eps / 4 if eps > 0 else 1.0
-        return cls(eps, step, num_steps, "sign", "random", restarts)
+        return cls(eps, step, num_steps, "sign", "random", restarts, norm)
 
     def run(
         self,
@@ -238,8 +323,14 @@ class PGDConfig:
         features: Tensor,
         generator: torch.Generator | None = None,
         check_finite: bool = True,
+        mask: Tensor | None = None,
     ) -> PGDResult:
-        """Run :func:`feature_pgd` with these settings."""
+        """Run :func:`feature_pgd` with these settings (``mask``: the perturbable features)."""
         return feature_pgd(
-            objective, features, generator=generator, check_finite=check_finite, **asdict(self)
+            objective,
+            features,
+            generator=generator,
+            check_finite=check_finite,
+            mask=mask,
+            **asdict(self),
         )

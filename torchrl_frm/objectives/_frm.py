@@ -1,4 +1,8 @@
-"""What FRMTD3Loss and FRMSACLoss share: settings, the feature entry, the encoder, diagnostics."""
+"""What FRMTD3Loss and FRMSACLoss share: settings, feature entry, encoder, objectives, diagnostics.
+
+Beside the paper's worst-case objectives: the ``smooth`` critic and actor objectives, the l2 ball
+and a feature mask.
+"""
 
 from __future__ import annotations
 
@@ -13,10 +17,30 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.utils import _cache_values, distance_loss
 
-from torchrl_frm.pgd import PGDConfig, PGDResult, Start, StepRule
+from torchrl_frm.pgd import Norm, PGDConfig, PGDResult, Start, StepRule
 
 FRMSide = Literal["none", "actor", "critic", "both"]
+Objective = Literal["worst", "smooth"]
 _SIDES = ("none", "actor", "critic", "both")
+_OBJECTIVES = ("worst", "smooth")
+
+
+def _check_weight(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise ValueError(f"{name} must be a number >= 0, got {value!r}.")
+    if value == float("inf"):
+        raise ValueError(f"{name} must be finite, got {value}.")
+    return float(value)
+
+
+def _check_mask(mask: Tensor | None) -> Tensor | None:
+    if mask is None:
+        return None
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool or mask.ndim != 1:
+        raise ValueError(f"feature_mask must be a 1-d boolean tensor, got {mask!r}.")
+    if not bool(mask.any()):
+        raise ValueError("feature_mask keeps no feature: FRM could perturb nothing.")
+    return mask
 
 
 class RNGSnapshot:
@@ -55,8 +79,11 @@ def _infer_feature_key(
 class FRMMixin:
     """FRM settings and helpers mixed into a TorchRL actor-critic loss.
 
-    Owns: the side(s) FRM acts on, the training :class:`~torchrl_frm.pgd.PGDConfig`, the mixing
-    weight ``kappa``, the schedulable ``eps``, the optional encoder, and the diagnostics.
+    Owns: the side(s) FRM acts on, the training :class:`~torchrl_frm.pgd.PGDConfig` (ball and
+    feature mask included), each side's objective and its weight (``kappa`` for ``worst``,
+    ``critic_beta`` / ``actor_beta`` for ``smooth``), the schedulable ``eps``, the optional
+    encoder, and the diagnostics. A subclass provides ``_qvalues(td, feature, params)``,
+    ``_mean_action(td, feature, params)`` and ``_frozen_qvalue_params``.
     """
 
     encoder_network: TensorDictModule | None
@@ -75,14 +102,42 @@ class FRMMixin:
         kappa: float,
         encoder: TensorDictModule | None,
         feature_key: NestedKey | None,
+        norm: Norm = "linf",
+        feature_mask: Tensor | None = None,
+        critic_objective: Objective = "worst",
+        actor_objective: Objective = "worst",
+        critic_beta: float = 1.0,
+        actor_beta: float = 1.0,
     ) -> None:
         if frm_side not in _SIDES:
             raise ValueError(f"frm_side must be one of {_SIDES}, got {frm_side!r}.")
         if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 <= kappa <= 1:
             raise ValueError(f"kappa must be a number in [0, 1], got {kappa!r}.")
+        for name, objective in (("critic", critic_objective), ("actor", actor_objective)):
+            if objective not in _OBJECTIVES:
+                raise ValueError(
+                    f"{name}_objective must be one of {_OBJECTIVES}, got {objective!r}."
+                )
+        smooth = critic_objective == "smooth" or actor_objective == "smooth"
+        if smooth and start == "zero":
+            raise ValueError(
+                "a smooth objective needs start='random': its gradient vanishes at delta = 0, "
+                "so PGD from a zero start never moves."
+            )
+        if kappa < 1 and critic_objective == actor_objective == "smooth":
+            raise ValueError(
+                "kappa weighs the worst-case objectives and both sides are smooth; set "
+                "critic_beta / actor_beta instead."
+            )
         self.frm_side = frm_side
         self.kappa = float(kappa)
-        self.pgd_config = PGDConfig(eps, step_size, num_steps, step_rule, start)
+        self.critic_objective = critic_objective
+        self.actor_objective = actor_objective
+        self.critic_beta = _check_weight("critic_beta", critic_beta)
+        self.actor_beta = _check_weight("actor_beta", actor_beta)
+        self.pgd_config = PGDConfig(eps, step_size, num_steps, step_rule, start, norm=norm)
+        self.feature_mask: Tensor | None
+        self.register_buffer("feature_mask", _check_mask(feature_mask), persistent=False)
         self._start_generators: dict[torch.device, torch.Generator] = {}
 
         if encoder is not None:
@@ -111,7 +166,7 @@ class FRMMixin:
 
     @property
     def eps(self) -> float:
-        """The l_inf radius of the training perturbation; assign a float to schedule it."""
+        """The radius of the training perturbation's ball; assign a float to schedule it."""
         return self.pgd_config.eps
 
     @eps.setter
@@ -202,7 +257,76 @@ class FRMMixin:
                 generator = torch.Generator(features.device)
                 generator.manual_seed(int(torch.randint(2**62, ())))
                 self._start_generators[features.device] = generator
-        return self.pgd_config.run(objective, features, generator=generator, check_finite=False)
+        return self.pgd_config.run(
+            objective, features, generator=generator, check_finite=False, mask=self.feature_mask
+        )
+
+    def _diagnostics(
+        self, side: str, gap: Tensor, result: PGDResult, tensordict: TensorDictBase
+    ) -> dict[str, Tensor]:
+        reduction = "none" if self.reduction == "none" else "mean"
+        return {
+            f"frm_gap_{side}": gap.detach(),
+            f"frm_delta_linf_{side}": self._reduce_loss(
+                result.delta.abs().amax(-1), tensordict=tensordict, reduction=reduction
+            ),
+        }
+
+    def _smooth_critic_loss(
+        self,
+        tensordict: TensorDictBase,
+        base: TensorDictBase,
+        target_value: Tensor,
+        weights: Tensor | None,
+    ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        """``L_TD(Q(f), y) + critic_beta * max_delta mean_i (Q_i(f + delta) - Q_i(f))^2``.
+
+        The TRADES / SA-DDPG split: the TD loss is the clean one, and the penalty is invariant to
+        a constant shift of Q, so it pulls Q towards no target. PGD (frozen critic, random start)
+        maximises the per-sample penalty; its gradient then flows through both Q terms. Returns
+        ``(loss, clean Q [heads, *batch], diagnostics)``.
+        """
+        features = base.get(self.tensor_keys.feature)
+        clean_q = self._qvalues(base, features, self.qvalue_network_params)
+        loss_td = self._reduce_loss(
+            self._td_loss(clean_q, target_value), tensordict=tensordict, weights=weights
+        )
+        anchor, frozen = clean_q.detach(), self._frozen_qvalue_params
+
+        def objective(feature: Tensor) -> Tensor:
+            return (self._qvalues(base, feature, frozen) - anchor).pow(2).mean(0)
+
+        result = self._run_pgd(objective, features)
+        adv_q = self._qvalues(base, features + result.delta, self.qvalue_network_params)
+        penalty = self._reduce_loss(
+            (adv_q - clean_q).pow(2).mean(0), tensordict=tensordict, weights=weights
+        )
+        gap = self.critic_beta * penalty
+        return loss_td + gap, clean_q, self._diagnostics("qvalue", gap, result, tensordict)
+
+    def _smooth_actor_penalty(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
+        """``actor_beta * max_delta |mu(f + delta) - mu(f)|_2^2`` (SA-DDPG's regulariser).
+
+        ``mu`` is the deterministic action; PGD runs on the frozen actor from a random start, then
+        the gradient flows through both actions. Returns ``(penalty, diagnostics)``.
+        """
+        base = tensordict.select(*self.actor_network.in_keys, strict=False)
+        features = base.get(self.tensor_keys.feature)
+        frozen = self._cached_detach_actor_network_params
+        anchor = self._mean_action(base, features, frozen).detach()
+
+        def objective(feature: Tensor) -> Tensor:
+            return (self._mean_action(base, feature, frozen) - anchor).pow(2).sum(-1)
+
+        result = self._run_pgd(objective, features)
+        params = self.actor_network_params
+        clean = self._mean_action(base, features, params)
+        adversarial = self._mean_action(base, features + result.delta, params)
+        weights = self._maybe_get_priority_weight(tensordict)
+        penalty = self.actor_beta * self._reduce_loss(
+            (adversarial - clean).pow(2).sum(-1), tensordict=tensordict, weights=weights
+        )
+        return penalty, self._diagnostics("actor", penalty, result, tensordict)
 
     def _mix_with_clean(
         self,
@@ -232,11 +356,4 @@ class FRMMixin:
             weights = self._maybe_get_priority_weight(tensordict)
             loss_clean = self._reduce_loss(clean, tensordict=tensordict, weights=weights)
             loss = loss_adv
-        reduction = "none" if self.reduction == "none" else "mean"
-        diagnostics = {
-            f"frm_gap_{side}": (loss_adv - loss_clean).detach(),
-            f"frm_delta_linf_{side}": self._reduce_loss(
-                result.delta.abs().amax(-1), tensordict=tensordict, reduction=reduction
-            ),
-        }
-        return loss, diagnostics
+        return loss, self._diagnostics(side, loss_adv - loss_clean, result, tensordict)

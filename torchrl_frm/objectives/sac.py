@@ -12,8 +12,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 from torchrl.objectives.sac import compute_rsample_log_prob
 
-from torchrl_frm.objectives._frm import FRMMixin, FRMSide, RNGSnapshot
-from torchrl_frm.pgd import Start, StepRule
+from torchrl_frm.objectives._frm import FRMMixin, FRMSide, Objective, RNGSnapshot
+from torchrl_frm.pgd import Norm, Start, StepRule
 
 
 class FRMSACLoss(FRMMixin, SACLoss):
@@ -29,8 +29,13 @@ class FRMSACLoss(FRMMixin, SACLoss):
     global RNG is rewound before each draw, so the final loss uses that same noise and the RNG
     ends where one SACLoss call leaves it). The actor loss is then taken at ``f + delta``.
 
-    Feature entry, encoder rule, FRM keyword arguments and diagnostics are those of
-    :class:`~torchrl_frm.FRMTD3Loss`; every other keyword goes to
+    ``critic_objective="smooth"`` regresses the clean Q onto the soft target and adds
+    ``critic_beta * max_delta mean_i (Q_i(f + delta) - Q_i(f))^2``; ``actor_objective="smooth"``
+    keeps SAC's clean actor loss and adds ``actor_beta * max_delta |mu(f + delta) - mu(f)|_2^2``
+    with ``mu`` the deterministic action (the tanh of the Normal's mean, at the action bounds).
+
+    Feature entry, encoder rule, FRM keyword arguments (ball, mask, objectives) and diagnostics
+    are those of :class:`~torchrl_frm.FRMTD3Loss`; every other keyword goes to
     :class:`~torchrl.objectives.SACLoss`. With ``frm_side="none"`` or ``eps=0`` every output
     equals SACLoss's exactly.
     """
@@ -61,6 +66,12 @@ class FRMSACLoss(FRMMixin, SACLoss):
         kappa: float = 1.0,
         encoder: TensorDictModule | None = None,
         feature_key: NestedKey | None = None,
+        norm: Norm = "linf",
+        feature_mask: Tensor | None = None,
+        critic_objective: Objective = "worst",
+        actor_objective: Objective = "worst",
+        critic_beta: float = 1.0,
+        actor_beta: float = 1.0,
         **kwargs,
     ) -> None:
         if kwargs.get("value_network") is not None:
@@ -78,8 +89,27 @@ class FRMSACLoss(FRMMixin, SACLoss):
             kappa=kappa,
             encoder=encoder,
             feature_key=feature_key,
+            norm=norm,
+            feature_mask=feature_mask,
+            critic_objective=critic_objective,
+            actor_objective=actor_objective,
+            critic_beta=critic_beta,
+            actor_beta=actor_beta,
         )
         self._frm_diagnostics: dict[str, Tensor] = {}
+
+    @property
+    def _frozen_qvalue_params(self) -> TensorDictParams:
+        return self._cached_detached_qvalue_params
+
+    def _mean_action(self, tensordict: TensorDictBase, feature: Tensor, params) -> Tensor:
+        """The deterministic action (the mode of the TanhNormal) with ``params``."""
+        td = self._with_feature(tensordict, feature)
+        with (
+            params.to_module(self.actor_network, preserve_module_state=False),
+            set_exploration_type(ExplorationType.DETERMINISTIC),
+        ):
+            return self.actor_network.get_dist(td).deterministic_sample
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -106,6 +136,12 @@ class FRMSACLoss(FRMMixin, SACLoss):
         weights = self._maybe_get_priority_weight(tensordict)
         target_value = self._compute_target_v2(tensordict)
         base = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        if self.critic_objective == "smooth":
+            loss, qvalues, diagnostics = self._smooth_critic_loss(
+                tensordict, base, target_value, weights
+            )
+            self._frm_diagnostics.update(diagnostics)
+            return loss, {"td_error": (qvalues - target_value).abs().detach().max(0)[0]}
         features = base.get(self.tensor_keys.feature)
         frozen = self._cached_detached_qvalue_params
 
@@ -161,6 +197,11 @@ class FRMSACLoss(FRMMixin, SACLoss):
         tensordict = self._encoded(tensordict, train_encoder=False)
         if not self._side_active("actor"):
             return super().actor_loss(tensordict)
+        if self.actor_objective == "smooth":
+            loss, metadata = super().actor_loss(tensordict)
+            penalty, diagnostics = self._smooth_actor_penalty(tensordict)
+            self._frm_diagnostics.update(diagnostics)
+            return loss + penalty, metadata
         keys = {*self.actor_network.in_keys, *self.qvalue_network.in_keys}
         keys.discard(self.tensor_keys.action)
         base = tensordict.select(*keys, strict=False)

@@ -12,8 +12,8 @@ from torch import Tensor
 from torchrl.envs.utils import step_mdp
 from torchrl.objectives import TD3Loss
 
-from torchrl_frm.objectives._frm import FRMMixin, FRMSide
-from torchrl_frm.pgd import Start, StepRule
+from torchrl_frm.objectives._frm import FRMMixin, FRMSide, Objective
+from torchrl_frm.pgd import Norm, Start, StepRule
 
 
 class FRMTD3Loss(FRMMixin, TD3Loss):
@@ -48,14 +48,30 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         step_rule: ``"sign"`` (l_inf PGD, default) or ``"gradient"`` (eq. 5 literally).
         start: ``"zero"`` (the paper) or ``"random"``.
         kappa: weight of the adversarial loss, ``kappa * L_adv + (1 - kappa) * L_clean``
-            (1.0: the paper, adversarial loss only).
+            (1.0: the paper, adversarial loss only), for the ``worst`` objectives.
         encoder: optional learned encoder whose output is the feature.
         feature_key: the feature entry, when it cannot be inferred.
-        **kwargs: every other :class:`~torchrl.objectives.TD3Loss` keyword argument.
+        norm: the ball, ``"linf"`` (the paper) or ``"l2"`` (normalised-gradient steps, l2
+            projection); ``eps`` is its radius.
+        feature_mask: optional boolean tensor ``[feature_dim]``: the features FRM may perturb
+            (the others stay clean); ``None``: all.
+        critic_objective: ``"worst"`` (the paper: the TD loss at the worst ``f + delta``) or
+            ``"smooth"``: ``L_TD(Q(f), y) + critic_beta * max_delta mean_i (Q_i(f + delta) -
+            Q_i(f))^2`` (TRADES / SA-DDPG style; a constant shift of Q leaves the penalty
+            unchanged). Needs ``start="random"``.
+        actor_objective: ``"worst"`` (the paper: ``-Q_0`` at the worst ``f + delta``) or
+            ``"smooth"`` (SA-DDPG): ``-Q_0(f, mu(f)) + actor_beta * max_delta |mu(f + delta) -
+            mu(f)|_2^2``, the critic read at clean features. Needs ``start="random"``.
+        critic_beta: weight of the smooth critic penalty (1.0).
+        actor_beta: weight of the smooth actor penalty (1.0).
+        **kwargs: every other :class:`~torchrl.objectives.TD3Loss` keyword argument, e.g.
+            ``loss_function`` (TorchRL's default ``"smooth_l1"``, Huber; ``"l2"`` is CAT's and
+            Fujimoto's).
 
     With ``frm_side="none"`` or ``eps=0`` every output equals TD3Loss's exactly. Otherwise the
-    output also holds, per active side (``actor`` / ``qvalue``), ``frm_gap_<side>`` (adversarial
-    minus clean loss) and ``frm_delta_linf_<side>`` (mean l_inf norm of delta).
+    output also holds, per active side (``actor`` / ``qvalue``), ``frm_gap_<side>`` (the loss
+    minus the clean loss: adversarial minus clean for ``worst``, the weighted penalty for
+    ``smooth``) and ``frm_delta_linf_<side>`` (mean l_inf norm of delta).
     """
 
     @dataclass
@@ -84,6 +100,12 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         kappa: float = 1.0,
         encoder: TensorDictModule | None = None,
         feature_key: NestedKey | None = None,
+        norm: Norm = "linf",
+        feature_mask: Tensor | None = None,
+        critic_objective: Objective = "worst",
+        actor_objective: Objective = "worst",
+        critic_beta: float = 1.0,
+        actor_beta: float = 1.0,
         **kwargs,
     ) -> None:
         super().__init__(actor_network, qvalue_network, **kwargs)
@@ -99,7 +121,23 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
             kappa=kappa,
             encoder=encoder,
             feature_key=feature_key,
+            norm=norm,
+            feature_mask=feature_mask,
+            critic_objective=critic_objective,
+            actor_objective=actor_objective,
+            critic_beta=critic_beta,
+            actor_beta=actor_beta,
         )
+
+    @property
+    def _frozen_qvalue_params(self) -> TensorDictParams:
+        return self._cached_detach_qvalue_network_params
+
+    def _mean_action(self, tensordict: TensorDictBase, feature: Tensor, params) -> Tensor:
+        """The actor's action ``mu(feature)`` with ``params``, ``[*batch, action_dim]``."""
+        td = self._with_feature(tensordict, feature)
+        with params.to_module(self.actor_network, preserve_module_state=False):
+            return self.actor_network(td).get(self.tensor_keys.action)
 
     def _frozen_actor_loss(self, tensordict: TensorDictBase, feature: Tensor) -> Tensor:
         """Per-sample ``-Q_0(f, pi(f))`` with every parameter frozen (the PGD objective)."""
@@ -119,6 +157,11 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         tensordict = self._encoded(tensordict, train_encoder=False)
         if not self._side_active("actor"):
             return super().actor_loss(tensordict)
+        if self.actor_objective == "smooth":
+            loss, metadata = super().actor_loss(tensordict)
+            penalty, diagnostics = self._smooth_actor_penalty(tensordict)
+            metadata.update(diagnostics)
+            return loss + penalty, metadata
         keys = {*self.actor_network.in_keys, *self.qvalue_network.in_keys}
         keys.discard(self.tensor_keys.action)
         base = tensordict.select(*keys, strict=False)
@@ -196,6 +239,13 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         tensordict = tensordict.clone(False)
         target_value, next_target_qvalue = self._td_target(tensordict)
         base = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        if self.critic_objective == "smooth":
+            loss, qvalues, diagnostics = self._smooth_critic_loss(
+                tensordict, base, target_value, weights
+            )
+            return loss, self._critic_metadata(
+                qvalues, target_value, next_target_qvalue, diagnostics
+            )
         features = base.get(self.tensor_keys.feature)
         frozen = self._cached_detach_qvalue_network_params
 
@@ -217,11 +267,17 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
         loss, diagnostics = self._mix_with_clean(
             "qvalue", loss_adv, clean_loss, result, objective, features, tensordict
         )
-        metadata = {
+        return loss, self._critic_metadata(qvalues, target_value, next_target_qvalue, diagnostics)
+
+    @staticmethod
+    def _critic_metadata(
+        qvalues: Tensor, target_value: Tensor, next_target_qvalue: Tensor, diagnostics: dict
+    ) -> dict:
+        """TD3Loss.value_loss's metadata for the Q values the loss regressed."""
+        return {
             "td_error": (qvalues - target_value).pow(2),
             "next_state_value": next_target_qvalue,
             "pred_value": qvalues.detach(),
             "target_value": target_value,
             **diagnostics,
         }
-        return loss, metadata
