@@ -10,7 +10,11 @@ visits in the 100 test scenes, with the actions it took there). Fig. 3a: mean ac
 under the critic-targeted attack at eps in ``--curve-eps``; Fig. 3b: crash rate and route
 completion in closed loop, one episode per test scene in normal traffic, with every observation
 attacked the same way. Value bias: the critic against the discounted returns its policy earns in
-those episodes (:func:`torchrl_frm.metrics.value_bias`).
+those episodes (:func:`torchrl_frm.metrics.value_bias`). On the shared states also: the critic's
+gradient profile (mean ``|dQ/df|`` per feature and per observation block, dead features), its
+calibration against the most that can still be earned from each state (``min(Q1, Q2)`` minus
+``progress x route left + arrival + one step's overshoot``), and, for a run that perturbs only some
+blocks (``loss.perturb_blocks``), Table II with the attack restricted to those blocks.
 Writes ``<run>/robustness.json``; a run measured before is skipped (``--force`` measures it again),
 or given only the sections its file lacks.
 """
@@ -24,19 +28,26 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_frm.envs import TEST_IDS, make_driving_env
+from torchrl_frm.envs.adversary import SAMPLE_PERIOD
 from torchrl_frm.envs.evaluation import MAX_EPISODE_STEPS
+from torchrl_frm.envs.observation import OBSERVATION_LAYOUT, ROUTE_SCALE
+from torchrl_frm.envs.traffic import MAX_SPEED
 from torchrl_frm.metrics import (
+    PolicyProbe,
     action_deviation_curve,
     closed_loop_attack_curve,
+    gradient_profile,
     robustness_metrics,
     value_bias,
 )
 
 from cli import ArgumentParser
-from utils import make_loss, make_networks, write_json
+from utils import feature_mask, make_loss, make_networks, write_json
 
 DEFAULT_STATES = Path(__file__).resolve().parents[1] / "results" / "study" / "states.pt"
 CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
+ROUTE_LEFT = OBSERVATION_LAYOUT["navigation"].start + 2
+"""The observation entry ``route left / ROUTE_SCALE`` (docs/driving.md)."""
 
 
 def test_scene_env(cfg: dict):
@@ -94,6 +105,57 @@ def measure_value_bias(cfg: dict, loss) -> dict:
     )
 
 
+def achievable_bound(cfg: dict, observation: torch.Tensor) -> torch.Tensor:
+    """``[N]``: the most return an episode can still earn from each state, undiscounted.
+
+    Progress pays ``reward.progress`` per metre of the route left, arrival ``reward.arrival``
+    once, and the last decision step can overshoot the route's end by at most ``MAX_SPEED x
+    SAMPLE_PERIOD`` metres (20 m); every other term is <= 0, and discounting only lowers it.
+    """
+    reward = cfg["env"]["reward"]
+    route_left = observation[..., ROUTE_LEFT] * ROUTE_SCALE
+    overshoot = MAX_SPEED * SAMPLE_PERIOD
+    return reward["progress"] * (route_left + overshoot) + max(reward["arrival"], 0.0)
+
+
+def calibration(cfg: dict, loss, states: TensorDict) -> dict:
+    """``min(Q1, Q2)`` of the buffer actions against :func:`achievable_bound` on ``states``."""
+    heads = [PolicyProbe(loss, qvalue_head=i) for i in range(loss.num_qvalue_nets)]
+    with torch.no_grad():
+        features = heads[0].features(states)
+        action = states.get(heads[0].action_key)
+        q = torch.stack([h.qvalue(states, features, action) for h in heads]).min(0).values
+    excess = q - achievable_bound(cfg, states["observation"])
+    return {
+        "q_min_mean": q.mean().item(),
+        "above_bound_fraction": (excess > 0).float().mean().item(),
+        "excess_mean": excess.mean().item(),
+        "excess_when_above_mean": excess[excess > 0].mean().item() if (excess > 0).any() else 0.0,
+    }
+
+
+def extra_sections(cfg: dict, loss, states: TensorDict, eps: float) -> dict:
+    """The gradient profile, the calibration and (masked runs) Table II on the perturbed blocks."""
+    profile = gradient_profile(loss, states, OBSERVATION_LAYOUT)
+    sections = {"gradient_profile": profile, "calibration": calibration(cfg, loss, states)}
+    blocks = cfg["loss"].get("perturb_blocks")
+    if blocks is not None:
+        table = robustness_metrics(loss, states, eps=eps, mask=feature_mask(blocks))
+        sections["table2_perturbable"] = {
+            "blocks": list(blocks),
+            **{k: v for k, v in table.items() if isinstance(v, float)},
+        }
+    return sections
+
+
+def wanted_sections(cfg: dict) -> set[str]:
+    """The sections of ``robustness.json`` that a run of ``cfg`` should have."""
+    wanted = {"table2", "value_bias", "gradient_profile", "calibration"}
+    if cfg["loss"].get("perturb_blocks") is not None:
+        wanted.add("table2_perturbable")
+    return wanted
+
+
 def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float]) -> dict:
     """Table II at ``eps``, the Fig. 3 curves and the value bias of one saved run."""
     cfg, _, loss, env = load_run(run_dir)
@@ -119,6 +181,7 @@ def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float
             for row in closed
         ],
         "value_bias": measure_value_bias(cfg, loss),
+        **extra_sections(cfg, loss, states, eps),
     }
 
 
@@ -157,14 +220,21 @@ def main(argv: list[str] | None = None) -> None:
         out = run / "robustness.json"
         if out.exists() and not args.force:
             measured = json.loads(out.read_text())
-            if "value_bias" in measured:
+            cfg = json.loads((run / "record.json").read_text())["config"]
+            missing = wanted_sections(cfg) - set(measured)
+            if not missing:
                 print(f"measured before: {out}")
                 continue
-            torch.manual_seed(0)
-            cfg, _, loss, _ = load_run(run)
-            write_json(out, {**measured, "value_bias": measure_value_bias(cfg, loss)})
-            print(f"added value_bias to {out}")
-            continue
+            if "table2" not in missing:
+                torch.manual_seed(0)
+                cfg, _, loss, _ = load_run(run)
+                if "value_bias" in missing:
+                    measured["value_bias"] = measure_value_bias(cfg, loss)
+                torch.manual_seed(0)
+                measured.update(extra_sections(cfg, loss, states, args.eps))
+                write_json(out, measured)
+                print(f"added {sorted(missing)} to {out}")
+                continue
         torch.manual_seed(0)
         write_json(out, measure(run, states, args.eps, list(args.curve_eps)))
         print(f"wrote {out}")

@@ -47,6 +47,17 @@ CALIBRATION = (
     ("td_residual_mean", "TD residual mean"),
     ("td_residual_median", "TD residual median"),
 )
+BLOCKS = (
+    "ego",
+    "navigation",
+    "side_detector",
+    "lane_detector",
+    "lidar",
+    "nearest_vehicles",
+    "road_position",
+)  # torchrl_frm.envs.observation.OBSERVATION_LAYOUT, in order
+ROUTE_LEFT = 8  # the observation entry route left / 400 m (measure.ROUTE_LEFT)
+ROBUST_DIR = Path(__file__).resolve().parent / "robust"
 RESAMPLES = 10_000
 MARGIN = 0.04  # the paper's "within about +-0.04 of CAT", in crash rate and RC
 SEED = 0
@@ -67,12 +78,12 @@ def value_bias_of(run: dict) -> dict | None:
     return (run["robustness"] or {}).get("value_bias")
 
 
-def load_study(study: Path) -> dict[str, list[dict]]:
+def load_study(study: Path, variants: tuple[str, ...] = VARIANTS) -> dict[str, list[dict]]:
     """``variant -> [run]`` with each run's ``record`` and (if measured) ``robustness``."""
     runs: dict[str, list[dict]] = defaultdict(list)
     for folder in sorted(study.glob("*_seed*")):
         match = re.fullmatch(r"(\w+?)_seed(\d+)", folder.name)
-        if not match or match.group(1) not in VARIANTS:
+        if not match or match.group(1) not in variants:
             continue
         record_path = folder / "record.json"
         if not record_path.is_file():
@@ -660,8 +671,285 @@ def crash_section(runs: list[dict], out: Path, page: Path) -> list[str]:
     return [*lines, "", f"![crash factors]({_relative(out, page)})", ""]
 
 
-def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) -> str:
-    """The Markdown page; writes the figures next to it."""
+def profile_of(run: dict) -> dict | None:
+    """The run's ``gradient_profile`` and ``calibration`` sections merged, or None."""
+    robustness = run["robustness"] or {}
+    if "gradient_profile" not in robustness or "calibration" not in robustness:
+        return None
+    return {**robustness["gradient_profile"], **robustness["calibration"]}
+
+
+PROFILE_COLUMNS = (
+    ("route left", lambda p: p["per_feature"][ROUTE_LEFT]),
+    ("dead features", lambda p: p["dead_features"]),
+    *((block, lambda p, b=block: p["blocks"][b]) for block in BLOCKS),
+    ("Q above bound", lambda p: p["above_bound_fraction"]),
+    ("Q - bound", lambda p: p["excess_mean"]),
+)
+
+
+def gradient_section(groups: dict[str, list[dict]], out: Path, page: Path) -> list[str]:
+    """Per variant: mean |dQ/df| per observation block, dead features, Q against the bound."""
+    import matplotlib.pyplot as plt
+
+    profiles = {
+        name: [p for p in (profile_of(run) for run in group) if p is not None]
+        for name, group in groups.items()
+    }
+    profiles = {name: group for name, group in profiles.items() if group}
+    if not profiles:
+        return []
+    header = " | ".join(name for name, _ in PROFILE_COLUMNS)
+    lines = [
+        f"| variant | runs | {header} |",
+        "|---|---|" + "---|" * len(PROFILE_COLUMNS),
+    ]
+    for name, group in profiles.items():
+        cells = [f"{np.mean([column(p) for p in group]):.3g}" for _, column in PROFILE_COLUMNS]
+        lines.append(f"| {name} | {len(group)} | " + " | ".join(cells) + " |")
+    fig, ax = plt.subplots(figsize=(11, 4))
+    width = 0.8 / len(profiles)
+    for i, (name, group) in enumerate(profiles.items()):
+        values = np.array([[p["blocks"][b] for b in BLOCKS] for p in group])
+        xs = np.arange(len(BLOCKS)) + (i - (len(profiles) - 1) / 2) * width
+        color = COLORS.get(name, f"C{4 + i}")
+        ax.bar(xs, values.mean(0), width, yerr=values.std(0), label=name, capsize=2, color=color)
+    ax.set_xticks(np.arange(len(BLOCKS)), BLOCKS, fontsize=8)
+    ax.set(yscale="log", ylabel="mean |dQ/df| (head 0)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7, ncol=2)
+    fig.suptitle("the critic's gradient profile on the shared states; bars: mean +- std over runs")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return [*lines, "", f"![gradient profile]({_relative(out, page)})", ""]
+
+
+def robust_presets(folder: Path = ROBUST_DIR) -> tuple[str, ...]:
+    """The robust-FRM presets (``recipes/robust/<name>.yaml``), the variants beyond the paper."""
+    return tuple(sorted(path.stem for path in folder.glob("*.yaml")))
+
+
+def describe(config: dict) -> str:
+    """A run's FRM settings in a few words, from its saved config."""
+    loss = config["loss"]
+    side = {"cat": "no FRM", "actor": "actor side", "critic": "critic side", "joint": "both sides"}
+    parts = [side[loss["variant"]]]
+    if loss["variant"] != "cat":
+        objectives = []
+        if loss["variant"] in ("critic", "joint"):
+            objective = loss.get("critic_objective", "worst")
+            beta = f" beta {loss.get('critic_beta', 1.0):g}" if objective == "smooth" else ""
+            objectives.append(f"critic {objective}{beta}")
+        if loss["variant"] in ("actor", "joint"):
+            objective = loss.get("actor_objective", "worst")
+            beta = f" beta {loss.get('actor_beta', 1.0):g}" if objective == "smooth" else ""
+            objectives.append(f"actor {objective}{beta}")
+        parts.append(", ".join(objectives))
+        parts.append(
+            f"{loss.get('ball', 'linf')} {float(loss['eps']):g}, step {pgd_step(config):g}"
+        )
+        blocks = loss.get("perturb_blocks")
+        parts.append("all features" if blocks is None else "perception blocks only")
+    parts.append(f"TD loss {loss.get('loss_function', 'smooth_l1')}")
+    return "; ".join(parts)
+
+
+SLACK = {  # how far inside its target a criterion is (> 0: met), from resampled means
+    "ratio": lambda m, bound: bound - m["v"] / m["cat"],  # v / cat <= bound
+    "above": lambda m, bound: bound - (m["v"] - m["cat"]),  # v - cat <= bound
+    "below": lambda m, bound: bound - (m["cat"] - m["v"]),  # cat - v <= bound
+}
+TARGETS = (
+    ("value deviation <= cat / 3", "value_deviation_mean", "ratio", 1 / 3),
+    ("crash normal <= cat + 0.04", "normal/crash_rate", "above", MARGIN),
+    ("crash adversarial <= cat + 0.04", "adversarial/crash_rate", "above", MARGIN),
+    ("RC normal >= cat - 0.02", "normal/route_completion", "below", 0.02),
+    ("|value bias| <= 2", "value_bias_mean", "absolute", 2.0),
+)
+
+
+def target_verdicts(group: list[dict], cat: list[dict], rng: np.random.Generator) -> list[str]:
+    """The robust-critic target, criterion by criterion, with the page's bootstrap rule.
+
+    Each criterion's statistic (the variant's mean over seeds, or its difference or ratio to
+    cat's) is resampled over seeds; *held* when its 95% interval lies inside the target, *not
+    held* when it lies outside, *inconclusive* otherwise or with fewer than 2 seeds.
+    """
+    verdicts = []
+    for _, metric, kind, bound in TARGETS:
+        mine = sweep_values(group, metric)
+        if kind == "absolute":
+            if len(mine) < 2:
+                verdicts.append("inconclusive")
+                continue
+            low, high = interval(bootstrap({"v": mine}, lambda m: m["v"], rng))
+            verdicts.append(
+                "held"
+                if -bound <= low and high <= bound
+                else "not held"
+                if high < -bound or low > bound
+                else "inconclusive"
+            )
+            continue
+        samples = {"v": mine, "cat": sweep_values(cat, metric)}
+        if not enough(samples):
+            verdicts.append("inconclusive")
+            continue
+        slack = SLACK[kind]
+        low, high = interval(bootstrap(samples, lambda m, b=bound, f=slack: f(m, b), rng))
+        verdicts.append(verdict_above(low, high, 0.0))
+    return verdicts
+
+
+BEYOND_COLUMNS = (
+    ("crash normal", "normal/crash_rate"),
+    ("crash adversarial", "adversarial/crash_rate"),
+    ("RC normal", "normal/route_completion"),
+    ("RC adversarial", "adversarial/route_completion"),
+    ("value deviation", "value_deviation_mean"),
+    ("policy KL", "policy_kl_mean"),
+    ("gradient norm", "grad_norm_mean"),
+    ("value bias", "value_bias_mean"),
+)
+
+
+def beyond_section(
+    runs: dict[str, list[dict]], beyond: dict[str, list[dict]], out: Path, page: Path
+) -> list[str]:
+    """Variants beyond the paper (the robust presets) against the study's cat and critic."""
+    if not beyond:
+        return []
+    rng = np.random.default_rng(SEED)
+    groups = {"cat": runs.get("cat", []), "critic": runs.get("critic", []), **beyond}
+    header = " | ".join(title for title, _ in BEYOND_COLUMNS)
+    lines = [
+        "## Beyond the paper: robust critics",
+        "",
+        "Variants of `recipes/robust/` (`python recipes/study.py --variants <preset>`), each on",
+        "the driver profile at its full budget, measured by `measure.py` like the grid, against",
+        "the study's cat and critic cells. Closed loop as Table I; value deviation, policy KL and",
+        "gradient norm as Table II (attack on every feature); value bias as the calibration",
+        "table. Means +- sample std over seeds.",
+        "",
+        "| variant | settings | seeds |",
+        "|---|---|---|",
+    ]
+    for name, group in groups.items():
+        if group:
+            lines.append(f"| {name} | {describe(group[0]['record']['config'])} | {len(group)} |")
+    lines += ["", f"| variant | {header} |", "|---|" + "---|" * len(BEYOND_COLUMNS)]
+    for name, group in groups.items():
+        cells = [mean_std(sweep_values(group, metric)) for _, metric in BEYOND_COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    masked = {
+        name: [
+            r["robustness"]["table2_perturbable"]
+            for r in group
+            if r["robustness"] and "table2_perturbable" in r["robustness"]
+        ]
+        for name, group in beyond.items()
+    }
+    masked = {name: rows for name, rows in masked.items() if rows}
+    if masked:
+        lines += [
+            "",
+            "Table II with the attack restricted to the blocks the variant perturbs in training:",
+            "",
+            "| variant | runs | value deviation | q95 | policy KL |",
+            "|---|---|---|---|---|",
+        ]
+        for name, rows in masked.items():
+            cells = [
+                mean_std([row[m] for row in rows])
+                for m in ("value_deviation_mean", "value_deviation_q95", "policy_kl_mean")
+            ]
+            lines.append(f"| {name} | {len(rows)} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "The target for a recommended variant (mean over seeds, 100 test scenes), each criterion",
+        "with the page's bootstrap rule against cat:",
+        "",
+        "| variant | " + " | ".join(title for title, *_ in TARGETS) + " | met |",
+        "|---|" + "---|" * (len(TARGETS) + 1),
+    ]
+    met = {}
+    for name, group in beyond.items():
+        verdicts = target_verdicts(group, runs.get("cat", []), rng)
+        met[name] = sum(v == "held" for v in verdicts)
+        lines.append(f"| {name} | " + " | ".join(verdicts) + f" | {met[name]} of {len(TARGETS)} |")
+    winners = [name for name, count in met.items() if count == len(TARGETS)]
+    best = max(met, key=lambda name: (met[name], len(beyond[name]), name))
+    lines += [
+        "",
+        "Recommendation: "
+        + (
+            f"{', '.join(winners)} meets every criterion."
+            if winners
+            else f"no variant meets the target yet; closest: {best} ({met[best]} of "
+            f"{len(TARGETS)} criteria held, {len(beyond[best])} seeds)."
+        ),
+        "",
+        "The gradient profile of the new critics:",
+        "",
+        *gradient_section(groups, out, page),
+    ]
+    return lines
+
+
+def overestimation_section(runs: dict[str, list[dict]], out: Path, page: Path) -> list[str]:
+    """Why the critic side overestimates: the gradient profile and the achievable bound."""
+    table = gradient_section({v: runs.get(v, []) for v in VARIANTS}, out, page)
+    if not table:
+        return []
+    return [
+        "## Why the critic side overestimates (not in the paper)",
+        "",
+        "On the shared states, each critic's mean |dQ/df| (head 0, at the states' actions) per",
+        "observation block, on route left (the feature that sets the horizon: metres of route",
+        "left / 400), and the count of dead features (mean |dQ/df| < 0.05, of 101); then",
+        "min(Q1, Q2) against the most that can still be earned from the state (0.1 per metre",
+        "of route left, the arrival bonus, and at most 20 m of overshoot in the last 0.5 s",
+        "step: `measure.achievable_bound`): the fraction of states where Q exceeds it, and the",
+        "mean of Q minus the bound.",
+        "",
+        *table,
+        "An account that fits these figures, in two steps that compound. (1) A lasso on the",
+        "inputs. With sign steps from zero the worst-case TD loss is to first order",
+        "l(|Q - y| + L), L = K alpha |grad_f Q|_1 = 0.03 |grad_f Q|_1; with the recipe's TD loss,",
+        "TorchRL's default `smooth_l1` (Huber), that is the clean loss plus L wherever",
+        "|Q - y| + L > 1, an l1 penalty on the critic's input gradient (exact for a linear",
+        "critic: `test_worst_case_smooth_l1_loss_is_a_lasso_on_the_input_gradient`). Like a",
+        "lasso it zeroes whole features and keeps one of a correlated set: the critic side",
+        "reads progress as the fraction of the route completed (navigation entry 0) and drops",
+        "the metres left (route left above) and the speed still needed (entry 8), and it reads",
+        "the perception blocks 1.5-6x less than cat. (2) A median fit of aliased states. States",
+        "that differ in what lies ahead (the route's length, the traffic) now look alike to the",
+        "critic, so their targets differ, with the terminal ones (arrival, crash, time-out) in",
+        "the tails; the Huber fit is l1 beyond its knee (residuals of several units are common",
+        "at a Q scale of 25-50), so it fits something near their median, which ignores rare",
+        "terminal outcomes, and the bootstrap r + gamma Q carries the excess towards",
+        "r / (1 - gamma) (closed forms with the l2 TD loss:",
+        "`test_critic_side_fits_between_mean_and_median_of_skewed_targets`,",
+        "`test_critic_side_bias_is_amplified_by_the_bootstrap`). Step (2) alone, the page's",
+        "first account, cannot put Q above the achievable bound when every state is seen",
+        "apart: a state's targets are then nearly deterministic and their median is their",
+        "mean. It predicts that a critic kept from pruning the horizon features (a",
+        "perception-only mask), a regulariser that pulls Q towards no target (`smooth`) and a",
+        "TD loss that fits means (`l2`, CAT's) each cut the overestimation; the screening",
+        "below tests the three.",
+        "",
+    ]
+
+
+def render(
+    runs: dict[str, list[dict]],
+    figures: Path,
+    page: Path,
+    study: Path,
+    beyond: dict[str, list[dict]] | None = None,
+) -> str:
+    """The Markdown page; writes the figures next to it (``beyond``: the robust presets' runs)."""
     figures.mkdir(parents=True, exist_ok=True)
     records = [run["record"] for group in runs.values() for run in group]
     lines = [
@@ -689,18 +977,11 @@ def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) 
         "normal traffic (`torchrl_frm.metrics.value_bias`): Q at the action taken, the discounted",
         "return-to-go actually earned, their difference (value bias: positive = overestimation)",
         "and the one-step TD residual Q - (r + gamma Q(s', mu(s'))), mean and median. A critic",
-        "fit to the mean of its targets has a mean residual near 0. Critic-side FRM regresses Q",
-        "at the worst point of the ball: to first order the loss is (|Q - y| + L)^2 with",
-        "L = 0.03 |grad_f Q|_1, whose sign term pulls Q towards the median of its targets; with",
-        "rare crashes (a target far below the rest) the median lies above the mean, so Q",
-        "overestimates, and the TD bootstrap sums the excess: about 49 L at gamma 0.99 for a",
-        "state that crashes with probability 0.01 per step (closed forms in",
-        "`tests/objectives/test_td3.py`:",
-        "`test_critic_side_fits_between_mean_and_median_of_skewed_targets` and",
-        "`test_critic_side_bias_is_amplified_by_the_bootstrap`; derivation in docs/library.md).",
+        "fit to the mean of its targets has a mean residual near 0.",
         "",
         *calibration_table(runs),
         "",
+        *overestimation_section(runs, figures / "study_gradient_profile.png", page),
     ]
     growth = q_growth(runs, figures / "study_q_growth.png")
     if growth is not None:
@@ -741,6 +1022,7 @@ def render(runs: dict[str, list[dict]], figures: Path, page: Path, study: Path) 
         + ", ".join(f"{v} {len(runs.get(v, []))}" for v in VARIANTS)
         + " (the grid is 5 seeds each; a verdict needs at least 2).",
         "",
+        *beyond_section(runs, beyond or {}, figures / "study_beyond_profile.png", page),
     ]
     return "\n".join(lines)
 
@@ -758,9 +1040,10 @@ def main(argv: list[str] | None = None) -> Path:
     if not args.study.is_dir():
         parser.error(f"no study folder at {args.study}")
     runs = load_study(args.study)
+    beyond = load_study(args.study, robust_presets())
     page = args.out
     page.parent.mkdir(parents=True, exist_ok=True)
-    page.write_text(render(runs, page.parent / "figures", page, args.study))
+    page.write_text(render(runs, page.parent / "figures", page, args.study, beyond))
     print(f"wrote {page}")
     return page
 

@@ -16,6 +16,7 @@ from torchrl_frm.metrics import (
     action_deviation_curve,
     closed_loop_attack_curve,
     gradient_norm,
+    gradient_profile,
     policy_divergence,
     robustness_metrics,
     value_bias,
@@ -73,6 +74,33 @@ def test_linear_critic_value_deviation_and_gradient_norm_closed_form():
     dev = value_deviation(probe, batch, PGDConfig(eps=EPS, step_size=0.02, num_steps=3))
     torch.testing.assert_close(dev, torch.full((32,), EPS * w.abs().sum().item()))
     torch.testing.assert_close(gradient_norm(probe, batch), torch.full((32,), w.norm().item()))
+
+
+@pytest.mark.parametrize("norm", ["linf", "l2"])
+def test_value_deviation_with_a_mask_and_a_ball_closed_form(norm):
+    # |Q(f + d) - Q(f)| = |w.d|: at most eps times the dual norm of the kept slope
+    W, w, u, batch = linear_case(dim=4)
+    mask = torch.tensor([True, False, True, False])
+    probe = PolicyProbe(td3_linear(W, w, u))
+    config = PGDConfig(eps=EPS, step_size=0.02, num_steps=3, norm=norm)
+    dev = value_deviation(probe, batch, config, mask)
+    kept = w * mask
+    dual = kept.abs().sum() if norm == "linf" else kept.norm()
+    torch.testing.assert_close(dev, torch.full((32,), EPS * dual.item()))
+
+
+def test_gradient_profile_of_a_linear_critic_is_its_slope():
+    # dQ/df = w at every state: the profile is |w|, a block's entry the mean of its |w_j|
+    w = torch.tensor([2.0, -0.01, 0.5, 0.0, -3.0])
+    W = torch.zeros(2, 5)
+    loss = td3_linear(W, w, torch.tensor([1.0, -1.0]))
+    batch = make_batch(batch=16, obs_dim=5)
+    layout = {"first": slice(0, 2), "rest": slice(2, 5)}
+    profile = gradient_profile(loss, batch, layout, dead_below=0.05)
+    torch.testing.assert_close(torch.tensor(profile["per_feature"]), w.abs())
+    assert profile["blocks"] == pytest.approx({"first": 1.005, "rest": 3.5 / 3})
+    assert profile["dead_features"] == 2 and profile["num_states"] == 16
+    assert profile["l1_over_l2"] == pytest.approx((w.abs().sum() / w.norm()).item())
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -210,3 +210,108 @@ def test_restarts_need_per_sample_objective():
         feature_pgd(
             lambda x: x.sum(), torch.randn(4, 3), eps=0.1, step_size=0.01, num_steps=1, restarts=1
         )
+
+
+# ------------------------------------------------------------------ the l2 ball and the mask
+@pytest.mark.parametrize("steps,alpha,eps", [(1, 0.03, 0.1), (3, 0.03, 0.1), (3, 0.05, 0.11)])
+def test_l2_linear_objective_moves_along_the_unit_gradient(steps, alpha, eps):
+    # w.f has gradient w everywhere: each normalised step adds alpha w / |w|_2, and the
+    # projection caps the radius at eps, so delta = min(K alpha, eps) w / |w|_2 in every sample.
+    torch.manual_seed(0)
+    w = torch.randn(7)
+    f = torch.randn(16, 7)
+    res = feature_pgd(lambda x: x @ w, f, eps=eps, step_size=alpha, num_steps=steps, norm="l2")
+    expected = min(steps * alpha, eps) * w / w.norm()
+    torch.testing.assert_close(res.delta, expected.expand_as(f), rtol=1e-5, atol=1e-7)
+
+
+def test_l2_normalises_each_sample_on_its_own():
+    # sample i maximises c_i w_i . f: its own unit direction sign(c_i) w_i / |w_i|, whatever c_i
+    torch.manual_seed(0)
+    w = torch.randn(3, 5)
+    scale = torch.tensor([100.0, 0.01, -2.0])
+    res = feature_pgd(
+        lambda x: scale * (x * w).sum(-1),
+        torch.zeros(3, 5),
+        eps=0.2,
+        step_size=0.2,
+        num_steps=1,
+        norm="l2",
+    )
+    expected = 0.2 * scale.sign()[:, None] * w / w.norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(res.delta, expected)
+
+
+@pytest.mark.parametrize("norm", ["linf", "l2"])
+def test_mask_restricts_the_ball_to_the_kept_features(norm):
+    torch.manual_seed(0)
+    w = torch.randn(6)
+    mask = torch.tensor([True, False, True, True, False, False])
+    res = feature_pgd(
+        lambda x: x @ w,
+        torch.randn(4, 6),
+        eps=0.05,
+        step_size=0.01,
+        num_steps=3,
+        norm=norm,
+        mask=mask,
+    )
+    kept = w * mask
+    if norm == "linf":  # the sign step on the kept features only
+        expected = 0.03 * kept.sign()
+    else:  # the unit gradient of the masked subspace
+        expected = 0.03 * kept / kept.norm()
+    torch.testing.assert_close(res.delta, expected.expand(4, 6), rtol=1e-5, atol=1e-8)
+    assert torch.all(res.delta[:, ~mask] == 0)
+
+
+@pytest.mark.parametrize("norm", ["linf", "l2"])
+def test_random_start_with_mask_stays_in_the_masked_ball(norm):
+    mask = torch.tensor([False, True, True, False, True])
+    g = torch.Generator().manual_seed(3)
+    res = feature_pgd(
+        lambda x: (x**2).sum(-1),
+        torch.zeros(256, 5),
+        eps=0.1,
+        step_size=0.02,
+        num_steps=0,
+        start="random",
+        norm=norm,
+        mask=mask,
+        generator=g,
+    )
+    assert torch.all(res.delta[:, ~mask] == 0)
+    size = res.delta.abs().amax(-1) if norm == "linf" else res.delta.norm(dim=-1)
+    assert size.max() <= 0.1 + 1e-6 and size.min() > 0
+    if norm == "l2":  # uniform in the 3-d ball: the median radius is 0.1 * 0.5 ** (1 / 3)
+        assert size.median().item() == pytest.approx(0.1 * 0.5 ** (1 / 3), rel=0.1)
+
+
+def test_l2_config_runs_through_pgdconfig_with_mask():
+    w = torch.tensor([3.0, 4.0, 1.0])
+    mask = torch.tensor([True, True, False])
+    evaluation = PGDConfig.evaluation(eps=0.5, norm="l2")
+    assert evaluation.norm == "l2" and evaluation.step_size == 0.125
+    config = PGDConfig(eps=0.5, step_size=0.25, num_steps=3, norm="l2")
+    delta = config.run(lambda x: x @ w, torch.zeros(2, 3), mask=mask).delta
+    torch.testing.assert_close(delta, torch.tensor([[0.3, 0.4, 0.0]] * 2), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "mask, match",
+    [
+        (torch.ones(3), "boolean"),
+        (torch.ones(4, dtype=torch.bool), r"shape \[feature_dim\]"),
+        ([True, True, True], "boolean"),
+    ],
+)
+def test_bad_masks_raise(mask, match):
+    with pytest.raises(ValueError, match=match):
+        feature_pgd(
+            lambda x: x.sum(-1), torch.zeros(2, 3), eps=0.1, step_size=0.1, num_steps=1, mask=mask
+        )
+
+
+def test_bad_norm_raises():
+    with pytest.raises(ValueError, match="norm must be one of"):
+        PGDConfig(norm="l1")

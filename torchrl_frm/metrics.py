@@ -159,21 +159,30 @@ def _check_batch(batch: TensorDictBase) -> None:
         raise ValueError(f"need a non-empty batch of states, got batch_size {batch.batch_size}.")
 
 
-def value_deviation(probe: PolicyProbe, batch: TensorDictBase, config: PGDConfig) -> Tensor:
-    """Per-state worst-case ``|Q(f + delta, a) - Q(f, a)|`` (eq. 13), shape ``[*batch]``."""
+def value_deviation(
+    probe: PolicyProbe, batch: TensorDictBase, config: PGDConfig, mask: Tensor | None = None
+) -> Tensor:
+    """Per-state worst-case ``|Q(f + delta, a) - Q(f, a)|`` (eq. 13), shape ``[*batch]``.
+
+    ``mask``: optional boolean ``[feature_dim]``, the features the attack may perturb.
+    """
     features = probe.features(batch)
     action = batch.get(probe.action_key)
     with torch.no_grad():
         clean = probe.qvalue(batch, features, action)
     deviations = []
     for sign in (1.0, -1.0):
-        delta = config.run(lambda f, s=sign: s * probe.qvalue(batch, f, action), features).delta
+        delta = config.run(
+            lambda f, s=sign: s * probe.qvalue(batch, f, action), features, mask=mask
+        ).delta
         with torch.no_grad():
             deviations.append((probe.qvalue(batch, features + delta, action) - clean).abs())
     return torch.maximum(*deviations)
 
 
-def policy_divergence(probe: PolicyProbe, batch: TensorDictBase, config: PGDConfig) -> Tensor:
+def policy_divergence(
+    probe: PolicyProbe, batch: TensorDictBase, config: PGDConfig, mask: Tensor | None = None
+) -> Tensor:
     """Per-state worst-case ``KL(pi(.|f) || pi(.|f + delta))`` (eq. 14), shape ``[*batch]``."""
     _require_moving_start(config, "the policy KL")
     features = probe.features(batch)
@@ -183,7 +192,7 @@ def policy_divergence(probe: PolicyProbe, batch: TensorDictBase, config: PGDConf
     def kl(feature: Tensor) -> Tensor:
         return gaussian_kl(mean, std, *probe.normal(batch, feature))
 
-    delta = config.run(kl, features).delta
+    delta = config.run(kl, features, mask=mask).delta
     with torch.no_grad():
         return kl(features + delta)
 
@@ -246,9 +255,10 @@ def action_deviation(
     config: PGDConfig,
     attack: ActionAttack = "action",
     generator: torch.Generator | None = None,
+    mask: Tensor | None = None,
 ) -> Tensor:
     """Per-state ``|mu(f + delta) - mu(f)|_2`` under ``attack`` (eq. 16), shape ``[*batch]``."""
-    delta = attack_delta(probe, batch, config, attack, generator)
+    delta = attack_delta(probe, batch, config, attack, generator, mask)
     features = probe.features(batch)
     with torch.no_grad():
         clean = probe.action(batch, features)
@@ -261,14 +271,20 @@ def attack_delta(
     config: PGDConfig,
     attack: ActionAttack,
     generator: torch.Generator | None = None,
+    mask: Tensor | None = None,
 ) -> Tensor:
-    """The perturbation of ``attack`` (``"action"``, ``"critic"`` or ``"random"``) on ``batch``."""
+    """The perturbation of ``attack`` (``"action"``, ``"critic"`` or ``"random"``) on ``batch``.
+
+    ``"random"`` is uniform in the l_inf ball (``config.norm`` is not read); ``mask``: optional
+    boolean ``[feature_dim]``, the features the attack may perturb.
+    """
     if attack not in _ACTION_ATTACKS:
         raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
     features = probe.features(batch)
     if attack == "random":
         noise = torch.rand(features.shape, generator=generator, dtype=features.dtype)
-        return (2 * noise.to(features.device) - 1) * config.eps
+        delta = (2 * noise.to(features.device) - 1) * config.eps
+        return delta if mask is None else delta * mask.to(delta.device)
     if attack == "action":
         _require_moving_start(config, "the action deviation")
         with torch.no_grad():
@@ -282,7 +298,7 @@ def attack_delta(
         def objective(feature: Tensor) -> Tensor:
             return -probe.qvalue(batch, feature, probe.action(batch, feature))
 
-    return config.run(objective, features, generator=generator).delta
+    return config.run(objective, features, generator=generator, mask=mask).delta
 
 
 def robustness_metrics(
@@ -290,6 +306,7 @@ def robustness_metrics(
     batch: TensorDictBase,
     eps: float = 0.05,
     config: PGDConfig | None = None,
+    mask: Tensor | None = None,
     **probe_kwargs,
 ) -> dict:
     """All of Table II's columns (plus the action deviation) for a trained policy.
@@ -299,6 +316,8 @@ def robustness_metrics(
         batch: states with the actions taken in them, ``batch_size=[N]``.
         eps: the l_inf radius of every attack.
         config: the attack; :meth:`PGDConfig.evaluation` at ``eps`` by default.
+        mask: optional boolean ``[feature_dim]``: the features every attack may perturb (the
+            gradient norm stays the full one).
         **probe_kwargs: passed to :class:`PolicyProbe` (``qvalue_head``, ``td3_sigma``, ...).
 
     Returns:
@@ -309,16 +328,16 @@ def robustness_metrics(
     _check_batch(batch)
     config = PGDConfig.evaluation(eps) if config is None else config
     probe = PolicyProbe(loss, **probe_kwargs)
-    value = value_deviation(probe, batch, config).flatten()
+    value = value_deviation(probe, batch, config, mask).flatten()
     attack = asdict(config)
     if not probe.stochastic:
         attack["td3_sigma"] = probe.td3_sigma
     return {
         "value_deviation_mean": value.mean().item(),
         "value_deviation_q95": torch.quantile(value, 0.95).item(),
-        "policy_kl_mean": policy_divergence(probe, batch, config).mean().item(),
+        "policy_kl_mean": policy_divergence(probe, batch, config, mask).mean().item(),
         "grad_norm_mean": gradient_norm(probe, batch).mean().item(),
-        "action_deviation_mean": action_deviation(probe, batch, config).mean().item(),
+        "action_deviation_mean": action_deviation(probe, batch, config, mask=mask).mean().item(),
         "num_states": value.numel(),
         "attack": attack,
     }

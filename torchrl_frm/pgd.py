@@ -94,8 +94,8 @@ def _check_features(features: Tensor, check_finite: bool) -> None:
 def check_feature_mask(mask: Tensor | None, features: Tensor) -> Tensor | None:
     """``mask`` as a float tensor on ``features``' device (1: perturbable, 0: fixed), or None.
 
-    Raises ``ValueError`` unless ``mask`` is a boolean tensor of shape ``[feature_dim]`` that
-    keeps at least one feature.
+    Raises ``ValueError`` unless ``mask`` is a boolean tensor of shape ``[feature_dim]``. (A mask
+    that keeps no feature is valid here and gives ``delta = 0``; the FRM losses refuse one.)
     """
     if mask is None:
         return None
@@ -106,8 +106,6 @@ def check_feature_mask(mask: Tensor | None, features: Tensor) -> Tensor | None:
             f"mask must have shape [feature_dim] = {tuple(features.shape[-1:])}, "
             f"got {tuple(mask.shape)}."
         )
-    if not bool(mask.any()):
-        raise ValueError("mask keeps no feature: nothing could be perturbed.")
     return mask.to(device=features.device, dtype=features.dtype)
 
 

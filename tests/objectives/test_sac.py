@@ -1,10 +1,12 @@
 import pytest
 import torch
+from torch import nn
+from torchrl.modules import ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_frm import FRMSACLoss
 
-from conftest import make_batch, make_sac_nets
+from conftest import ACT_DIM, OBS_DIM, make_batch, make_sac_nets
 
 SHARED = ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
 
@@ -131,3 +133,85 @@ def test_encoder_trained_by_critic_loss_only():
     out["loss_qvalue"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc)
     assert out["frm_gap_qvalue"] > 0
+
+
+# ------------------------------------------------------------- options beyond the paper
+MASK = torch.tensor([True, False, True, True, False, True])
+
+
+class _LinearQ(nn.Module):
+    def __init__(self, weight: torch.Tensor):
+        super().__init__()
+        self.lin = nn.Linear(weight.numel(), 1)
+        self.lin.weight.data.copy_(weight[None])
+
+    def forward(self, observation, action):
+        return self.lin(torch.cat([observation, action], -1))
+
+
+def _sac_with_linear_critic(weight, cls=FRMSACLoss, **kwargs):
+    actor, _ = make_sac_nets()
+    critic = ValueOperator(_LinearQ(weight), in_keys=["observation", "action"])
+    loss = build(cls, nets=(actor, critic), num_qvalue_nets=1, loss_function="l2", **kwargs)
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        params["module", "lin", "weight"].data.copy_(weight[None, None])
+        params["module", "lin", "bias"].data.fill_(0.3)
+    return loss
+
+
+def test_smooth_critic_closed_form(batch):
+    # Q(f + d) - Q(f) = w_obs.d: the penalty's maximum over the masked l_inf ball is
+    # (eps |w_m|_1)^2, reached when the sign steps cross the ball (3 x 0.04 >= 2 x 0.05).
+    torch.manual_seed(0)
+    weight = torch.randn(OBS_DIM + ACT_DIM)
+    eps, beta = 0.05, 0.7
+    loss = _sac_with_linear_critic(
+        weight,
+        frm_side="critic",
+        critic_objective="smooth",
+        critic_beta=beta,
+        eps=eps,
+        step_size=0.04,
+        start="random",
+        feature_mask=MASK,
+    )
+    plain = _sac_with_linear_critic(weight, cls=SACLoss)
+    out, td = run(loss, batch)
+    ref, td_ref = run(plain, batch)
+    penalty = beta * (eps * (weight[:OBS_DIM] * MASK).abs().sum()) ** 2
+    torch.testing.assert_close(out["frm_gap_qvalue"], penalty, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_qvalue"], ref["loss_qvalue"] + penalty)
+    torch.testing.assert_close(td["td_error"], td_ref["td_error"])  # priorities: the clean Q
+
+
+def test_smooth_actor_adds_a_bounded_penalty_to_the_clean_actor_loss(batch):
+    # beta 0: SACLoss's actor loss bit for bit (same noise). beta > 0: the penalty is linear in
+    # beta, positive, and below its first-order bound: tanh is 1-Lipschitz, so
+    # |mu(f + d) - mu(f)|^2 <= |J d|^2 with J the Jacobian of the Normal's mean.
+    nets = make_sac_nets()
+    kwargs = dict(frm_side="actor", actor_objective="smooth", start="random", step_size=0.04)
+    ref, _ = run(build(SACLoss, nets), batch)
+    zero, _ = run(build(nets=nets, actor_beta=0.0, **kwargs), batch)
+    assert torch.equal(zero["loss_actor"], ref["loss_actor"])
+    gaps = [
+        run(build(nets=nets, actor_beta=b, **kwargs), batch)[0]["frm_gap_actor"] for b in (1.0, 4.0)
+    ]
+    assert gaps[0] > 0
+    torch.testing.assert_close(gaps[1], 4 * gaps[0])
+    actor = nets[0]
+    feature = batch["observation"].requires_grad_(True)
+    loc = actor.module[0](batch.clone().set("observation", feature))["loc"]
+    jac = torch.stack(
+        [torch.autograd.grad(loc[:, i].sum(), feature, retain_graph=True)[0] for i in range(2)],
+        1,
+    )  # [batch, action, feature]; the eps-ball bound of |J d|^2 is sum_i (eps |J_i|_1)^2
+    bound = ((0.05 * jac.abs().sum(-1)) ** 2).sum(-1).mean()
+    assert gaps[0] <= bound * 1.05  # 5%: J varies inside the ball
+
+
+def test_all_true_mask_equals_no_mask_exactly(batch):
+    nets = make_sac_nets()
+    out, _ = run(build(nets=nets), batch)
+    masked, _ = run(build(nets=nets, feature_mask=torch.ones(OBS_DIM, dtype=torch.bool)), batch)
+    for key in SHARED:
+        assert torch.equal(out[key], masked[key]), key

@@ -403,3 +403,187 @@ def test_batch_dims_beyond_one():
     assert isinstance(b, TensorDict)
     out = run(loss, b)
     assert torch.isfinite(out["loss_qvalue"]) and out["frm_gap_qvalue"] > 0
+
+
+# ------------------------------------------------ options beyond the paper (linear closed forms)
+def _linear_loss(w_obs, w_act, actor_weight, cls=FRMTD3Loss, **kwargs):
+    """A one-head loss whose critic (and target critic) is Q = w_obs.f + w_act.a + 0.3."""
+    nets = _linear_nets(w_obs, w_act, actor_weight)
+    kwargs.setdefault("loss_function", "l2")
+    loss = build(cls, nets=nets, num_qvalue_nets=1, **kwargs)
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        params["module", "lin", "weight"].data.copy_(torch.cat([w_obs, w_act])[None, None])
+        params["module", "lin", "bias"].data.fill_(0.3)
+    return loss
+
+
+def _linear_setup():
+    torch.manual_seed(0)
+    w_obs, w_act = torch.randn(OBS_DIM), torch.randn(ACT_DIM)
+    return w_obs, w_act, 0.05 * torch.randn(ACT_DIM, OBS_DIM)
+
+
+MASK = torch.tensor([True, False, True, True, False, True])
+
+
+def test_all_true_mask_equals_no_mask_exactly(batch):
+    nets = make_td3_nets()
+    out = run(build(nets=nets), batch)
+    masked = run(build(nets=nets, feature_mask=torch.ones(OBS_DIM, dtype=torch.bool)), batch)
+    for key in SHARED + ["frm_gap_qvalue", "frm_gap_actor"]:
+        assert torch.equal(out[key], masked[key]), key
+
+
+@pytest.mark.parametrize("norm", ["linf", "l2"])
+def test_worst_case_critic_with_mask_and_ball_closed_form(batch, norm):
+    # The residual |Q - y| grows by the radius times the dual norm of the kept slope: l1 for the
+    # l_inf ball, l2 for the l2 ball (3 steps of 0.01, eps 0.05: the radius reached is 0.03).
+    w_obs, w_act, W = _linear_setup()
+    loss = _linear_loss(w_obs, w_act, W, frm_side="critic", norm=norm, feature_mask=MASK)
+    plain = _linear_loss(w_obs, w_act, W, cls=TD3Loss)
+    out, ref = run(loss, batch), run(plain, batch)
+    kept = w_obs * MASK
+    dual = kept.abs().sum() if norm == "linf" else kept.norm()
+    residual = (ref["pred_value"][0] - ref["target_value"]).abs()
+    expected = (residual + 0.03 * dual).pow(2).mean()
+    torch.testing.assert_close(out["loss_qvalue"], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_smooth_critic_closed_form_value_and_gradient(batch):
+    # Q(f + d) - Q(f) = w.d: the penalty's maximum over the masked l_inf ball is (eps |w_m|_1)^2,
+    # reached by sign steps that cross the ball (3 x 0.04 >= 2 x 0.05) from any start. The loss
+    # is the clean TD loss plus beta times that, and so is its gradient in w.
+    w_obs, w_act, W = _linear_setup()
+    eps, beta = 0.05, 2.5
+    kwargs = dict(frm_side="critic", critic_objective="smooth", critic_beta=beta, eps=eps)
+    loss = _linear_loss(
+        w_obs, w_act, W, step_size=0.04, start="random", feature_mask=MASK, **kwargs
+    )
+    plain = _linear_loss(w_obs, w_act, W, cls=TD3Loss)
+    out, ref = run(loss, batch), run(plain, batch)
+    kept = w_obs * MASK
+    penalty = beta * (eps * kept.abs().sum()) ** 2
+    torch.testing.assert_close(out["frm_gap_qvalue"], penalty, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_qvalue"], ref["loss_qvalue"] + penalty)
+    torch.testing.assert_close(out["pred_value"], ref["pred_value"])
+
+    weight = loss.qvalue_network_params["module", "lin", "weight"]
+    weight_ref = plain.qvalue_network_params["module", "lin", "weight"]
+    for module in (loss, plain):
+        module.zero_grad()
+    torch.manual_seed(5)
+    loss.value_loss(batch.clone())[0].backward()
+    torch.manual_seed(5)
+    plain.value_loss(batch.clone())[0].backward()
+    extra = 2 * beta * eps**2 * kept.abs().sum() * kept.sign()  # d/dw of beta (eps |w_m|_1)^2
+    torch.testing.assert_close(
+        weight.grad[0, 0], weight_ref.grad[0, 0] + torch.cat([extra, torch.zeros(ACT_DIM)])
+    )
+
+
+def test_smooth_critic_penalty_ignores_a_shift_of_q(batch):
+    # the worst-case loss rewards moving Q; the smooth penalty is blind to its level
+    w_obs, w_act, W = _linear_setup()
+    kwargs = dict(
+        frm_side="critic", critic_objective="smooth", step_size=0.04, start="random", norm="l2"
+    )
+    gaps = []
+    for bias in (0.3, 40.0):
+        loss = _linear_loss(w_obs, w_act, W, **kwargs)
+        loss.qvalue_network_params["module", "lin", "bias"].data.fill_(bias)
+        gaps.append(run(loss, batch)["frm_gap_qvalue"])
+    torch.testing.assert_close(gaps[0], gaps[1])
+    worst = []
+    for bias in (0.3, 40.0):
+        loss = _linear_loss(w_obs, w_act, W, frm_side="critic")
+        loss.qvalue_network_params["module", "lin", "bias"].data.fill_(bias)
+        worst.append(run(loss, batch)["frm_gap_qvalue"])
+    assert not torch.allclose(worst[0], worst[1])
+
+
+def test_smooth_actor_closed_form(batch):
+    # mu(f) = W f with one non-zero row w: |mu(f + d) - mu(f)|^2 = (w.d)^2, at most (eps |w|_1)^2
+    # over the l_inf ball. The actor loss is TD3's clean one plus beta times that.
+    w_obs, w_act, _ = _linear_setup()
+    W = torch.zeros(ACT_DIM, OBS_DIM)
+    W[0] = 0.05 * torch.randn(OBS_DIM)
+    eps, beta = 0.05, 3.0
+    loss = _linear_loss(
+        w_obs,
+        w_act,
+        W,
+        frm_side="actor",
+        actor_objective="smooth",
+        actor_beta=beta,
+        eps=eps,
+        step_size=0.04,
+        start="random",
+    )
+    plain = _linear_loss(w_obs, w_act, W, cls=TD3Loss)
+    out, ref = run(loss, batch), run(plain, batch)
+    penalty = beta * (eps * W[0].abs().sum()) ** 2
+    torch.testing.assert_close(out["frm_gap_actor"], penalty, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"] + penalty)
+    torch.manual_seed(5)  # the critic stays clean (forward's random start drew from the RNG)
+    clean_critic = loss.value_loss(batch.clone())[0]
+    torch.manual_seed(5)
+    assert torch.equal(clean_critic, plain.value_loss(batch.clone())[0])
+
+
+def test_smooth_actor_penalty_trains_the_actor_only(batch):
+    loss = build(frm_side="actor", actor_objective="smooth", start="random", step_size=0.04)
+    loss.zero_grad()
+    loss.actor_loss(batch.clone())[0].backward()
+    assert any(
+        p.grad is not None and p.grad.abs().sum() > 0
+        for p in loss.actor_network_params.values(True, True)
+    )
+    assert all(
+        p.grad is None or p.grad.abs().sum() == 0
+        for p in loss.qvalue_network_params.values(True, True)
+    )
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(critic_objective="smooth"), "needs start='random'"),
+        (dict(actor_objective="smooth"), "needs start='random'"),
+        (dict(critic_objective="trades", start="random"), "critic_objective must be one of"),
+        (
+            dict(critic_objective="smooth", actor_objective="smooth", start="random", kappa=0.5),
+            "kappa weighs the worst-case",
+        ),
+        (dict(critic_beta=-1.0), "critic_beta must be a number >= 0"),
+        (dict(actor_beta=float("inf")), "actor_beta must be finite"),
+        (dict(feature_mask=torch.zeros(OBS_DIM, dtype=torch.bool)), "keeps no feature"),
+        (dict(feature_mask=torch.ones(OBS_DIM)), "1-d boolean tensor"),
+        (dict(norm="l1"), "norm must be one of"),
+    ],
+)
+def test_bad_robust_options_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        build(**kwargs)
+
+
+def test_worst_case_smooth_l1_loss_is_a_lasso_on_the_input_gradient(batch):
+    # The recipe's TD loss is TorchRL's default smooth_l1 (Huber, beta 1). Where |Q - y| + L > 1
+    # it is |Q - y| + L - 1/2, and for a linear critic the worst case adds L = K alpha |w_obs|_1:
+    # the critic-side loss is the clean one plus K alpha |w_obs|_1, and its gradient in w_obs is
+    # the clean one plus K alpha sign(w_obs), the subgradient of an l1 penalty (a lasso).
+    w_obs, w_act, W = _linear_setup()
+    batch = batch.clone()
+    batch["next", "reward"] = batch["next", "reward"] + 5.0  # every residual beyond Huber's knee
+    frm = _linear_loss(w_obs, w_act, W, frm_side="critic", loss_function="smooth_l1")
+    plain = _linear_loss(w_obs, w_act, W, cls=TD3Loss, loss_function="smooth_l1")
+    out, ref = run(frm, batch), run(plain, batch)
+    assert (ref["pred_value"][0] - ref["target_value"]).abs().min() > 1
+    L = 0.03 * w_obs.abs().sum()
+    torch.testing.assert_close(out["loss_qvalue"], ref["loss_qvalue"] + L)
+    grads = []
+    for module in (frm, plain):
+        module.zero_grad()
+        torch.manual_seed(5)
+        module.value_loss(batch.clone())[0].backward()
+        grads.append(module.qvalue_network_params["module", "lin", "weight"].grad[0, 0, :OBS_DIM])
+    torch.testing.assert_close(grads[0], grads[1] + 0.03 * w_obs.sign())
