@@ -1,5 +1,6 @@
 """End-to-end checks of recipes/cat_frm.py, its config and the local sweep runner (tiny budgets)."""
 
+import copy
 import importlib.util
 import json
 import os
@@ -73,6 +74,14 @@ def utils():
         ("env.timeout_terminal=yes", "env.timeout_terminal"),
         ("optim.lr_end_factor=1.5", "optim.lr_end_factor"),
         ("loss.step_ratio=0", "loss.step_ratio"),
+        ("loss.ball=l1", "loss.ball"),
+        ("loss.critic_objective=smooth", "needs loss.start=random"),
+        ("loss.actor_objective=trades", "loss.critic_objective and loss.actor_objective"),
+        ("loss.critic_beta=-1", "loss.critic_beta"),
+        ("loss.loss_function=huber", "loss.loss_function"),
+        ("loss.perturb_blocks=[lidar,radar]", "loss.perturb_blocks"),
+        ("loss.perturb_blocks=[]", "loss.perturb_blocks"),
+        ("robust=critic_magic", "robust must be one of"),
     ],
 )
 def test_bad_config_fails_before_training(utils, override, match):
@@ -549,3 +558,41 @@ def test_multirun_trains_each_point_into_its_run_folder(tmp_path):
     records = [json.loads((r / "record.json").read_text()) for r in runs]
     assert [r["config"]["seed"] for r in records] == [0, 1] and all(r["finished"] for r in records)
     assert {p.name for p in tmp_path.iterdir() if not p.is_dir()} == {"multirun.yaml"}
+
+
+def test_a_robust_preset_builds_its_loss(utils):
+    # robust=critic_smooth_l2_mask: the smooth critic in the l2 ball on the perception blocks
+    cfg = utils.load_config(["profile=driver", "robust=critic_smooth_l2_mask", "env.num_envs=2"])
+    assert cfg["robust"] == "critic_smooth_l2_mask" and cfg["profile"] == "driver"
+    env = utils.make_env(cfg, torch.device("cpu"))
+    actor, qvalue = utils.make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = utils.make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    assert (loss.frm_side, loss.critic_objective, loss.pgd_config.norm) == (
+        "critic",
+        "smooth",
+        "l2",
+    )
+    assert loss.pgd_config.start == "random" and loss.eps == 0.11
+    layout = utils.OBSERVATION_LAYOUT
+    kept = [i for i in range(utils.OBS_DIM) if loss.feature_mask[i]]
+    expected = [i for name in utils.PERCEPTION_BLOCKS for i in range(utils.OBS_DIM)[layout[name]]]
+    assert kept == sorted(expected) and len(kept) == 84
+
+
+@pytest.mark.parametrize("preset", load("utils").robust_presets())
+def test_every_robust_preset_composes_and_validates(utils, preset):
+    cfg = utils.load_config(["profile=driver", f"robust={preset}"])
+    assert cfg["robust"] == preset
+    assert cfg["collector"]["total_frames"] == 250000  # the driver profile's budget stays
+
+
+def test_keys_added_after_the_study_keep_old_run_names(utils):
+    # a config at the new keys' defaults hashes as one saved before they existed
+    cfg = utils.load_config(["profile=driver", "loss.variant=joint", "seed=2"])
+    legacy = copy.deepcopy(cfg)
+    legacy.pop("robust")
+    for key in utils.LATER_LOSS_KEYS:
+        legacy["loss"].pop(key)
+    assert utils.run_name(cfg) == utils.run_name(legacy)
+    changed = utils.load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
+    assert utils.run_name(changed) != utils.run_name(cfg)

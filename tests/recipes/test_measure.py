@@ -21,6 +21,10 @@ def test_measures_a_run_then_adds_only_missing_sections(tmp_path, capsys):
     bias = first["value_bias"]
     assert bias["episodes"] == 4  # one episode per test scene of the tiny config
     assert bias["value_bias_mean"] == pytest.approx(bias["q_mean"] - bias["return_mean"], abs=1e-4)
+    profile = first["gradient_profile"]
+    assert len(profile["per_feature"]) == 101 and profile["num_states"] == 1024
+    assert 0 <= first["calibration"]["above_bound_fraction"] <= 1
+    assert "table2_perturbable" not in first  # the run perturbs every feature
 
     older = {key: value for key, value in first.items() if key != "value_bias"}
     older["table2"]["policy_kl_mean"] = -1.0  # a section that must not be measured again
@@ -41,3 +45,46 @@ def test_refuses_a_run_that_has_not_finished(tmp_path, capsys):
     with pytest.raises(SystemExit):
         load("measure").main([str(tmp_path)])
     assert "has not finished training" in capsys.readouterr().err
+
+
+def _constant_critic_loss(heads_bias):
+    import torch
+
+    utils = load("utils")
+    cfg = utils.load_config(["env.num_envs=2"])
+    env = utils.make_env(cfg, torch.device("cpu"))
+    actor, qvalue = utils.make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = utils.make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    params = loss.qvalue_network_params
+    params["module", "4", "weight"].data.zero_()
+    params["module", "4", "bias"].data.copy_(torch.tensor(heads_bias)[:, None])
+    return cfg, loss
+
+
+def test_achievable_bound_and_calibration_closed_form():
+    # Q = min(c1, c2) = 30 everywhere; the bound is 0.1 (400 x + 20) + 10 at route left 400 x m
+    import torch
+    from tensordict import TensorDict
+
+    measure = load("measure")
+    cfg, loss = _constant_critic_loss([30.0, 34.0])
+    obs = torch.rand(64, 101, generator=torch.Generator().manual_seed(0))
+    states = TensorDict({"observation": obs, "action": torch.zeros(64, 2)}, [64])
+    bound = 0.1 * (400 * obs[:, measure.ROUTE_LEFT] + 20) + 10
+    torch.testing.assert_close(measure.achievable_bound(cfg, obs), bound)
+    out = measure.calibration(cfg, loss, states)
+    assert out["q_min_mean"] == pytest.approx(30.0)
+    assert out["above_bound_fraction"] == pytest.approx((bound < 30).float().mean().item())
+    assert out["excess_mean"] == pytest.approx((30 - bound).mean().item(), rel=1e-5)
+    above = bound < 30
+    assert out["excess_when_above_mean"] == pytest.approx((30 - bound[above]).mean().item())
+
+
+def test_a_masked_run_wants_table_two_on_its_blocks():
+    measure = load("measure")
+    plain = {"loss": {"variant": "critic"}}
+    masked = {"loss": {"variant": "critic", "perturb_blocks": ["lidar"]}}
+    assert "table2_perturbable" not in measure.wanted_sections(plain)
+    assert measure.wanted_sections(masked) - measure.wanted_sections(plain) == {
+        "table2_perturbable"
+    }

@@ -206,3 +206,103 @@ def test_crash_section_correlates_crash_rate_with_each_figure(report, tmp_path, 
     assert bias_row.count(f"| {rho} [{rho}, {rho}]") == 2  # a perfect ranking in every resample
     assert speed_row.count(f"| {rho} [") == 2
     assert (tmp_path / "f.png").exists()
+
+
+def write_preset(root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias=0.5):
+    """Runs of a robust preset ``name`` beside a study (closed loop, Table II, profile)."""
+    for seed in seeds:
+        wobble = 0.002 * (seed - 1)
+        final = {
+            f"{mode}/{metric}": base + wobble
+            for mode in ("normal", "adversarial")
+            for metric, base in (("crash_rate", crash), ("route_completion", rc))
+        }
+        final["normal/mean_speed"] = 20.0
+        folder = root / f"{name}_seed{seed}"
+        folder.mkdir(parents=True)
+        loss = {
+            "variant": "critic",
+            "eps": 0.11,
+            "step_size": 0.055,
+            "ball": "l2",
+            "critic_objective": "smooth",
+            "critic_beta": 1.0,
+            "perturb_blocks": ["lidar"],
+            "loss_function": "smooth_l1",
+        }
+        record = {
+            "config": {"seed": seed, "loss": loss},
+            "history": [{"frames": 1000, **{f"eval/{k}": v for k, v in final.items()}}],
+            "final": final,
+            "finished": True,
+        }
+        (folder / "record.json").write_text(json.dumps(record))
+        table2 = {
+            "value_deviation_mean": value + wobble,
+            "value_deviation_q95": 2 * value,
+            "policy_kl_mean": 1.0,
+            "grad_norm_mean": 1.0,
+        }
+        robustness = {
+            "table2": table2,
+            "value_bias": {"value_bias_mean": bias + wobble},
+            "table2_perturbable": {"blocks": ["lidar"], **table2},
+            "gradient_profile": {
+                "per_feature": [0.5] * 101,
+                "blocks": {b: 0.5 for b in load("report").BLOCKS},
+                "dead_features": 0,
+            },
+            "calibration": {"above_bound_fraction": 0.0, "excess_mean": -5.0},
+        }
+        (folder / "robustness.json").write_text(json.dumps(robustness))
+
+
+def beyond_rows(report, root):
+    runs = report.load_study(root)
+    beyond = report.load_study(root, ("critic_smooth_l2",))
+    lines = report.beyond_section(runs, beyond, root / "beyond.png", root / "page.md")
+    return lines, {line.split(" | ")[0][2:]: line for line in lines if line.startswith("| ")}
+
+
+def test_beyond_section_verdicts_follow_the_target_and_flip(report, tmp_path):
+    # cat: crash 0.10, RC 0.90, value deviation 13 (write_study). A preset at crash 0.10,
+    # RC 0.90, value deviation 4 (< 13 / 3) and value bias 0.5 meets all five criteria.
+    write_study(tmp_path / "good")
+    write_preset(tmp_path / "good", "critic_smooth_l2")
+    lines, _ = beyond_rows(report, tmp_path / "good")
+    assert "Recommendation: critic_smooth_l2 meets every criterion." in lines
+    target = next(line for line in lines if line.endswith("| 5 of 5 |"))
+    assert target.startswith("| critic_smooth_l2 |")
+    assert any("critic side; critic smooth beta 1; l2 0.11, step 0.055" in x for x in lines)
+    # crashing 0.2 more in both modes and overestimating: three criteria flip to not held
+    write_study(tmp_path / "bad")
+    write_preset(tmp_path / "bad", "critic_smooth_l2", crash=0.3, bias=8.0)
+    lines, _ = beyond_rows(report, tmp_path / "bad")
+    target = next(
+        line for line in lines if line.startswith("| critic_smooth_l2 | ") and "of 5" in line
+    )
+    cells = target.split(" | ")[1:6]
+    assert cells == ["held", "not held", "not held", "held", "not held"]
+    assert any(x.startswith("Recommendation: no variant meets the target yet") for x in lines)
+    # one seed of the preset: no criterion can be decided
+    write_study(tmp_path / "one")
+    write_preset(tmp_path / "one", "critic_smooth_l2", seeds=(0,))
+    lines, _ = beyond_rows(report, tmp_path / "one")
+    target = next(line for line in lines if "of 5" in line and line.startswith("| critic_smooth"))
+    assert target.count("inconclusive") == 5
+
+
+def test_gradient_section_averages_each_block_over_runs(report, tmp_path):
+    write_study(tmp_path / "s")
+    write_preset(tmp_path / "s", "critic_smooth_l2", seeds=(0, 1))
+    groups = report.load_study(tmp_path / "s", ("critic_smooth_l2",))
+    lines = report.gradient_section(groups, tmp_path / "g.png", tmp_path / "page.md")
+    row = next(line for line in lines if line.startswith("| critic_smooth_l2 |"))
+    assert row.startswith("| critic_smooth_l2 | 2 | 0.5 | 0 | 0.5 |")
+    assert (tmp_path / "g.png").is_file()
+    assert (
+        report.gradient_section(
+            {"cat": report.load_study(tmp_path / "s")["cat"]}, tmp_path / "x.png", tmp_path / "p.md"
+        )
+        == []
+    )

@@ -31,6 +31,20 @@ def test_cells_run_seed_by_seed(study, tmp_path, capsys):
     assert "todo (4): cat_seed0 joint_seed0 cat_seed1 joint_seed1" in capsys.readouterr().out
 
 
+def test_a_robust_preset_is_a_cell_of_its_own(study, tmp_path, capsys):
+    overrides = study.cell_overrides("driver", "critic_smooth_l2", 1, tmp_path, 1)
+    assert (
+        "robust=critic_smooth_l2" in overrides and "output.name=critic_smooth_l2_seed1" in overrides
+    )
+    assert not any(o.startswith("loss.variant=") for o in overrides)
+    assert "loss.variant=critic" in study.cell_overrides("driver", "critic", 1, tmp_path, 1)
+    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    study.main(["--status", "--variants", "cat_l2loss", "--seeds", "0", *dirs])
+    assert "todo (1): cat_l2loss_seed0" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        study.main(["--status", "--variants", "critic_magic", *dirs])
+
+
 @pytest.mark.slow
 def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
