@@ -18,6 +18,7 @@ of 8 uniform random actions: the signal the actor climbs).
     python benchmarks/pendulum_td3.py [--configs none actor critic both critic@0.01 both@0.01
         critic:k0.5] [--seeds 0 1 2] [--frames 15000] [--workers 2] [--out results/pendulum]
         [--activation tanh|relu] [--noise-unit 2]
+    python benchmarks/pendulum_td3.py --configs none critic@0.11:smooth:l2  # robust options
 
 Runs go to worker processes with one torch thread each; each finished run is written to
 ``<out>/<config>_seed<k>.json`` at once (finished runs are skipped on a rerun), and the summary
@@ -54,19 +55,36 @@ SOLVED_RETURN = -200.0  # "solved" once the mean evaluation return reaches it
 DEFAULT_CONFIGS = ("none", "actor", "critic", "both", "critic@0.01", "both@0.01")
 
 
-def parse_config(name: str) -> tuple[str, float, float]:
-    """``"critic@0.01"`` -> ``("critic", 0.01, 1.0)``, ``"critic:k0.5"`` -> kappa 0.5.
+def parse_config(name: str) -> tuple[str, float, float, dict]:
+    """``"critic@0.01"`` -> ``("critic", 0.01, 1.0, {})``, ``"critic:k0.5"`` -> kappa 0.5.
 
-    ``side[@eps][:k<kappa>]``; no ``@``: eps 0.05 (the paper); no ``:k``: kappa 1 (the paper).
+    ``side[@eps][:k<kappa>][:smooth][:l2]``; no ``@``: eps 0.05 (the paper); no ``:k``: kappa 1
+    (the paper). ``:smooth``: the smooth objective on the active side(s), from a random start
+    with steps of ``2 eps / 3`` (3 of them cross the ball); ``:l2``: the l2 ball of radius eps.
+    The last item holds those extra :class:`~torchrl_frm.FRMTD3Loss` keyword arguments.
     """
-    head, _, kappa = name.partition(":k")
-    side, _, eps = head.partition("@")
+    head, *flags = name.split(":")
+    side, _, eps_text = head.partition("@")
     if side not in ("none", "actor", "critic", "both"):
         raise SystemExit(f"unknown side {side!r} in config {name!r}: none | actor | critic | both")
     try:
-        return side, float(eps) if eps else 0.05, float(kappa) if kappa else 1.0
+        eps = float(eps_text) if eps_text else 0.05
+        kappa = 1.0
+        options: dict = {}
+        for flag in flags:
+            if flag.startswith("k"):
+                kappa = float(flag[1:])
+            elif flag == "smooth":
+                sides = {"critic": ["critic"], "actor": ["actor"]}.get(side, ["critic", "actor"])
+                options.update({f"{s}_objective": "smooth" for s in sides})
+                options.update(start="random", step_size=2 * eps / 3)
+            elif flag == "l2":
+                options["norm"] = "l2"
+            else:
+                raise ValueError(flag)
     except ValueError:
-        raise SystemExit(f"config {name!r} is not side[@eps][:k<kappa>]") from None
+        raise SystemExit(f"config {name!r} is not side[@eps][:k<kappa>][:smooth][:l2]") from None
+    return side, eps, kappa, options
 
 
 def make_agent(
@@ -76,8 +94,11 @@ def make_agent(
     kappa: float = 1.0,
     activation: str = "tanh",
     noise_unit: float = MAX_TORQUE,
+    options: dict | None = None,
 ):
     """Actor (tanh onto the torque range), critic, loss, target updater, exploration policy.
+
+    ``options``: extra :class:`~torchrl_frm.FRMTD3Loss` keyword arguments (:func:`parse_config`).
 
     ``activation``: the hidden layers' (``tanh``: TorchRL's MLP default, the driving recipe's;
     ``relu``: CAT's and TorchRL's sota TD3 recipe's). Noise scales are multiples of
@@ -119,7 +140,9 @@ def make_agent(
     if side == "none":
         loss = TD3Loss(actor, qvalue, **kwargs)
     else:
-        loss = FRMTD3Loss(actor, qvalue, frm_side=side, eps=eps, kappa=kappa, **kwargs)
+        loss = FRMTD3Loss(
+            actor, qvalue, frm_side=side, eps=eps, kappa=kappa, **(options or {}), **kwargs
+        )
     loss.make_value_estimator(gamma=0.99)
     noise = AdditiveGaussianModule(
         spec=spec, sigma_init=0.1 * noise_unit, sigma_end=0.1 * noise_unit, annealing_num_steps=1
@@ -195,10 +218,12 @@ def train(
     """One run; returns its record (config, seed, evaluations, wall seconds)."""
     torch.set_num_threads(1)
     torch.manual_seed(seed)
-    side, eps, kappa = parse_config(config)
+    side, eps, kappa, options = parse_config(config)
     env, eval_env = GymEnv("Pendulum-v1"), GymEnv("Pendulum-v1")
     env.set_seed(seed)
-    actor, loss, updater, policy = make_agent(env, side, eps, kappa, activation, noise_unit)
+    actor, loss, updater, policy = make_agent(
+        env, side, eps, kappa, activation, noise_unit, options
+    )
     critic_opt = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=3e-4)
     actor_opt = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=3e-4)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(frames), batch_size=256)

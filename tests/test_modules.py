@@ -47,3 +47,19 @@ def test_out_key_keeps_clean_entry_and_lowers_value_in_sequential():
         td["value_adv"].squeeze(-1),
         critic.module(clean).squeeze(-1).detach() - 0.2 * w.abs().sum(),
     )
+
+
+def test_masked_l2_attack_moves_only_the_kept_features_along_the_unit_slope():
+    # -critic is linear with slope -w: the l2 attack on the kept features is r (-w_m) / |w_m|_2
+    critic = _critic()
+    w = critic.module.weight.detach()[0]
+    mask = torch.tensor([True, False, True, True])
+    attack = FeaturePerturbation(
+        lambda t: -critic(t)["value"].squeeze(-1),
+        config=PGDConfig(eps=0.3, step_size=0.1, num_steps=2, norm="l2"),
+        mask=mask,
+        delta_key="delta",
+    )
+    td = attack(TensorDict(observation=torch.randn(8, 4), batch_size=[8]))
+    kept = -w * mask
+    torch.testing.assert_close(td["delta"], (0.2 * kept / kept.norm()).expand(8, 4))

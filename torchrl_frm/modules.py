@@ -13,7 +13,7 @@ from torchrl_frm.pgd import PGDConfig
 
 
 class FeaturePerturbation(TensorDictModuleBase):
-    """Replace a feature entry by its worst case in an l_inf ball, against a given objective.
+    """Replace a feature entry by its worst case in a ball (l_inf or l2), against an objective.
 
     Reads ``in_key`` (shape ``[*batch, feature_dim]``), runs :func:`~torchrl_frm.feature_pgd`
     on ``objective`` and writes ``f + delta`` to ``out_key`` (``in_key`` itself by default:
@@ -31,6 +31,8 @@ class FeaturePerturbation(TensorDictModuleBase):
         objective_in_keys: other entries the objective reads, declared for
             ``TensorDictSequential``'s key bookkeeping.
         delta_key: if given, the perturbation is written there too.
+        mask: optional boolean tensor ``[feature_dim]``: the features that may be perturbed
+            (``config.norm`` picks the ball).
 
     The parameters behind ``objective`` receive no gradient and no graph is left behind.
     """
@@ -44,6 +46,7 @@ class FeaturePerturbation(TensorDictModuleBase):
         config: PGDConfig | None = None,
         objective_in_keys: Sequence[NestedKey] = (),
         delta_key: NestedKey | None = None,
+        mask: Tensor | None = None,
     ) -> None:
         super().__init__()
         if not callable(objective):
@@ -53,6 +56,7 @@ class FeaturePerturbation(TensorDictModuleBase):
         self.out_key = in_key if out_key is None else out_key
         self.delta_key = delta_key
         self.config = PGDConfig() if config is None else config
+        self.mask = mask
         self.in_keys = list(dict.fromkeys([in_key, *objective_in_keys]))
         self.out_keys = [self.out_key] + ([delta_key] if delta_key is not None else [])
 
@@ -65,7 +69,7 @@ class FeaturePerturbation(TensorDictModuleBase):
             scratch.set(self.in_key, feature)
             return self.objective(scratch)
 
-        delta = self.config.run(objective, features).delta
+        delta = self.config.run(objective, features, mask=self.mask).delta
         tensordict.set(self.out_key, features + delta)
         if self.delta_key is not None:
             tensordict.set(self.delta_key, delta)

@@ -13,9 +13,15 @@ import pendulum_td3  # noqa: E402
 
 
 def test_config_names():
-    assert pendulum_td3.parse_config("none") == ("none", 0.05, 1.0)
-    assert pendulum_td3.parse_config("critic@0.01") == ("critic", 0.01, 1.0)
-    assert pendulum_td3.parse_config("both@0.02:k0.5") == ("both", 0.02, 0.5)
+    assert pendulum_td3.parse_config("none") == ("none", 0.05, 1.0, {})
+    assert pendulum_td3.parse_config("critic@0.01") == ("critic", 0.01, 1.0, {})
+    assert pendulum_td3.parse_config("both@0.02:k0.5") == ("both", 0.02, 0.5, {})
+    side, eps, kappa, options = pendulum_td3.parse_config("critic@0.06:smooth:l2")
+    assert (side, eps, kappa) == ("critic", 0.06, 1.0)
+    assert options == pytest.approx(
+        {"critic_objective": "smooth", "start": "random", "step_size": 0.04, "norm": "l2"}
+    )
+    assert pendulum_td3.parse_config("both:smooth")[3]["actor_objective"] == "smooth"
     with pytest.raises(SystemExit, match="unknown side"):
         pendulum_td3.parse_config("robust@0.05")
     with pytest.raises(SystemExit, match="side\\[@eps\\]"):
