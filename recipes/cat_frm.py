@@ -60,6 +60,8 @@ from utils import (
     make_replay_buffer,
     make_run_dir,
     resolve_device,
+    restore_rng_state,
+    rng_state,
     save_checkpoint,
     set_lr,
     step_size_at,
@@ -136,7 +138,7 @@ def train(cfg: dict) -> Path:
         buffer.load_state_dict(state["buffer"])
         if "memory" in state:
             env.memory.load_state_dict(state["memory"])
-        torch.set_rng_state(state["rng"])
+        restore_rng_state(state["rng"], env)
         print(f"resuming {run_dir} at {frames} frames")
     record.rewind(frames)
     record.start_segment(frames)
@@ -174,7 +176,7 @@ def train(cfg: dict) -> Path:
             "loss": loss.state_dict(),
             "buffer": buffer.state_dict(),
             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
-            "rng": torch.get_rng_state(),
+            "rng": rng_state(env),
             "wall_s": wall_before + time.perf_counter() - start,
         }
         if isinstance(env, BatchedDrivingEnv):  # its ego memory: the adversary's targets

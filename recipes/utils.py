@@ -890,6 +890,38 @@ def state_lines(states: list[tuple[str, str]]) -> list[str]:
     return lines
 
 
+def rng_state(env: EnvBase) -> dict:
+    """The random state a resumed run continues from, as plain bytes.
+
+    torch's CPU generator, every CUDA generator once CUDA is in use, and the env's own draws
+    (scenarios and adversarial coin flips: ``draw_state()`` of the batched backend). Bytes, not
+    tensors: ``torch.load(map_location=device)`` moves tensors, and ``torch.set_rng_state``
+    refuses one that is not on the CPU.
+    """
+    state = {"cpu": torch.get_rng_state().numpy().tobytes()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = [s.numpy().tobytes() for s in torch.cuda.get_rng_state_all()]
+    if hasattr(env, "draw_state"):
+        state["env"] = env.draw_state()
+    return state
+
+
+def restore_rng_state(state: dict | Tensor, env: EnvBase) -> None:
+    """Undo :func:`rng_state`; ``state`` may also be an older checkpoint's CPU RNG tensor."""
+    if isinstance(state, Tensor):
+        torch.set_rng_state(state.cpu())
+        return
+    torch.set_rng_state(_byte_tensor(state["cpu"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([_byte_tensor(s) for s in state["cuda"]])
+    if "env" in state and hasattr(env, "set_draw_state"):
+        env.set_draw_state(state["env"])
+
+
+def _byte_tensor(data: bytes) -> Tensor:
+    return torch.frombuffer(bytearray(data), dtype=torch.uint8)
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     """``torch.save`` atomically."""
     tmp = path.with_suffix(path.suffix + ".tmp")

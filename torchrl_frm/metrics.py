@@ -276,14 +276,17 @@ def attack_delta(
     """The perturbation of ``attack`` (``"action"``, ``"critic"`` or ``"random"``) on ``batch``.
 
     ``"random"`` is uniform in the l_inf ball (``config.norm`` is not read); ``mask``: optional
-    boolean ``[feature_dim]``, the features the attack may perturb.
+    boolean ``[feature_dim]``, the features the attack may perturb. ``generator``, if given,
+    lives on the features' device, for every attack (PGD's random starts draw there too).
     """
     if attack not in _ACTION_ATTACKS:
         raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
     features = probe.features(batch)
     if attack == "random":
-        noise = torch.rand(features.shape, generator=generator, dtype=features.dtype)
-        delta = (2 * noise.to(features.device) - 1) * config.eps
+        noise = torch.rand(
+            features.shape, generator=generator, dtype=features.dtype, device=features.device
+        )
+        delta = (2 * noise - 1) * config.eps
         return delta if mask is None else delta * mask.to(delta.device)
     if attack == "action":
         _require_moving_start(config, "the action deviation")

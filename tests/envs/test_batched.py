@@ -191,3 +191,31 @@ def test_backends_agree_on_the_cat_protocol(keeper):
     margin_h = h["adversarial/crash_rate"] - h["normal/crash_rate"]
     margin_b = b["adversarial/crash_rate"] - b["normal/crash_rate"]
     assert margin_b >= 0.3 and abs(margin_h - margin_b) <= 0.05
+
+
+def test_more_envs_than_scenes_share_the_training_scenes():
+    # 2048 envs over the 400 training scenes: the batched backend has one ego memory for all
+    # of them, so it needs no scene per env (the highway backend does, one per process)
+    env = make_driving_env("batched", num_envs=2048, adversarial_probability=0.5)
+    td = env.reset()
+    ids = td["scenario_id"].reshape(-1)
+    assert td.batch_size == torch.Size([2048]) and ids.unique().numel() > 350
+    assert bool((ids >= 0).all() and (ids < 400).all())
+    out = env.rand_step(td)
+    assert torch.isfinite(out["next", "observation"]).all()
+    with pytest.raises(ValueError, match="highway envs need at least as many scenarios"):
+        make_driving_env("highway", num_envs=3, scenario_ids=[0, 1])
+
+
+def test_draw_state_continues_the_scene_and_adversary_draws():
+    env = BatchedDrivingEnv(8, adversarial_probability=0.5)
+    env.set_seed(3)
+    env.reset()
+    saved = env.draw_state()
+    first = env.reset()
+    other = BatchedDrivingEnv(8, adversarial_probability=0.5)
+    other.set_seed(3)  # a resumed run seeds its env again, then restores the draws
+    other.set_draw_state(saved)
+    second = other.reset()
+    assert torch.equal(first["scenario_id"], second["scenario_id"])
+    assert torch.equal(first["observation"], second["observation"])

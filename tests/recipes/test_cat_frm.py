@@ -596,3 +596,26 @@ def test_keys_added_after_the_study_keep_old_run_names(utils):
     assert utils.run_name(cfg) == utils.run_name(legacy)
     changed = utils.load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
     assert utils.run_name(changed) != utils.run_name(cfg)
+
+
+def test_rng_state_survives_a_checkpoint_mapped_to_another_device(utils, tmp_path):
+    # torch.load(map_location=device) moves every tensor; the saved random state is bytes, so
+    # it comes back intact and the run continues the same draws (torch's and the env's)
+    from torchrl_frm.envs import make_driving_env
+
+    env = make_driving_env("batched", num_envs=4, adversarial_probability=0.5)
+    env.set_seed(1)
+    env.reset()
+    torch.manual_seed(7)
+    utils.save_checkpoint(tmp_path / "c.pt", {"rng": utils.rng_state(env)})
+    expected = (torch.rand(3), env.reset()["scenario_id"])
+    state = torch.load(tmp_path / "c.pt", map_location="meta", weights_only=False)
+    torch.manual_seed(0)
+    env.set_seed(1)
+    utils.restore_rng_state(state["rng"], env)
+    assert torch.equal(torch.rand(3), expected[0])
+    assert torch.equal(env.reset()["scenario_id"], expected[1])
+    torch.manual_seed(5)  # a checkpoint from before: a plain CPU RNG tensor
+    older, draw = torch.get_rng_state(), torch.rand(2)
+    utils.restore_rng_state(older, env)
+    assert torch.equal(torch.rand(2), draw)

@@ -147,6 +147,20 @@ class BatchedDrivingEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
 
+    def draw_state(self) -> dict:
+        """What the env's next scenario and adversary draws depend on, for a checkpoint.
+
+        ``{"generator": bytes, "cycle": int}``: plain Python values, so loading a checkpoint
+        with ``map_location`` onto any device leaves them as they were.
+        """
+        return {"generator": self._generator.get_state().numpy().tobytes(), "cycle": self._cycle}
+
+    def set_draw_state(self, state: dict) -> None:
+        """Continue the draws from :meth:`draw_state`'s ``state``."""
+        generator = torch.frombuffer(bytearray(state["generator"]), dtype=torch.uint8)
+        self._generator.set_state(generator)
+        self._cycle = int(state["cycle"])
+
     # ----------------------------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         n = self.num_envs

@@ -42,7 +42,9 @@ def make_driving_env(
         num_envs: how many envs. For ``"highway"`` with ``num_envs > 1``: a ``ParallelEnv``
             (``use_buffers=False``, which keeps the parent from busy-waiting on a core) or, with
             ``parallel=False``, a ``SerialEnv``. Env ``w`` of ``n`` draws from
-            ``scenario_ids[w::n]``, so each scenario's ego memory lives in exactly one process.
+            ``scenario_ids[w::n]``, so each scenario's ego memory lives in exactly one process,
+            and needs at least ``num_envs`` scenarios; the batched backend shares one memory
+            between its envs, so any ``num_envs`` draws from any number of scenarios.
         scenario_ids: the scenarios to draw from (default: the training ids 0-399).
         scenario_order: ``"random"`` or ``"cycle"``.
         adversarial_probability: initial chance that a reset is adversarial; change it later with
@@ -55,7 +57,8 @@ def make_driving_env(
         dtype: the batched backend's float dtype.
 
     Raises:
-        ValueError: unknown backend, ``num_envs < 1``, fewer scenarios than envs, or a bad config.
+        ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway
+            envs, or a bad config.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
@@ -64,8 +67,13 @@ def make_driving_env(
     if backend == "highway" and torch.device(device).type != "cpu":
         raise ValueError("the highway backend runs on the CPU; use backend='batched' for a device")
     ids = [int(i) for i in scenario_ids]
-    if len(ids) < num_envs:
-        raise ValueError(f"{num_envs} envs need at least as many scenarios, got {len(ids)}")
+    if not ids:
+        raise ValueError("scenario_ids is empty")
+    if backend == "highway" and len(ids) < num_envs:  # one scenario per process's ego memory
+        raise ValueError(
+            f"{num_envs} highway envs need at least as many scenarios, got {len(ids)}; the "
+            "batched backend shares its scenes between envs"
+        )
     base = {
         "scenario_order": scenario_order,
         "adversarial_probability": float(adversarial_probability),
