@@ -119,15 +119,24 @@ def achievable_bound(cfg: dict, observation: torch.Tensor) -> torch.Tensor:
 
 
 def calibration(cfg: dict, loss, states: TensorDict) -> dict:
-    """``min(Q1, Q2)`` of the buffer actions against :func:`achievable_bound` on ``states``."""
+    """``min(Q1, Q2)`` of the buffer actions against :func:`achievable_bound` on ``states``.
+
+    Also ``q_per_metre_left``: the least-squares slope of that Q in the metres of route left
+    across the states (the bound's is ``reward.progress``, 0.1: a critic that sees the horizon
+    has a Q that grows with the route still to drive).
+    """
     heads = [PolicyProbe(loss, qvalue_head=i) for i in range(loss.num_qvalue_nets)]
     with torch.no_grad():
         features = heads[0].features(states)
         action = states.get(heads[0].action_key)
         q = torch.stack([h.qvalue(states, features, action) for h in heads]).min(0).values
     excess = q - achievable_bound(cfg, states["observation"])
+    route_left = states["observation"][..., ROUTE_LEFT] * ROUTE_SCALE
+    centred = route_left - route_left.mean()
+    slope = (centred * (q - q.mean())).sum() / centred.pow(2).sum().clamp_min(1e-12)
     return {
         "q_min_mean": q.mean().item(),
+        "q_per_metre_left": slope.item(),
         "above_bound_fraction": (excess > 0).float().mean().item(),
         "excess_mean": excess.mean().item(),
         "excess_when_above_mean": excess[excess > 0].mean().item() if (excess > 0).any() else 0.0,
@@ -222,6 +231,8 @@ def main(argv: list[str] | None = None) -> None:
             measured = json.loads(out.read_text())
             cfg = json.loads((run / "record.json").read_text())["config"]
             missing = wanted_sections(cfg) - set(measured)
+            if "q_per_metre_left" not in measured.get("calibration", {"q_per_metre_left": 0}):
+                missing.add("calibration")  # measured before the slope existed
             if not missing:
                 print(f"measured before: {out}")
                 continue

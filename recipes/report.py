@@ -56,7 +56,7 @@ BLOCKS = (
     "nearest_vehicles",
     "road_position",
 )  # torchrl_frm.envs.observation.OBSERVATION_LAYOUT, in order
-ROUTE_LEFT = 8  # the observation entry route left / 400 m (measure.ROUTE_LEFT)
+COMPLETION, ROUTE_LEFT, SPEED_NEEDED = 6, 8, 14  # navigation entries 0, 2 and 8 (driving.md)
 ROBUST_DIR = Path(__file__).resolve().parent / "robust"
 RESAMPLES = 10_000
 MARGIN = 0.04  # the paper's "within about +-0.04 of CAT", in crash rate and RC
@@ -680,9 +680,12 @@ def profile_of(run: dict) -> dict | None:
 
 
 PROFILE_COLUMNS = (
+    ("completion", lambda p: p["per_feature"][COMPLETION]),
     ("route left", lambda p: p["per_feature"][ROUTE_LEFT]),
+    ("speed needed", lambda p: p["per_feature"][SPEED_NEEDED]),
     ("dead features", lambda p: p["dead_features"]),
     *((block, lambda p, b=block: p["blocks"][b]) for block in BLOCKS),
+    ("Q per metre left", lambda p: p["q_per_metre_left"]),
     ("Q above bound", lambda p: p["above_bound_fraction"]),
     ("Q - bound", lambda p: p["excess_mean"]),
 )
@@ -906,12 +909,14 @@ def overestimation_section(runs: dict[str, list[dict]], out: Path, page: Path) -
         "## Why the critic side overestimates (not in the paper)",
         "",
         "On the shared states, each critic's mean |dQ/df| (head 0, at the states' actions) per",
-        "observation block, on route left (the feature that sets the horizon: metres of route",
-        "left / 400), and the count of dead features (mean |dQ/df| < 0.05, of 101); then",
+        "observation block, on three navigation entries (the fraction of the route completed,",
+        "the metres of route left / 400, and the speed still needed to arrive in time), and",
+        "the count of dead features (mean |dQ/df| < 0.05, of 101); then",
         "min(Q1, Q2) against the most that can still be earned from the state (0.1 per metre",
         "of route left, the arrival bonus, and at most 20 m of overshoot in the last 0.5 s",
-        "step: `measure.achievable_bound`): the fraction of states where Q exceeds it, and the",
-        "mean of Q minus the bound.",
+        "step: `measure.achievable_bound`): the slope of Q in the metres of route left across",
+        "the states (the bound's is 0.1; discounting makes a calibrated critic's smaller), the",
+        "fraction of states where Q exceeds the bound, and the mean of Q minus the bound.",
         "",
         *table,
         "An account that fits these figures, in two steps that compound. (1) A lasso on the",
@@ -921,8 +926,9 @@ def overestimation_section(runs: dict[str, list[dict]], out: Path, page: Path) -
         "|Q - y| + L > 1, an l1 penalty on the critic's input gradient (exact for a linear",
         "critic: `test_worst_case_smooth_l1_loss_is_a_lasso_on_the_input_gradient`). Like a",
         "lasso it zeroes whole features and keeps one of a correlated set: the critic side",
-        "reads progress as the fraction of the route completed (navigation entry 0) and drops",
-        "the metres left (route left above) and the speed still needed (entry 8), and it reads",
+        "reads progress as the fraction of the route completed and drops the metres left and",
+        "the speed still needed (columns above): its Q grows",
+        "by 0.01-0.04 per metre of route left where cat's grows by 0.06, and it reads",
         "the perception blocks 1.5-6x less than cat. (2) A median fit of aliased states. States",
         "that differ in what lies ahead (the route's length, the traffic) now look alike to the",
         "critic, so their targets differ, with the terminal ones (arrival, crash, time-out) in",

@@ -252,7 +252,11 @@ def write_preset(root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias
                 "blocks": {b: 0.5 for b in load("report").BLOCKS},
                 "dead_features": 0,
             },
-            "calibration": {"above_bound_fraction": 0.0, "excess_mean": -5.0},
+            "calibration": {
+                "above_bound_fraction": 0.0,
+                "excess_mean": -5.0,
+                "q_per_metre_left": 0.05,
+            },
         }
         (folder / "robustness.json").write_text(json.dumps(robustness))
 
@@ -298,7 +302,7 @@ def test_gradient_section_averages_each_block_over_runs(report, tmp_path):
     groups = report.load_study(tmp_path / "s", ("critic_smooth_l2",))
     lines = report.gradient_section(groups, tmp_path / "g.png", tmp_path / "page.md")
     row = next(line for line in lines if line.startswith("| critic_smooth_l2 |"))
-    assert row.startswith("| critic_smooth_l2 | 2 | 0.5 | 0 | 0.5 |")
+    assert row.startswith("| critic_smooth_l2 | 2 | 0.5 | 0.5 | 0.5 | 0 | 0.5 |")
     assert (tmp_path / "g.png").is_file()
     assert (
         report.gradient_section(
