@@ -561,6 +561,12 @@ class UpdateStep:
             torch._inductor.config.fallback_random = True
             mode = cfg["compile"]["compile_mode"]
             steps = {name: torch.compile(fn, mode=mode) for name, fn in steps.items()}
+        # CUDA graphs (these modes) replay into static buffers: each step is marked as a new
+        # iteration, and what it returns is copied out before the next replay overwrites it
+        self._cuda_graphs = cfg["compile"]["compile"] and cfg["compile"]["compile_mode"] in (
+            "reduce-overhead",
+            "max-autotune",
+        )
         self._steps = steps
 
     def __call__(self, batch: TensorDictBase, update: int) -> dict[str, Tensor]:
@@ -582,7 +588,10 @@ class UpdateStep:
     def _run(self, name: str, batch: TensorDictBase, *optimizers: str) -> dict[str, Tensor]:
         for key in optimizers:  # outside the compiled function: dynamo skips zero_grad
             self.optimizers[key].zero_grad(set_to_none=True)
-        return self._steps[name](batch)
+        if not self._cuda_graphs:
+            return self._steps[name](batch)
+        torch.compiler.cudagraph_mark_step_begin()
+        return {key: value.clone() for key, value in self._steps[name](batch).items()}
 
     def _backward_and_step(self, value: Tensor, *names: str) -> dict[str, Tensor]:
         value.backward()

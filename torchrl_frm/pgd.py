@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import torch
@@ -324,11 +324,19 @@ class PGDConfig:
         mask: Tensor | None = None,
     ) -> PGDResult:
         """Run :func:`feature_pgd` with these settings (``mask``: the perturbable features)."""
+        # the fields one by one: asdict deep-copies them, and under torch.compile a guard on
+        # each float's identity would recompile for every new eps
         return feature_pgd(
             objective,
             features,
+            eps=self.eps,
+            step_size=self.step_size,
+            num_steps=self.num_steps,
+            step_rule=self.step_rule,
+            start=self.start,
+            restarts=self.restarts,
+            norm=self.norm,
             generator=generator,
             check_finite=check_finite,
             mask=mask,
-            **asdict(self),
         )

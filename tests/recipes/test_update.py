@@ -272,3 +272,42 @@ def test_a_timeout_made_terminal_is_not_bootstrapped(variant):
     torch.testing.assert_close(target[0::2], reward[0::2])  # time-outs: the reward alone
     torch.testing.assert_close(target[1::2], bootstrapped[1::2])  # other steps unchanged
     assert not torch.allclose(bootstrapped[0::2], reward[0::2])  # truncation does bootstrap
+
+
+def test_cuda_graph_modes_mark_each_step_and_copy_its_outputs(monkeypatch):
+    # reduce-overhead / max-autotune replay CUDA graphs into static buffers: every call must be
+    # marked as a new step and its outputs copied before the next replay (no compile needed)
+    marks = []
+    monkeypatch.setattr(torch, "compile", lambda fn, mode=None: fn)
+    monkeypatch.setattr(torch.compiler, "cudagraph_mark_step_begin", lambda: marks.append(1))
+    for mode, marked in (("reduce-overhead", True), ("max-autotune", True), ("default", False)):
+        marks.clear()
+        _, step = build(["compile.compile=true", f"compile.compile_mode={mode}"])
+        returned = []
+        critic_step = step._steps["critic"]
+        step._steps["critic"] = lambda b, f=critic_step, r=returned: r.append(f(b)) or r[-1]
+        out = step(batch(0), 1)  # critic only (policy delay 2)
+        assert len(marks) == (1 if marked else 0)
+        name = next(iter(returned[0]))
+        assert (out[name] is returned[0][name]) is not marked
+        assert torch.equal(out[name], returned[0][name])
+
+
+@pytest.mark.slow
+def test_a_compiled_frm_loss_stops_recompiling_under_an_eps_warm_up():
+    # eps changes every batch under a warm-up: a guard on each new float would recompile until
+    # the cache limit and then run eager; the graphs must stop growing once eps turns dynamic
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    loss, _ = build(["loss.variant=joint", "loss.step_ratio=5"])
+    compiled = torch.compile(
+        lambda td: loss.value_loss(td)[0] + loss.actor_loss(td)[0], backend="eager"
+    )
+    graphs = []
+    for eps in (0.01, 0.02, 0.03, 0.04, 0.05, 0.06):
+        loss.eps, loss.step_size = eps, eps / 5
+        compiled(batch(0))
+        graphs.append(counters["stats"]["unique_graphs"])
+    assert graphs[3] == graphs[4] == graphs[5], graphs

@@ -1,0 +1,50 @@
+"""benchmarks/device_syncs.py: the counter sees each kind of host sync, and none where none is."""
+
+import importlib.util
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load():
+    spec = importlib.util.spec_from_file_location(
+        "device_syncs", ROOT / "benchmarks" / "device_syncs.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_counter_sees_every_kind_of_host_sync():
+    syncs = load()
+    x = torch.tensor([1.0, -2.0, 3.0])
+
+    def work():
+        _ = x.nonzero()  # data-dependent size
+        _ = x[x > 0]  # boolean-mask indexing
+        if (x > 2).any():  # a Python branch on a tensor: item
+            pass
+        _ = x.tolist()
+        _ = x.cpu()
+        _ = x.masked_select(x < 0)
+        _ = torch.where(x > 0, x, 0.0).sum() * 2  # none: stays on the device
+
+    out = syncs.count(work)
+    assert out["by_kind"] == {
+        "boolean index": 1,
+        "cpu": 1,
+        "item": 1,
+        "masked_select": 1,
+        "nonzero": 1,
+        "tolist": 1,
+    }
+    assert out["syncs"] == 6 and out["launches"] >= 6
+    assert torch.Tensor.tolist is not None and x.tolist() == [1.0, -2.0, 3.0]  # restored
+
+
+def test_the_recipe_update_reads_nothing_back():
+    out = load().recipe_counts(torch.device("cpu"))
+    assert out["update"]["syncs"] == 0 and out["update"]["launches"] > 0
+    assert out["collected_batch"]["syncs"] > 0  # the env does, today: the benchmark sees it
