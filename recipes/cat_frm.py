@@ -65,6 +65,7 @@ from utils import (
     save_checkpoint,
     set_lr,
     step_size_at,
+    timed,
     timeout_as_terminal,
 )
 
@@ -146,7 +147,7 @@ def train(cfg: dict) -> Path:
     baselines = {"random": RandomPolicy(eval_env.action_spec), "idm": IDMLaneKeeper().as_policy()}
     for name, policy in baselines.items():  # the reference lines of recipes/plot.py
         if name not in record.data["baselines"]:
-            with timeit("eval"):
+            with timed("eval", device):
                 record.data["baselines"][name] = cat_evaluation(
                     eval_env, policy, eval_scenarios(cfg)
                 ).summary()
@@ -190,13 +191,13 @@ def train(cfg: dict) -> Path:
     batches = iter(collector)
     try:
         while True:
-            with timeit("collect"):
+            with timed("collect", device):
                 batch = next(batches, None)
             if batch is None:
                 break
             frames += batch.numel()
             guard.check_batch(batch, frames)
-            with timeit("buffer/extend"):
+            with timed("buffer/extend", device):
                 if cfg["env"]["timeout_terminal"]:
                     batch = timeout_as_terminal(batch)
                 stored = batch if n_step is None else n_step.transitions(batch)
@@ -210,16 +211,16 @@ def train(cfg: dict) -> Path:
             if frames >= col["init_random_frames"]:
                 for _ in range(cfg["optim"]["updates_per_batch"]):
                     updates += 1
-                    with timeit("buffer/sample"):
+                    with timed("buffer/sample", device):
                         sample = buffer.sample().to(device)
                     metrics = step(sample, updates)
                     guard.watch(metrics, updates)
                     latest.update(metrics)
                 guard.check(frames)  # the one host read of the batch's updates
             if frames >= next_eval or frames >= col["total_frames"]:
-                with timeit("eval"):
+                with timed("eval", device):
                     metrics = evaluate(cfg, eval_env, actor, loss)
-                with timeit("logging"):
+                with timed("logging", device):
                     metrics.update({f"train/{k}": float(v) for k, v in latest.items()})
                     metrics.update(
                         {
@@ -241,7 +242,7 @@ def train(cfg: dict) -> Path:
                     crash_adv=f"{metrics['eval/adversarial/crash_rate']:.2f}",
                 )
             if frames >= next_ckpt:
-                with timeit("checkpoint"):
+                with timed("checkpoint", device):
                     save()
                 saved_frames, next_ckpt = frames, next_ckpt + ckpt_interval
             bar.update(batch.numel())
@@ -258,7 +259,7 @@ def train(cfg: dict) -> Path:
     finally:
         collector.shutdown()
         bar.close()
-    with timeit("checkpoint"):
+    with timed("checkpoint", device):
         save(final=True)
     record.data["final"] = final_metrics(cfg, record.data["history"], frames, updates)
     record.data["wall_s"] = wall_before + time.perf_counter() - start

@@ -6,6 +6,7 @@ replay buffer -> collector -> logger.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import hashlib
@@ -545,6 +546,7 @@ class UpdateStep:
 
     def __init__(self, cfg: dict, loss, optimizers: dict, target_updater) -> None:
         self.loss, self.optimizers, self.target_updater = loss, optimizers, target_updater
+        self.device = resolve_device(cfg["env"]["device"])
         self.algorithm = cfg["loss"]["algorithm"]
         self.policy_delay = cfg["optim"]["policy_delay"]
         steps = (
@@ -573,7 +575,7 @@ class UpdateStep:
         """One update on ``batch``; the targets move when the actor does."""
         sac = self.algorithm == "sac"
         moves_actor = sac or update % self.policy_delay == 0
-        with timeit("update/loss"):
+        with timed("update/loss", self.device):
             if sac:
                 metrics = self._run("sac", batch, *self.optimizers)
             else:
@@ -581,7 +583,7 @@ class UpdateStep:
                 if moves_actor:
                     metrics.update(self._run("actor", batch, "actor"))
         if moves_actor:
-            with timeit("update/target"):
+            with timed("update/target", self.device):
                 self.target_updater.step()
         return metrics
 
@@ -897,6 +899,20 @@ def state_lines(states: list[tuple[str, str]]) -> list[str]:
         names = [name for name, s in states if s == state]
         lines.append(f"{state} ({len(names)}): {' '.join(names) or '-'}")
     return lines
+
+
+@contextlib.contextmanager
+def timed(name: str, device: torch.device):
+    """TorchRL's ``timeit(name)`` around a section, synchronising a GPU at the section's end.
+
+    CUDA kernels run asynchronously: without the sync the timer would measure their launches
+    and charge their work to whichever later section first waits for it. On a CPU this is
+    ``timeit`` itself. The cost on a GPU: one sync per timed section (3 per update).
+    """
+    with timeit(name):
+        yield
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
 
 
 def rng_state(env: EnvBase) -> dict:

@@ -311,3 +311,17 @@ def test_a_compiled_frm_loss_stops_recompiling_under_an_eps_warm_up():
         compiled(batch(0))
         graphs.append(counters["stats"]["unique_graphs"])
     assert graphs[3] == graphs[4] == graphs[5], graphs
+
+
+def test_timers_wait_for_a_gpu_at_the_end_of_their_section(monkeypatch):
+    # CUDA runs asynchronously: the timer must synchronise before it stops, and only on a GPU
+    from torchrl._utils import timeit
+
+    events = []
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: events.append("sync"))
+    timeit.erase()
+    for device in ("cpu", "cuda"):
+        with utils.timed(f"section/{device}", torch.device(device)):
+            events.append(f"work on {device}")
+    assert events == ["work on cpu", "work on cuda", "sync"]
+    assert {"section/cpu", "section/cuda"} <= set(timeit.todict())
