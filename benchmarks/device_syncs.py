@@ -17,6 +17,7 @@ over a rollout of ``--steps``, so resets are amortised), per reset of all N envs
 collector and per step of CAT's evaluation protocol.
 
     python benchmarks/device_syncs.py [--sizes 16 256 1024] [--steps 20] [--device cpu]
+        [--out results/benchmarks/device_syncs.json]
 
 Targets (issue: the GPU path): at most 4 syncs per env step at every N, 0 per update, at most 2
 per evaluation step; ``targets_met`` says which hold.
@@ -28,8 +29,10 @@ import argparse
 import contextlib
 import importlib.util
 import json
+import logging
 import platform
 import sys
+import traceback
 from collections import Counter
 from pathlib import Path
 
@@ -60,10 +63,20 @@ TARGETS = {"env_step": 4, "update": 0, "evaluation_step": 2}
 class SyncCounter(TorchDispatchMode):
     """Counts host syncs (by kind) and kernel launches of the ops run inside it."""
 
-    def __init__(self) -> None:
+    def __init__(self, sites: bool = False) -> None:
         super().__init__()
         self.syncs: Counter = Counter()
+        self.sites: Counter = Counter()  # "file:line" of the package code that asked, if sites
+        self.record_sites = sites
         self.launches = 0
+
+    def _note(self, kind: str) -> None:
+        self.syncs[kind] += 1
+        if self.record_sites:
+            frames = [f for f in traceback.extract_stack() if "torchrl_frm" in f.filename]
+            if frames:
+                where = frames[-1]
+                self.sites[f"{Path(where.filename).name}:{where.lineno} {kind}"] += 1
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kind = SYNC_OPS.get(func)
@@ -75,7 +88,7 @@ class SyncCounter(TorchDispatchMode):
             ):
                 kind = "boolean index"
         if kind is not None:
-            self.syncs[kind] += 1
+            self._note(kind)
         if all(r.alias_info is None for r in func._schema.returns) and func._schema.returns:
             self.launches += 1
         return func(*args, **(kwargs or {}))
@@ -87,7 +100,7 @@ class SyncCounter(TorchDispatchMode):
 
         def wrap(name):
             def method(tensor, *args, **kwargs):
-                self.syncs[name] += 1
+                self._note(name)
                 return originals[name](tensor, *args, **kwargs)
 
             return method
@@ -101,18 +114,24 @@ class SyncCounter(TorchDispatchMode):
                 setattr(torch.Tensor, name, original)
 
 
-def count(fn, repeats: int = 1) -> dict:
-    """``{"syncs": per call, "by_kind": per call, "launches": per call}`` of ``fn()``."""
-    counter = SyncCounter()
+def count(fn, repeats: int = 1, sites: bool = False) -> dict:
+    """``{"syncs", "by_kind", "launches"}`` per call of ``fn()``.
+
+    With ``sites`` also ``"by_site"``: per call, the package lines that asked (``file:line kind``).
+    """
+    counter = SyncCounter(sites)
     with counter, counter.host_reads():
         for _ in range(repeats):
             fn()
     total = sum(counter.syncs.values())
-    return {
+    out = {
         "syncs": total / repeats,
         "by_kind": {k: v / repeats for k, v in sorted(counter.syncs.items())},
         "launches": counter.launches / repeats,
     }
+    if sites:
+        out["by_site"] = {k: v / repeats for k, v in counter.sites.most_common()}
+    return out
 
 
 def env_counts(num_envs: int, steps: int, device: torch.device) -> dict:
@@ -123,11 +142,11 @@ def env_counts(num_envs: int, steps: int, device: torch.device) -> dict:
     policy = IDMLaneKeeper().as_policy()
     with torch.no_grad():
         env.rollout(3, policy, break_when_any_done=False)  # warm-up: caches, first resets
-        step = count(lambda: env.rollout(steps, policy, break_when_any_done=False))
+        step = count(lambda: env.rollout(steps, policy, break_when_any_done=False), sites=True)
         reset = count(env.reset)
     step = {
-        k: (v / steps if k != "by_kind" else {n: c / steps for n, c in v.items()})
-        for k, v in step.items()
+        key: {k: v / steps for k, v in value.items()} if isinstance(value, dict) else value / steps
+        for key, value in step.items()
     }
     return {"num_envs": num_envs, "step": step, "reset": reset}
 
@@ -210,9 +229,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--eval-scenes", type=int, default=16)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", type=Path, help="also write the JSON here")
     args = parser.parse_args(argv)
     if min(args.sizes) < 1 or args.steps < 1 or args.eval_scenes < 1:
         parser.error("--sizes, --steps and --eval-scenes must be >= 1")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout
     device = torch.device(args.device)
     envs = [env_counts(n, args.steps, device) for n in args.sizes]
     out = {
@@ -229,7 +250,11 @@ def main(argv: list[str] | None = None) -> dict:
         "update": out["update"]["syncs"] <= TARGETS["update"],
         "evaluation_step": out["evaluation_step"]["syncs"] <= TARGETS["evaluation_step"],
     }
-    print(json.dumps(out, indent=2))
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
     return out
 
 
