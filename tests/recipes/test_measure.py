@@ -74,6 +74,7 @@ def test_achievable_bound_and_calibration_closed_form():
     torch.testing.assert_close(measure.achievable_bound(cfg, obs), bound)
     out = measure.calibration(cfg, loss, states)
     assert out["q_min_mean"] == pytest.approx(30.0)
+    assert out["q_per_metre_left"] == pytest.approx(0.0, abs=1e-6)  # a constant Q: flat
     assert out["above_bound_fraction"] == pytest.approx((bound < 30).float().mean().item())
     assert out["excess_mean"] == pytest.approx((30 - bound).mean().item(), rel=1e-5)
     above = bound < 30
