@@ -758,51 +758,60 @@ def describe(config: dict) -> str:
     return "; ".join(parts)
 
 
-SLACK = {  # how far inside its target a criterion is (> 0: met), from resampled means
-    "ratio": lambda m, bound: bound - m["v"] / m["cat"],  # v / cat <= bound
-    "above": lambda m, bound: bound - (m["v"] - m["cat"]),  # v - cat <= bound
-    "below": lambda m, bound: bound - (m["cat"] - m["v"]),  # cat - v <= bound
-}
-TARGETS = (
-    ("value deviation <= cat / 3", "value_deviation_mean", "ratio", 1 / 3),
-    ("crash normal <= cat + 0.04", "normal/crash_rate", "above", MARGIN),
-    ("crash adversarial <= cat + 0.04", "adversarial/crash_rate", "above", MARGIN),
-    ("RC normal >= cat - 0.02", "normal/route_completion", "below", 0.02),
-    ("|value bias| <= 2", "value_bias_mean", "absolute", 2.0),
+def _ratio(m: dict) -> np.ndarray:
+    return m["v"] / m["cat"]
+
+
+def _difference(m: dict) -> np.ndarray:
+    return m["v"] - m["cat"]
+
+
+def _size(m: dict) -> np.ndarray:
+    return np.abs(m["v"])
+
+
+TARGETS = (  # (title, metric, statistic of the resampled means, "<=" or ">=", bound)
+    ("value deviation <= cat / 3", "value_deviation_mean", _ratio, "<=", 1 / 3),
+    ("crash normal <= cat + 0.04", "normal/crash_rate", _difference, "<=", MARGIN),
+    ("crash adversarial <= cat + 0.04", "adversarial/crash_rate", _difference, "<=", MARGIN),
+    ("RC normal >= cat - 0.02", "normal/route_completion", _difference, ">=", -0.02),
+    ("abs(value bias) <= 2", "value_bias_mean", _size, "<=", 2.0),
 )
 
 
-def target_verdicts(group: list[dict], cat: list[dict], rng: np.random.Generator) -> list[str]:
-    """The robust-critic target, criterion by criterion, with the page's bootstrap rule.
+def target_verdicts(
+    group: list[dict], cat: list[dict], rng: np.random.Generator
+) -> list[tuple[str, float]]:
+    """The robust-critic target, criterion by criterion: ``(verdict, statistic)`` each.
 
-    Each criterion's statistic (the variant's mean over seeds, or its difference or ratio to
-    cat's) is resampled over seeds; *held* when its 95% interval lies inside the target, *not
-    held* when it lies outside, *inconclusive* otherwise or with fewer than 2 seeds.
+    The statistic (a ratio or a difference to cat's mean over seeds, or the variant's own mean)
+    is resampled over seeds with the page's bootstrap: *held* when its 95% interval lies inside
+    the target, *not held* when it lies outside, *inconclusive* otherwise or with fewer than 2
+    seeds on a side. The statistic at the means comes with it (nan without runs).
     """
-    verdicts = []
-    for _, metric, kind, bound in TARGETS:
-        mine = sweep_values(group, metric)
-        if kind == "absolute":
-            if len(mine) < 2:
-                verdicts.append("inconclusive")
-                continue
-            low, high = interval(bootstrap({"v": mine}, lambda m: m["v"], rng))
-            verdicts.append(
-                "held"
-                if -bound <= low and high <= bound
-                else "not held"
-                if high < -bound or low > bound
-                else "inconclusive"
-            )
+    out = []
+    for _, metric, statistic, side, bound in TARGETS:
+        samples = {"v": sweep_values(group, metric)}
+        if statistic is not _size:  # a ratio or a difference to cat's
+            samples["cat"] = sweep_values(cat, metric)
+        if not all(samples.values()):
+            out.append(("inconclusive", float("nan")))
             continue
-        samples = {"v": mine, "cat": sweep_values(cat, metric)}
+        point = float(statistic({k: np.mean(v) for k, v in samples.items()}))
         if not enough(samples):
-            verdicts.append("inconclusive")
+            out.append(("inconclusive", point))
             continue
-        slack = SLACK[kind]
-        low, high = interval(bootstrap(samples, lambda m, b=bound, f=slack: f(m, b), rng))
-        verdicts.append(verdict_above(low, high, 0.0))
-    return verdicts
+        low, high = interval(bootstrap(samples, statistic, rng))
+        inside, outside = (
+            (high <= bound, low > bound) if side == "<=" else (low >= bound, high < bound)
+        )
+        out.append(("held" if inside else "not held" if outside else "inconclusive", point))
+    return out
+
+
+def met_by_mean(point: float, side: str, bound: float) -> bool:
+    """Whether a criterion's statistic at the means lies inside its target."""
+    return point <= bound if side == "<=" else point >= bound
 
 
 BEYOND_COLUMNS = (
@@ -876,21 +885,32 @@ def beyond_section(
         "| variant | " + " | ".join(title for title, *_ in TARGETS) + " | met |",
         "|---|" + "---|" * (len(TARGETS) + 1),
     ]
-    met = {}
+    held, by_mean = {}, {}
     for name, group in beyond.items():
         verdicts = target_verdicts(group, runs.get("cat", []), rng)
-        met[name] = sum(v == "held" for v in verdicts)
-        lines.append(f"| {name} | " + " | ".join(verdicts) + f" | {met[name]} of {len(TARGETS)} |")
-    winners = [name for name, count in met.items() if count == len(TARGETS)]
-    best = max(met, key=lambda name: (met[name], len(beyond[name]), name))
+        held[name] = sum(v == "held" for v, _ in verdicts)
+        by_mean[name] = sum(
+            met_by_mean(point, side, bound)
+            for (_, point), (*_, side, bound) in zip(verdicts, TARGETS, strict=True)
+        )
+        cells = [f"{v} ({point:.3f})" for v, point in verdicts]
+        lines.append(
+            f"| {name} | " + " | ".join(cells) + f" | {held[name]} ({by_mean[name]} by the mean) |"
+        )
+    winners = [name for name, count in held.items() if count == len(TARGETS)]
+    best = max(beyond, key=lambda n: (held[n], by_mean[n], len(beyond[n]), n))
     lines += [
+        "",
+        "Each cell: the verdict, and in brackets the statistic at the means (value deviation: the",
+        "ratio to cat's; crash rates and RC: the difference to cat's; value bias: its size).",
         "",
         "Recommendation: "
         + (
             f"{', '.join(winners)} meets every criterion."
             if winners
-            else f"no variant meets the target yet; closest: {best} ({met[best]} of "
-            f"{len(TARGETS)} criteria held, {len(beyond[best])} seeds)."
+            else f"no variant meets the target yet; closest: {best} ({held[best]} of "
+            f"{len(TARGETS)} criteria held, {by_mean[best]} met by the mean, "
+            f"{len(beyond[best])} seeds)."
         ),
         "",
         "The gradient profile of the new critics:",

@@ -275,25 +275,27 @@ def test_beyond_section_verdicts_follow_the_target_and_flip(report, tmp_path):
     write_preset(tmp_path / "good", "critic_smooth_l2")
     lines, _ = beyond_rows(report, tmp_path / "good")
     assert "Recommendation: critic_smooth_l2 meets every criterion." in lines
-    target = next(line for line in lines if line.endswith("| 5 of 5 |"))
-    assert target.startswith("| critic_smooth_l2 |")
+    target = next(line for line in lines if line.endswith("| 5 (5 by the mean) |"))
+    assert target.startswith("| critic_smooth_l2 | held (0.308) | held (0.000) |")
     assert any("critic side; critic smooth beta 1; l2 0.11, step 0.055" in x for x in lines)
     # crashing 0.2 more in both modes and overestimating: three criteria flip to not held
     write_study(tmp_path / "bad")
     write_preset(tmp_path / "bad", "critic_smooth_l2", crash=0.3, bias=8.0)
     lines, _ = beyond_rows(report, tmp_path / "bad")
-    target = next(
-        line for line in lines if line.startswith("| critic_smooth_l2 | ") and "of 5" in line
-    )
-    cells = target.split(" | ")[1:6]
+    target = next(line for line in lines if line.endswith("| 2 (2 by the mean) |"))
+    cells = [cell.split(" (")[0] for cell in target.split(" | ")[1:6]]
     assert cells == ["held", "not held", "not held", "held", "not held"]
+    assert "| not held (0.200) |" in target and "| not held (8.000) |" in target
     assert any(x.startswith("Recommendation: no variant meets the target yet") for x in lines)
-    # one seed of the preset: no criterion can be decided
+    # one seed of the preset: nothing is decided, but the statistics at the means are shown
     write_study(tmp_path / "one")
-    write_preset(tmp_path / "one", "critic_smooth_l2", seeds=(0,))
+    write_preset(tmp_path / "one", "critic_smooth_l2", seeds=(0,), crash=0.3)
     lines, _ = beyond_rows(report, tmp_path / "one")
-    target = next(line for line in lines if "of 5" in line and line.startswith("| critic_smooth"))
-    assert target.count("inconclusive") == 5
+    target = next(line for line in lines if "by the mean" in line and "critic_smooth" in line)
+    assert target.count("inconclusive") == 5 and target.endswith("| 0 (3 by the mean) |")
+    assert any(
+        "closest: critic_smooth_l2 (0 of 5 criteria held, 3 met by the mean" in x for x in lines
+    )
 
 
 def test_gradient_section_averages_each_block_over_runs(report, tmp_path):
