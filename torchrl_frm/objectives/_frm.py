@@ -87,6 +87,27 @@ class FRMMixin:
     """
 
     encoder_network: TensorDictModule | None
+    _frm_out_keys: list | None = None  # set by select_out_keys (tensordict's out-keys hook)
+
+    @property
+    def out_keys(self) -> list:
+        """The parent's output keys plus the ``frm_*`` diagnostics of the sides active now.
+
+        A keyword call returns the values of these keys, so the diagnostics come back as they do
+        in the output TensorDict; they follow ``eps`` (none while it is 0, e.g. in a warm-up).
+        """
+        if self._frm_out_keys is not None:
+            return self._frm_out_keys
+        keys = list(super().out_keys)
+        if hasattr(self, "pgd_config"):  # the parent's __init__ may ask before FRM is set up
+            for side, name in (("actor", "actor"), ("critic", "qvalue")):
+                if self._side_active(side):
+                    keys += [f"frm_gap_{name}", f"frm_delta_linf_{name}"]
+        return keys
+
+    @out_keys.setter
+    def out_keys(self, values: list) -> None:
+        self._frm_out_keys = values
 
     def _init_frm(
         self,
