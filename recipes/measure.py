@@ -13,8 +13,9 @@ attacked the same way. Value bias: the critic against the discounted returns its
 those episodes (:func:`torchrl_frm.metrics.value_bias`). On the shared states also: the critic's
 gradient profile (mean ``|dQ/df|`` per feature and per observation block, dead features), its
 calibration against the most that can still be earned from each state (``min(Q1, Q2)`` minus
-``progress x route left + arrival + one step's overshoot``), and, for a run that perturbs only some
-blocks (``loss.perturb_blocks``), Table II with the attack restricted to those blocks.
+``progress x route left + arrival + one step's overshoot``), and Table II with the attack
+restricted to the perception blocks (the blocks the robust presets' mask perturbs), so that a
+masked run compares with every other on the features it trained against.
 Writes ``<run>/robustness.json``; a run measured before is skipped (``--force`` measures it again),
 or given only the sections its file lacks.
 """
@@ -42,7 +43,7 @@ from torchrl_frm.metrics import (
 )
 
 from cli import ArgumentParser
-from utils import feature_mask, make_loss, make_networks, write_json
+from utils import PERCEPTION_BLOCKS, feature_mask, make_loss, make_networks, write_json
 
 DEFAULT_STATES = Path(__file__).resolve().parents[1] / "results" / "study" / "states.pt"
 CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
@@ -144,25 +145,26 @@ def calibration(cfg: dict, loss, states: TensorDict) -> dict:
 
 
 def extra_sections(cfg: dict, loss, states: TensorDict, eps: float) -> dict:
-    """The gradient profile, the calibration and (masked runs) Table II on the perturbed blocks."""
+    """The gradient profile, the calibration and Table II with the perception blocks attacked.
+
+    The last compares every run on the blocks a perception-masked run trains against (the
+    attack may move those 84 features only), like with like.
+    """
     profile = gradient_profile(loss, states, OBSERVATION_LAYOUT)
-    sections = {"gradient_profile": profile, "calibration": calibration(cfg, loss, states)}
-    blocks = cfg["loss"].get("perturb_blocks")
-    if blocks is not None:
-        table = robustness_metrics(loss, states, eps=eps, mask=feature_mask(blocks))
-        sections["table2_perturbable"] = {
-            "blocks": list(blocks),
+    table = robustness_metrics(loss, states, eps=eps, mask=feature_mask(list(PERCEPTION_BLOCKS)))
+    return {
+        "gradient_profile": profile,
+        "calibration": calibration(cfg, loss, states),
+        "table2_perception": {
+            "blocks": list(PERCEPTION_BLOCKS),
             **{k: v for k, v in table.items() if isinstance(v, float)},
-        }
-    return sections
+        },
+    }
 
 
 def wanted_sections(cfg: dict) -> set[str]:
     """The sections of ``robustness.json`` that a run of ``cfg`` should have."""
-    wanted = {"table2", "value_bias", "gradient_profile", "calibration"}
-    if cfg["loss"].get("perturb_blocks") is not None:
-        wanted.add("table2_perturbable")
-    return wanted
+    return {"table2", "value_bias", "gradient_profile", "calibration", "table2_perception"}
 
 
 def measure(run_dir: Path, states: TensorDict, eps: float, curve_eps: list[float]) -> dict:

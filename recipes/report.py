@@ -856,17 +856,18 @@ def beyond_section(
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     masked = {
         name: [
-            r["robustness"]["table2_perturbable"]
+            r["robustness"]["table2_perception"]
             for r in group
-            if r["robustness"] and "table2_perturbable" in r["robustness"]
+            if r["robustness"] and "table2_perception" in r["robustness"]
         ]
-        for name, group in beyond.items()
+        for name, group in groups.items()
     }
     masked = {name: rows for name, rows in masked.items() if rows}
     if masked:
         lines += [
             "",
-            "Table II with the attack restricted to the blocks the variant perturbs in training:",
+            "Table II with the attack restricted to the perception blocks (side detector, lane",
+            "lines, lidar, nearest vehicles: what the masked presets train against):",
             "",
             "| variant | runs | value deviation | q95 | policy KL |",
             "|---|---|---|---|---|",

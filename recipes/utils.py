@@ -66,6 +66,7 @@ LATER_LOSS_KEYS = {
 TD loss): a saved config without them means these values, and a config at these values hashes
 to the run name it had before they existed."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
+"""The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 

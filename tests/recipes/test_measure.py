@@ -24,7 +24,8 @@ def test_measures_a_run_then_adds_only_missing_sections(tmp_path, capsys):
     profile = first["gradient_profile"]
     assert len(profile["per_feature"]) == 101 and profile["num_states"] == 1024
     assert 0 <= first["calibration"]["above_bound_fraction"] <= 1
-    assert "table2_perturbable" not in first  # the run perturbs every feature
+    on_perception = first["table2_perception"]
+    assert on_perception["value_deviation_mean"] <= first["table2"]["value_deviation_mean"] * 1.5
 
     older = {key: value for key, value in first.items() if key != "value_bias"}
     older["table2"]["policy_kl_mean"] = -1.0  # a section that must not be measured again
@@ -81,11 +82,9 @@ def test_achievable_bound_and_calibration_closed_form():
     assert out["excess_when_above_mean"] == pytest.approx((30 - bound[above]).mean().item())
 
 
-def test_a_masked_run_wants_table_two_on_its_blocks():
+def test_every_run_wants_table_two_on_the_perception_blocks():
     measure = load("measure")
     plain = {"loss": {"variant": "critic"}}
     masked = {"loss": {"variant": "critic", "perturb_blocks": ["lidar"]}}
-    assert "table2_perturbable" not in measure.wanted_sections(plain)
-    assert measure.wanted_sections(masked) - measure.wanted_sections(plain) == {
-        "table2_perturbable"
-    }
+    assert measure.wanted_sections(plain) == measure.wanted_sections(masked)
+    assert "table2_perception" in measure.wanted_sections(plain)

@@ -246,7 +246,7 @@ def write_preset(root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias
         robustness = {
             "table2": table2,
             "value_bias": {"value_bias_mean": bias + wobble},
-            "table2_perturbable": {"blocks": ["lidar"], **table2},
+            "table2_perception": {"blocks": ["lidar"], **table2},
             "gradient_profile": {
                 "per_feature": [0.5] * 101,
                 "blocks": {b: 0.5 for b in load("report").BLOCKS},
