@@ -57,7 +57,9 @@ BLOCKS = (
     "road_position",
 )  # torchrl_frm.envs.observation.OBSERVATION_LAYOUT, in order
 COMPLETION, ROUTE_LEFT, SPEED_NEEDED = 6, 8, 14  # navigation entries 0, 2 and 8 (driving.md)
+NAVIGATION = slice(6, 16)  # OBSERVATION_LAYOUT["navigation"]
 ROBUST_DIR = Path(__file__).resolve().parent / "robust"
+EVAL_EPS = 0.05  # Table II's attack (measure.py --eps)
 RESAMPLES = 10_000
 MARGIN = 0.04  # the paper's "within about +-0.04 of CAT", in crash rate and RC
 SEED = 0
@@ -684,6 +686,8 @@ PROFILE_COLUMNS = (
     ("route left", lambda p: p["per_feature"][ROUTE_LEFT]),
     ("speed needed", lambda p: p["per_feature"][SPEED_NEEDED]),
     ("dead features", lambda p: p["dead_features"]),
+    ("sum |dQ/df|", lambda p: sum(p["per_feature"])),
+    ("navigation sum", lambda p: sum(p["per_feature"][NAVIGATION])),
     *((block, lambda p, b=block: p["blocks"][b]) for block in BLOCKS),
     ("Q per metre left", lambda p: p["q_per_metre_left"]),
     ("Q above bound", lambda p: p["above_bound_fraction"]),
@@ -726,6 +730,50 @@ def gradient_section(groups: dict[str, list[dict]], out: Path, page: Path) -> li
     fig.savefig(out, dpi=120, metadata={"Software": None})
     plt.close(fig)
     return [*lines, "", f"![gradient profile]({_relative(out, page)})", ""]
+
+
+def deviation_budget(groups: dict[str, list[dict]]) -> list[str]:
+    """Why value deviation and calibration pull apart: value deviation per unit of |grad Q|_1.
+
+    Over every run with both a gradient profile and Table II, the value deviation (attack on
+    every feature) is close to a fixed multiple of the critic's summed mean |dQ/df|; the target
+    (value deviation at most cat's / 3) then caps that sum, and the sentence compares the cap
+    with what cat's calibrated critic spends on the navigation block alone.
+    """
+    pairs = [
+        (table2_value(run, "value_deviation_mean"), profile_of(run))
+        for group in groups.values()
+        for run in group
+    ]
+    pairs = [(vd, p) for vd, p in pairs if vd is not None and p is not None]
+    cat = [p for p in (profile_of(run) for run in groups.get("cat", [])) if p is not None]
+    cat_vd = [v for v in (table2_value(r, "value_deviation_mean") for r in groups["cat"]) if v]
+    if len(pairs) < 3 or not cat or not cat_vd:
+        return []
+    ratios = np.array([vd / sum(p["per_feature"]) for vd, p in pairs])
+    k = float(np.median(ratios))
+    budget = np.mean(cat_vd) / 3 / k
+    navigation = np.mean([sum(p["per_feature"][NAVIGATION]) for p in cat])
+    route_left = np.mean([p["per_feature"][ROUTE_LEFT] for p in cat])
+    target = np.mean(cat_vd) / 3
+    spent = (
+        f"more than the whole allowance, {navigation:.0f},"
+        if navigation > budget
+        else f"{navigation:.0f} of it"
+    )
+    return [
+        f"What the first criterion asks for. Across the {len(pairs)} runs above with both",
+        f"measurements, value deviation is {k:.3f} times the critic's sum of mean |dQ/df|",
+        f"(median ratio; range {ratios.min():.3f}-{ratios.max():.3f}), i.e. about",
+        f"{k / EVAL_EPS:.1f} eps |grad_f Q|_1 at the attack's eps {EVAL_EPS:g}. The target (value",
+        f"deviation at most {target:.2f}) then allows a sum of about {budget:.0f}, and a critic",
+        f"that reads the horizon as cat's calibrated critic does spends {spent} on the",
+        f"navigation block alone (route left: {route_left:.0f}). Under the all-feature attack a",
+        "critic meets the first criterion only by reading the horizon less than calibration",
+        "needs, or perception far less than cat does; the restricted attack above measures",
+        "the second way.",
+        "",
+    ]
 
 
 def robust_presets(folder: Path = ROBUST_DIR) -> tuple[str, ...]:
@@ -917,6 +965,7 @@ def beyond_section(
         "The gradient profile of the new critics:",
         "",
         *gradient_section(groups, out, page),
+        *deviation_budget(groups),
     ]
     return lines
 

@@ -304,7 +304,7 @@ def test_gradient_section_averages_each_block_over_runs(report, tmp_path):
     groups = report.load_study(tmp_path / "s", ("critic_smooth_l2",))
     lines = report.gradient_section(groups, tmp_path / "g.png", tmp_path / "page.md")
     row = next(line for line in lines if line.startswith("| critic_smooth_l2 |"))
-    assert row.startswith("| critic_smooth_l2 | 2 | 0.5 | 0.5 | 0.5 | 0 | 0.5 |")
+    assert row.startswith("| critic_smooth_l2 | 2 | 0.5 | 0.5 | 0.5 | 0 | 50.5 | 5 | 0.5 |")
     assert (tmp_path / "g.png").is_file()
     assert (
         report.gradient_section(
@@ -312,3 +312,32 @@ def test_gradient_section_averages_each_block_over_runs(report, tmp_path):
         )
         == []
     )
+
+
+def _profiled_run(value_deviation, per_feature):
+    return {
+        "record": {},
+        "robustness": {
+            "table2": {"value_deviation_mean": value_deviation},
+            "gradient_profile": {"per_feature": per_feature, "blocks": {}, "dead_features": 0},
+            "calibration": {"above_bound_fraction": 0.0, "excess_mean": 0.0},
+        },
+    }
+
+
+def test_deviation_budget_caps_the_summed_gradient_the_target_allows(report):
+    # value deviation 0.1 x sum |dQ/df| in every run: the target cat / 3 = 2 allows a sum of 20;
+    # cat spends 30 on the navigation block (entries 6-15 at 3 each), more than all of it
+    cat = [0.0] * 101
+    cat[6:16] = [3.0] * 10
+    cat[20] = 30.0  # sum 60, value deviation 6
+    lean = [0.1] * 101  # sum 10.1, value deviation 1.01
+    groups = {
+        "cat": [_profiled_run(6.0, cat), _profiled_run(6.0, cat)],
+        "lean": [_profiled_run(1.01, lean)],
+    }
+    text = " ".join(report.deviation_budget(groups))
+    assert "value deviation is 0.100 times" in text and "range 0.100-0.100" in text
+    assert "at most 2.00) then allows a sum of about 20" in text
+    assert "more than the whole allowance, 30, on the navigation block" in text
+    assert report.deviation_budget({"cat": groups["cat"]}) == []  # fewer than 3 runs
