@@ -14,6 +14,7 @@ from torchrl_frm.metrics import (
     PolicyProbe,
     action_deviation,
     action_deviation_curve,
+    attack_delta,
     closed_loop_attack_curve,
     gradient_norm,
     gradient_profile,
@@ -296,3 +297,58 @@ def test_bad_probe_and_batch_raise():
     with pytest.raises(ValueError, match="non-empty"):
         robustness_metrics(loss, TensorDict(batch_size=[0]))
     assert OBS_DIM and ACT_DIM
+
+
+class SquareQ(nn.Module):
+    """``Q = k (w.f)^2 + u.a``: for k = 1 it rises faster than it falls, for -1 the reverse."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.w = nn.Linear(dim, 1, bias=False)
+        self.u = nn.Linear(2, 1, bias=False)
+        self.k = nn.Parameter(torch.ones(1))
+
+    def forward(self, observation, action):
+        return self.k * self.w(observation) ** 2 + self.u(action)
+
+
+def test_value_deviation_reads_the_chosen_head_and_the_larger_side():
+    # Two heads with different slopes w_h and signs k_h; at |w_h.f| = s > e = eps |w_h|_1 the
+    # largest change of k (w_h.f)^2 is 2 s e + e^2, a rise for k = 1 and a fall for k = -1 (the
+    # other way moves it by 2 s e - e^2). The deviation is that larger change, unsigned, of the
+    # head asked for: the smaller side, a signed change or the other head each give another value.
+    dim = 3
+    W = torch.zeros(2, dim)
+    actor = Actor(nn.Linear(dim, 2, bias=False), in_keys=["observation"], spec=action_spec())
+    actor.module.weight.data.copy_(W)
+    critic = ValueOperator(SquareQ(dim), in_keys=["observation", "action"])
+    loss = TD3Loss(actor, critic, action_spec=action_spec(), num_qvalue_nets=2)
+    slopes = torch.tensor([[1.0, 2.0, 0.5], [-3.0, 0.5, 1.0]])
+    loss.qvalue_network_params["module", "w", "weight"].data.copy_(slopes[:, None])
+    loss.qvalue_network_params["module", "u", "weight"].data.zero_()
+    loss.qvalue_network_params["module", "k"].data.copy_(torch.tensor([[1.0], [-1.0]]))
+    batch = make_batch(batch=16, obs_dim=dim)
+    batch["observation"] = torch.full((16, dim), 2.0)
+    config = PGDConfig(eps=EPS, step_size=0.02, num_steps=3)
+    for head in (0, 1):
+        w = slopes[head]
+        s = (w * 2.0).sum().abs()  # |w.f|: the square is even, so the sign of s does not matter
+        e = EPS * w.abs().sum()
+        dev = value_deviation(PolicyProbe(loss, qvalue_head=head), batch, config)
+        torch.testing.assert_close(dev, torch.full((16,), (2 * s * e + e**2).item()))
+
+
+def test_the_critic_attack_lowers_q_at_the_attacked_action_for_nearly_every_sample():
+    actor, critic = make_td3_nets()
+    loss = TD3Loss(actor, critic, action_spec=action_spec())
+    probe = PolicyProbe(loss)
+    batch = make_batch(batch=128)
+    config = PGDConfig.evaluation(0.05)
+    features = probe.features(batch)
+    with torch.no_grad():
+        clean = probe.qvalue(batch, features, probe.action(batch, features))
+        for attack, lowers in (("critic", True), ("random", False)):
+            delta = attack_delta(probe, batch, config, attack, torch.Generator().manual_seed(0))
+            attacked = probe.qvalue(batch, features + delta, probe.action(batch, features + delta))
+            fraction = (attacked < clean).float().mean().item()
+            assert fraction > 0.95 if lowers else 0.2 < fraction < 0.8, (attack, fraction)
