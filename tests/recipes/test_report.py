@@ -15,7 +15,9 @@ KL = {"cat": 4.0, "actor": 8.0, "critic": 2.0, "joint": 0.5}
 GRAD = {"cat": 0.085, "actor": 0.07, "critic": 0.018, "joint": 0.023}
 
 
-def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRASH, rc=RC):
+def write_study(
+    root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRASH, rc=RC, kl=KL, grad=GRAD
+):
     for variant in CRASH:
         for seed in seeds:
             wobble = 0.002 * (seed - 2)
@@ -48,8 +50,8 @@ def write_study(root, value=VALUE, seeds=(0, 1, 2, 3, 4), sweep=False, crash=CRA
             table2 = {
                 "value_deviation_mean": value[variant] * (1 + wobble),
                 "value_deviation_q95": 2 * value[variant] * (1 + wobble),
-                "policy_kl_mean": KL[variant] * (1 + wobble),
-                "grad_norm_mean": GRAD[variant] * (1 + wobble),
+                "policy_kl_mean": kl[variant] * (1 + wobble),
+                "grad_norm_mean": grad[variant] * (1 + wobble),
             }
             curve = [{"eps": e, "action_deviation_mean": e * KL[variant]} for e in (0, 0.05)]
             closed = [
@@ -134,6 +136,36 @@ def test_verdicts_follow_the_data_and_flip_when_it_flips(report, tmp_path):
     # one seed per variant: nothing can be decided
     write_study(tmp_path / "one", seeds=(0,))
     assert set(verdicts(report, tmp_path / "one").values()) == {"inconclusive"}
+
+
+@pytest.mark.parametrize(
+    "claim, change",
+    [
+        ("1", {"value": dict(VALUE, critic=13 / 6)}),  # cat / critic = 6: the threshold itself
+        ("2", {"grad": dict(GRAD, joint=GRAD["critic"])}),  # a tie for the lowest
+        ("3", {"kl": dict(KL, joint=1.0)}),  # a 75% cut, exactly the threshold
+        ("4", {"kl": dict(KL, actor=KL["cat"])}),  # no change
+        ("5", {"crash": dict(CRASH, joint=CRASH["cat"] + 0.04)}),  # at the margin
+        ("6", {"rc": dict(RC, joint=RC["critic"])}),  # critic and joint alike: order unclear
+    ],
+)
+def test_each_claim_can_be_inconclusive_on_the_threshold(report, tmp_path, claim, change):
+    # the seeds' wobble (+-0.4%) straddles a statistic set on the claim's threshold
+    write_study(tmp_path / "s", **change)
+    assert verdicts(report, tmp_path / "s")[claim] == "inconclusive"
+
+
+@pytest.mark.parametrize(
+    "claim, change",
+    [
+        ("2", {"grad": dict(GRAD, joint=0.01)}),  # joint's gradient norm clearly the lowest
+        ("3", {"kl": dict(KL, joint=3.5)}),  # joint cuts KL by 12.5% only
+        ("4", {"kl": dict(KL, actor=2.0)}),  # actor lowers KL
+    ],
+)
+def test_claims_two_to_four_fail_when_the_data_turn(report, tmp_path, claim, change):
+    write_study(tmp_path / "s", **change)
+    assert verdicts(report, tmp_path / "s")[claim] == "not held"
 
 
 def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
