@@ -95,3 +95,37 @@ def test_parallel_env_collector_and_schedule(keeper):
     assert set(by_worker[0].flatten().tolist()) <= {400, 402}
     assert set(by_worker[1].flatten().tolist()) <= {401, 403}
     assert set(ids.tolist()) <= {400, 401, 402, 403}
+
+
+def test_each_adversarial_episode_replays_the_plan_made_against_its_own_normal_pass(keeper):
+    # 5 scenes on 3 envs: two chunks, the second padded. Every adversarial episode must replay
+    # the opponent plan that CAT's adversary makes against that scene's own normal-pass
+    # trajectory (not another scene's, not the env's training memory).
+    from torchrl_frm.envs.adversary import CATAdversary
+    from torchrl_frm.envs.batched import BatchedDrivingEnv
+
+    ids = [400, 407, 403, 411, 405]
+    env = BatchedDrivingEnv(3, terminate_on_crash=True)
+    replayed = {}
+    initial_state = env._initial_state
+
+    def recording(scene_ids, adversarial, targets):
+        traffic, episode = initial_state(scene_ids, adversarial, targets)
+        pairs = zip(scene_ids.tolist(), adversarial.tolist(), strict=True)
+        for row, (scene, adv) in enumerate(pairs):
+            if adv:
+                replayed.setdefault(scene, traffic.plan[row].clone())
+        return traffic, episode
+
+    env._initial_state = recording
+    result = cat_evaluation(env, keeper, ids)
+    assert sorted(replayed) == sorted(ids)
+    adversary = CATAdversary()
+    for k, scene in enumerate(ids):
+        expected = adversary.generate(
+            env.bank.batch([scene]),
+            result.normal.ego_poses[k : k + 1],
+            result.normal.ego_valid[k : k + 1],
+        ).states[0]
+        torch.testing.assert_close(replayed[scene], expected, msg=f"scene {scene}")
+    assert not torch.equal(replayed[ids[0]], replayed[ids[1]])  # plans differ between scenes
