@@ -219,3 +219,44 @@ def test_draw_state_continues_the_scene_and_adversary_draws():
     second = other.reset()
     assert torch.equal(first["scenario_id"], second["scenario_id"])
     assert torch.equal(first["observation"], second["observation"])
+
+
+# ------------------------------------------------- fast versions of the slow guarantees above
+def test_seeded_runs_repeat_fast(keeper):
+    # test_seeded_runs_repeat at 2 envs and 12 steps: scene draws and dynamics repeat per seed
+    def run(seed):
+        env = BatchedDrivingEnv(2, adversarial_probability=0.5)
+        env.set_seed(seed)
+        with torch.no_grad():
+            return env.rollout(12, keeper, break_when_any_done=False)
+
+    a, b = run(3), run(3)
+    assert torch.equal(a["observation"], b["observation"])
+    assert torch.equal(a["scenario_id"], b["scenario_id"])
+    ids = set()
+    for seed in range(4):
+        env = BatchedDrivingEnv(2)
+        env.set_seed(seed)
+        ids.add(tuple(env.reset()["scenario_id"].reshape(-1).tolist()))
+    assert len(ids) > 1  # another seed, other scenes
+
+
+def test_batch_equals_envs_run_one_by_one_fast(keeper):
+    # test_batch_equals_envs_run_one_by_one with 2 scenes (one of each mode) over 8 steps
+    ids, modes = [400, 405], [0, 1]
+    together = BatchedDrivingEnv(2)
+    td = together.reset(request(ids, modes))
+    singles = [BatchedDrivingEnv(1) for _ in ids]
+    tds = [env.reset(request([i], [m])) for env, i, m in zip(singles, ids, modes, strict=True)]
+    for _ in range(8):
+        td = together.step(keeper(td))["next"]
+        tds = [env.step(keeper(t))["next"] for env, t in zip(singles, tds, strict=True)]
+        assert torch.equal(td["observation"], torch.cat([t["observation"] for t in tds]))
+
+
+def test_the_adversary_raises_the_crash_rate_fast(keeper):
+    # test_backends_agree_on_the_cat_protocol's margin on the batched backend alone, 16 scenes
+    summary = cat_evaluation(
+        make_driving_env("batched", 16, terminate_on_crash=True), keeper, range(400, 416)
+    ).summary()
+    assert summary["adversarial/crash_rate"] - summary["normal/crash_rate"] >= 0.3
