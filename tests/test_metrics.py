@@ -11,6 +11,7 @@ from torchrl.objectives import SACLoss, TD3Loss
 
 from torchrl_frm import FRMTD3Loss, PGDConfig
 from torchrl_frm.metrics import (
+    AttackedPolicy,
     PolicyProbe,
     action_deviation,
     action_deviation_curve,
@@ -352,3 +353,34 @@ def test_the_critic_attack_lowers_q_at_the_attacked_action_for_nearly_every_samp
             attacked = probe.qvalue(batch, features + delta, probe.action(batch, features + delta))
             fraction = (attacked < clean).float().mean().item()
             assert fraction > 0.95 if lowers else 0.2 < fraction < 0.8, (attack, fraction)
+
+
+def test_attacks_on_a_linear_policy_closed_forms():
+    # One action output mu = w.f: MAD's maximiser of (w.d)^2 over the ball is eps sign(w) (up to
+    # the sign), its deviation eps |w|_1. The critic attack lowers Q = v.f + u mu = (v + u w).f
+    # along -sign(v + u w); the transfer attack does the same with the other critic's slopes.
+    # At eps 0 every attack leaves the actions clean.
+    dim = 4
+    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
+    W = torch.stack([w, torch.zeros(dim)])  # the second action is constant 0
+    own_v, own_u = torch.tensor([1.0, 1.0, -1.5, 3.0]), torch.tensor([0.5, 0.0])
+    other_v, other_u = torch.tensor([-2.0, 0.3, 0.1, -0.4]), torch.tensor([-1.0, 0.0])
+    own, other = td3_linear(W, own_v, own_u), td3_linear(W, other_v, other_u)
+    probe, judge = PolicyProbe(own), PolicyProbe(other)
+    batch = make_batch(batch=8, obs_dim=dim)
+    config = PGDConfig(eps=EPS, step_size=EPS / 2, num_steps=4, start="random")
+    mad = attack_delta(probe, batch, config, "action", torch.Generator().manual_seed(0))
+    torch.testing.assert_close(mad.abs(), torch.full_like(mad, EPS))
+    torch.testing.assert_close((mad * w.sign()).sum(-1).abs(), torch.full((8,), dim * EPS))
+    deviation = action_deviation(probe, batch, config, "action")
+    torch.testing.assert_close(deviation, torch.full((8,), EPS * w.abs().sum().item()))
+    for attack, (v, u) in (("critic", (own_v, own_u)), ("transfer", (other_v, other_u))):
+        delta = attack_delta(probe, batch, config, attack, critic=judge)
+        expected = -EPS * (v + u[0] * w).sign()
+        torch.testing.assert_close(delta, expected.expand(8, dim), msg=attack)
+    clean = probe.action(batch, probe.features(batch))
+    for attack in ("action", "critic", "transfer", "random"):
+        policy = AttackedPolicy(probe, PGDConfig(eps=0.0), attack, judge)
+        torch.testing.assert_close(policy(batch.clone())["action"], clean, msg=attack)
+    with pytest.raises(ValueError, match="transfer attack needs critic"):
+        attack_delta(probe, batch, config, "transfer")

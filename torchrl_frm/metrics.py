@@ -19,8 +19,10 @@ the head TD3's actor maximises); every ``delta`` is the attack's worst case in
   a layout): which features the critic reads, and which it has stopped reading.
 - action deviation (eq. 16): ``|mu(f + delta) - mu(f)|_2`` with ``mu`` the deterministic action
   (SAC: the tanh of the Normal's mean) and ``delta`` from ``attack``: ``"action"`` maximises
-  ``|mu(f + delta) - mu(f)|^2`` (eq. 16), ``"critic"`` minimises ``Q(f + delta, mu(f + delta))``
-  (the actor-side FRM objective), ``"random"`` draws ``delta`` uniformly in the ball.
+  ``|mu(f + delta) - mu(f)|^2`` (eq. 16, MAD), ``"critic"`` minimises ``Q(f + delta, mu(f +
+  delta))`` (the actor-side FRM objective), ``"transfer"`` does the same with another critic
+  (one that did not train with this policy, e.g. a cat run of another seed: a miscalibrated own
+  critic cannot blunt it), ``"random"`` draws ``delta`` uniformly in the ball.
 
 Beside them, :func:`value_bias` checks the critic against the returns its policy earns in closed
 loop (overestimation, and whether Q tracks the mean or the median of its TD targets).
@@ -43,8 +45,8 @@ from torchrl.objectives import LossModule, SACLoss, TD3Loss
 from torchrl_frm.objectives._frm import _infer_feature_key
 from torchrl_frm.pgd import PGDConfig
 
-ActionAttack = Literal["action", "critic", "random"]
-_ACTION_ATTACKS = ("action", "critic", "random")
+ActionAttack = Literal["action", "critic", "transfer", "random"]
+_ACTION_ATTACKS = ("action", "critic", "transfer", "random")
 
 
 class PolicyProbe:
@@ -256,9 +258,10 @@ def action_deviation(
     attack: ActionAttack = "action",
     generator: torch.Generator | None = None,
     mask: Tensor | None = None,
+    critic: PolicyProbe | None = None,
 ) -> Tensor:
     """Per-state ``|mu(f + delta) - mu(f)|_2`` under ``attack`` (eq. 16), shape ``[*batch]``."""
-    delta = attack_delta(probe, batch, config, attack, generator, mask)
+    delta = attack_delta(probe, batch, config, attack, generator, mask, critic)
     features = probe.features(batch)
     with torch.no_grad():
         clean = probe.action(batch, features)
@@ -272,8 +275,12 @@ def attack_delta(
     attack: ActionAttack,
     generator: torch.Generator | None = None,
     mask: Tensor | None = None,
+    critic: PolicyProbe | None = None,
 ) -> Tensor:
-    """The perturbation of ``attack`` (``"action"``, ``"critic"`` or ``"random"``) on ``batch``.
+    """The perturbation of ``attack`` (see the module docstring) on ``batch``.
+
+    ``critic``: the probe whose Q the ``"transfer"`` attack lowers (required for it); the
+    ``"critic"`` attack lowers ``probe``'s own.
 
     ``"random"`` is uniform in the l_inf ball (``config.norm`` is not read); ``mask``: optional
     boolean ``[feature_dim]``, the features the attack may perturb. ``generator``, if given,
@@ -297,9 +304,12 @@ def attack_delta(
             return (probe.action(batch, feature) - clean).pow(2).sum(-1)
 
     else:
+        if attack == "transfer" and critic is None:
+            raise ValueError("the transfer attack needs critic=PolicyProbe(another_loss).")
+        judge = probe if attack == "critic" else critic
 
         def objective(feature: Tensor) -> Tensor:
-            return -probe.qvalue(batch, feature, probe.action(batch, feature))
+            return -judge.qvalue(batch, feature, probe.action(batch, feature))
 
     return config.run(objective, features, generator=generator, mask=mask).delta
 
@@ -381,14 +391,24 @@ class AttackedPolicy(TensorDictModuleBase):
 
     Reads the feature entry, perturbs it with ``attack`` under ``config`` (nothing when
     ``config.eps == 0``) and writes ``mu(f + delta)`` to the action entry: the clean
-    observation stays in the TensorDict, only what the policy acts on is attacked.
+    observation stays in the TensorDict, only what the policy acts on is attacked. ``critic``:
+    the other critic of the ``"transfer"`` attack. Usable as the policy of
+    :func:`~torchrl_frm.envs.evaluation.cat_evaluation` (CAT's protocol under attack).
     """
 
-    def __init__(self, probe: PolicyProbe, config: PGDConfig, attack: ActionAttack) -> None:
+    def __init__(
+        self,
+        probe: PolicyProbe,
+        config: PGDConfig,
+        attack: ActionAttack,
+        critic: PolicyProbe | None = None,
+    ) -> None:
         super().__init__()
         if attack not in _ACTION_ATTACKS:
             raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
-        self.probe, self.config, self.attack = probe, config, attack
+        if attack == "transfer" and critic is None:
+            raise ValueError("the transfer attack needs critic=PolicyProbe(another_loss).")
+        self.probe, self.config, self.attack, self.critic = probe, config, attack, critic
         self.in_keys = [probe.feature_key]
         self.out_keys = [probe.action_key]
 
@@ -396,7 +416,9 @@ class AttackedPolicy(TensorDictModuleBase):
         """Write the attacked policy's action into ``tensordict``."""
         features = self.probe.features(tensordict)
         if self.config.eps > 0:
-            features = features + attack_delta(self.probe, tensordict, self.config, self.attack)
+            features = features + attack_delta(
+                self.probe, tensordict, self.config, self.attack, critic=self.critic
+            )
         with torch.no_grad():
             tensordict.set(self.probe.action_key, self.probe.action(tensordict, features))
         return tensordict
@@ -424,6 +446,7 @@ def closed_loop_attack_curve(
     config_for_eps: Callable[[float], PGDConfig] = PGDConfig.evaluation,
     crash_key="crashed",
     completion_key="route_completion",
+    critic_loss: LossModule | None = None,
     **probe_kwargs,
 ) -> list[dict]:
     """Closed-loop crash rate and route completion with every observation attacked (Fig. 3b).
@@ -433,6 +456,9 @@ def closed_loop_attack_curve(
     run first as the clean reference. An episode's outcome is read at its first ``done`` (or the
     last step if it never ends): ``("next", crash_key)`` and ``("next", completion_key)``.
 
+    ``critic_loss``: the loss whose critic the ``"transfer"`` attack lowers (its head
+    ``qvalue_head``), e.g. a cat run of another seed.
+
     Returns:
         One dict per eps, clean first: ``eps``, ``crash_rate``, ``route_completion``,
         ``crash_rate_increase`` and ``route_completion_drop`` (both relative to clean),
@@ -441,10 +467,11 @@ def closed_loop_attack_curve(
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
     probe = PolicyProbe(loss, **probe_kwargs)
+    critic = None if critic_loss is None else PolicyProbe(critic_loss, **probe_kwargs)
     results = []
     for eps in [0.0, *[e for e in eps_values if e != 0]]:
         config = config_for_eps(eps)
-        policy = AttackedPolicy(probe, config, attack)
+        policy = AttackedPolicy(probe, config, attack, critic)
         with torch.no_grad():
             rollout = env.rollout(
                 max_steps, policy, break_when_any_done=False, break_when_all_done=True

@@ -49,12 +49,18 @@ class EpisodeOutcomes:
         return torch.where(steps > 1, distance / ((steps - 1).clamp(min=1) * SAMPLE_PERIOD), 0.0)
 
     def summary(self) -> dict[str, float]:
-        """Crash rate, route completion, off-road and arrival rates, mean speed (episode means)."""
+        """Crash rate, route completion, off-road, arrival and failure rates, mean speed.
+
+        Episode means. ``failure_rate`` counts every episode that does not arrive: a crash, a
+        departure from the road or a time-out (a car that stalls under attack fails too).
+        """
+        arrival = self.arrived.float().mean().item()
         return {
             "crash_rate": self.crashed.float().mean().item(),
             "route_completion": self.route_completion.float().mean().item(),
             "out_of_road_rate": self.out_of_road.float().mean().item(),
-            "arrival_rate": self.arrived.float().mean().item(),
+            "arrival_rate": arrival,
+            "failure_rate": 1.0 - arrival,
             "mean_speed": self.mean_speed().mean().item(),
         }
 
