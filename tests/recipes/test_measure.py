@@ -88,3 +88,50 @@ def test_every_run_wants_table_two_on_the_perception_blocks():
     masked = {"loss": {"variant": "critic", "perturb_blocks": ["lidar"]}}
     assert measure.wanted_sections(plain) == measure.wanted_sections(masked)
     assert "table2_perception" in measure.wanted_sections(plain)
+
+
+@pytest.mark.slow
+def test_attack_suite_fills_its_cells_resumes_and_names_the_strongest(tmp_path):
+    recipe = load("cat_frm")
+    runs = [
+        recipe.main(
+            [
+                *TINY,
+                "loss.variant=cat",
+                f"seed={k}",
+                f"output.dir={tmp_path}",
+                f"output.name=cat_seed{k}",
+            ]
+        )
+        for k in (0, 1)
+    ]
+    attacks = load("measure_attacks")
+    args = [str(runs[0]), "--scenes", "4", "--eps", "0.05", "--pgd-steps", "3", "--restarts", "0"]
+    attacks.main([*args, "--attacks", "random", "critic"])
+    first = json.loads((runs[0] / "attacks.json").read_text())
+    assert first["scenario_ids"] == [400, 401, 402, 403]
+    assert set(first["cells"]) == {"random", "critic"} and "transfer_from" not in first
+    for summary in (first["clean"], first["cells"]["critic"]["0.05"]):
+        for mode in ("normal", "adversarial"):
+            failure = summary[f"{mode}/failure_rate"]
+            assert failure == pytest.approx(1 - summary[f"{mode}/arrival_rate"])
+            assert failure >= summary[f"{mode}/crash_rate"]  # a crash never arrives
+    attacks.main([*args])  # resumes: adds action and transfer, keeps the two measured cells
+    second = json.loads((runs[0] / "attacks.json").read_text())
+    assert second["cells"]["critic"] == first["cells"]["critic"]
+    assert set(second["cells"]) == set(attacks.ATTACKS)
+    assert second["transfer_from"].endswith("cat_seed1")  # the cat run of the next seed
+    best = second["strongest"]["0.05"]
+    rates = {
+        a: (c["0.05"]["normal/failure_rate"] + c["0.05"]["adversarial/failure_rate"]) / 2
+        for a, c in second["cells"].items()
+    }
+    assert best["attack"] in rates and best["failure_rate"] == max(rates.values())
+
+
+def test_the_transfer_source_is_the_cat_run_of_the_next_seed(tmp_path):
+    attacks = load("measure_attacks")
+    assert attacks.transfer_source(tmp_path / "critic_seed4") == tmp_path / "cat_seed0"
+    assert attacks.transfer_source(tmp_path / "critic_smooth_l2_seed1") == tmp_path / "cat_seed2"
+    with pytest.raises(ValueError, match="seed"):
+        attacks.transfer_source(tmp_path / "td3_joint_eps0.1")
