@@ -37,6 +37,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_frm import FRMSACLoss, FRMTD3Loss
 from torchrl_frm.envs import BACKENDS, OBS_DIM, TEST_IDS, adversarial_probability, make_driving_env
+from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.envs.rules import RewardConfig
 from torchrl_frm.envs.specs import ACTION_DIM
@@ -927,7 +928,7 @@ def rng_state(env: EnvBase) -> dict:
     state = {"cpu": torch.get_rng_state().numpy().tobytes()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         state["cuda"] = [s.numpy().tobytes() for s in torch.cuda.get_rng_state_all()]
-    if hasattr(env, "draw_state"):
+    if isinstance(env, BatchedDrivingEnv):  # (a ParallelEnv would forward the call to workers)
         state["env"] = env.draw_state()
     return state
 
@@ -940,7 +941,7 @@ def restore_rng_state(state: dict | Tensor, env: EnvBase) -> None:
     torch.set_rng_state(_byte_tensor(state["cpu"]))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all([_byte_tensor(s) for s in state["cuda"]])
-    if "env" in state and hasattr(env, "set_draw_state"):
+    if "env" in state and isinstance(env, BatchedDrivingEnv):
         env.set_draw_state(state["env"])
 
 

@@ -619,3 +619,15 @@ def test_rng_state_survives_a_checkpoint_mapped_to_another_device(utils, tmp_pat
     older, draw = torch.get_rng_state(), torch.rand(2)
     utils.restore_rng_state(older, env)
     assert torch.equal(torch.rand(2), draw)
+
+
+def test_rng_state_of_a_highway_batch_keeps_to_torch_generators(utils):
+    # a SerialEnv / ParallelEnv forwards unknown attributes to its workers: the env's own draws
+    # are the batched backend's only, never asked of highway-env workers
+    from torchrl_frm.envs import make_driving_env
+
+    env = make_driving_env("highway", num_envs=2, parallel=False)
+    state = utils.rng_state(env)
+    assert set(state) <= {"cpu", "cuda"}
+    utils.restore_rng_state(state, env)
+    env.close()
