@@ -626,7 +626,7 @@ def test_rng_state_of_a_highway_batch_keeps_to_torch_generators(utils):
     # are the batched backend's only, never asked of highway-env workers
     from torchrl_frm.envs import make_driving_env
 
-    env = make_driving_env("highway", num_envs=2, parallel=False)
+    env = make_driving_env("highway", num_envs=2)  # a ParallelEnv: hasattr(env, any) is True
     state = utils.rng_state(env)
     assert set(state) <= {"cpu", "cuda"}
     utils.restore_rng_state(state, env)
