@@ -926,7 +926,28 @@ def beyond_section(
                 for m in ("value_deviation_mean", "value_deviation_q95", "policy_kl_mean")
             ]
             lines.append(f"| {name} | {len(rows)} | " + " | ".join(cells) + " |")
-    lines += [
+    candidates = {  # a preset without FRM (cat_l2loss) is a baseline, not a candidate
+        name: group
+        for name, group in beyond.items()
+        if group[0]["record"]["config"]["loss"]["variant"] != "cat"
+    }
+    return [
+        *lines,
+        *target_lines(candidates, runs.get("cat", []), rng),
+        "The gradient profile of the new critics:",
+        "",
+        *gradient_section(groups, out, page),
+        *deviation_budget(groups),
+    ]
+
+
+def target_lines(
+    candidates: dict[str, list[dict]], cat: list[dict], rng: np.random.Generator
+) -> list[str]:
+    """The target table of the candidate variants and the recommendation it supports."""
+    if not candidates:
+        return []
+    lines = [
         "",
         "The target for a recommended variant (mean over seeds, 100 test scenes), each criterion",
         "with the page's bootstrap rule against cat:",
@@ -935,8 +956,8 @@ def beyond_section(
         "|---|" + "---|" * (len(TARGETS) + 1),
     ]
     held, by_mean = {}, {}
-    for name, group in beyond.items():
-        verdicts = target_verdicts(group, runs.get("cat", []), rng)
+    for name, group in candidates.items():
+        verdicts = target_verdicts(group, cat, rng)
         held[name] = sum(v == "held" for v, _ in verdicts)
         by_mean[name] = sum(
             met_by_mean(point, side, bound)
@@ -947,8 +968,10 @@ def beyond_section(
             f"| {name} | " + " | ".join(cells) + f" | {held[name]} ({by_mean[name]} by the mean) |"
         )
     winners = [name for name, count in held.items() if count == len(TARGETS)]
-    best = max(beyond, key=lambda n: (held[n], by_mean[n], len(beyond[n]), n))
-    lines += [
+    best = max(candidates, key=lambda n: (held[n], by_mean[n], len(candidates[n]), n))
+    seeds = len(candidates[best])
+    return [
+        *lines,
         "",
         "Each cell: the verdict, and in brackets the statistic at the means (value deviation: the",
         "ratio to cat's; crash rates and RC: the difference to cat's; value bias: its size).",
@@ -959,15 +982,10 @@ def beyond_section(
             if winners
             else f"no variant meets the target yet; closest: {best} ({held[best]} of "
             f"{len(TARGETS)} criteria held, {by_mean[best]} met by the mean, "
-            f"{len(beyond[best])} seeds)."
+            f"{seeds} seed{'s' if seeds != 1 else ''})."
         ),
         "",
-        "The gradient profile of the new critics:",
-        "",
-        *gradient_section(groups, out, page),
-        *deviation_budget(groups),
     ]
-    return lines
 
 
 def overestimation_section(runs: dict[str, list[dict]], out: Path, page: Path) -> list[str]:

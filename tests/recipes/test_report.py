@@ -240,7 +240,9 @@ def test_crash_section_correlates_crash_rate_with_each_figure(report, tmp_path, 
     assert (tmp_path / "f.png").exists()
 
 
-def write_preset(root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias=0.5):
+def write_preset(
+    root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias=0.5, variant="critic"
+):
     """Runs of a robust preset ``name`` beside a study (closed loop, Table II, profile)."""
     for seed in seeds:
         wobble = 0.002 * (seed - 1)
@@ -253,7 +255,7 @@ def write_preset(root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias
         folder = root / f"{name}_seed{seed}"
         folder.mkdir(parents=True)
         loss = {
-            "variant": "critic",
+            "variant": variant,
             "eps": 0.11,
             "step_size": 0.055,
             "ball": "l2",
@@ -373,3 +375,13 @@ def test_deviation_budget_caps_the_summed_gradient_the_target_allows(report):
     assert "at most 2.00) then allows a sum of about 20" in text
     assert "more than the whole allowance, 30, on the navigation block" in text
     assert report.deviation_budget({"cat": groups["cat"]}) == []  # fewer than 3 runs
+
+
+def test_a_preset_without_frm_is_a_baseline_not_a_candidate(report, tmp_path):
+    write_study(tmp_path / "s")
+    write_preset(tmp_path / "s", "cat_l2loss", variant="cat")
+    runs = report.load_study(tmp_path / "s")
+    beyond = report.load_study(tmp_path / "s", ("cat_l2loss",))
+    lines = report.beyond_section(runs, beyond, tmp_path / "b.png", tmp_path / "page.md")
+    assert any(line.startswith("| cat_l2loss | no FRM; TD loss smooth_l1 |") for line in lines)
+    assert not any(line.startswith("Recommendation") for line in lines)
