@@ -933,11 +933,59 @@ def beyond_section(
     }
     return [
         *lines,
+        *baseline_lines(groups, candidates),
         *target_lines(candidates, runs.get("cat", []), rng),
         "The gradient profile of the new critics:",
         "",
         *gradient_section(groups, out, page),
         *deviation_budget(groups),
+    ]
+
+
+def td_loss(group: list[dict]) -> str:
+    """The TD loss a group of runs trained with (``smooth_l1`` for records without the key)."""
+    return group[0]["record"]["config"]["loss"].get("loss_function", "smooth_l1")
+
+
+def baseline_lines(groups: dict[str, list[dict]], candidates: dict[str, list[dict]]) -> list[str]:
+    """Each candidate against the cat runs trained with the same TD loss (means over seeds)."""
+    baselines = {
+        td_loss(group): name
+        for name, group in groups.items()
+        if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
+    }
+    rows = []
+    for name, group in candidates.items():
+        base = baselines.get(td_loss(group))
+        if base is None:
+            continue
+        cells = []
+        for metric, kind in (
+            ("value_deviation_mean", "ratio"),
+            ("policy_kl_mean", "ratio"),
+            ("normal/crash_rate", "difference"),
+            ("adversarial/crash_rate", "difference"),
+            ("normal/route_completion", "difference"),
+        ):
+            mine, theirs = sweep_values(group, metric), sweep_values(groups[base], metric)
+            if not mine or not theirs:
+                cells.append("-")
+            elif kind == "ratio":
+                cells.append(f"{np.mean(mine) / np.mean(theirs):.2f}x")
+            else:
+                cells.append(f"{np.mean(mine) - np.mean(theirs):+.3f}")
+        rows.append(f"| {name} | {base} | {len(group)} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    return [
+        "",
+        "Against cat trained with the same TD loss (the variant's mean over the baseline's; the",
+        "l2 TD loss changes cat itself):",
+        "",
+        "| variant | baseline | seeds | value deviation | policy KL | crash normal | crash "
+        "adversarial | RC normal |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
     ]
 
 

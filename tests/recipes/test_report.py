@@ -241,7 +241,15 @@ def test_crash_section_correlates_crash_rate_with_each_figure(report, tmp_path, 
 
 
 def write_preset(
-    root, name, seeds=(0, 1, 2), crash=0.1, rc=0.9, value=4.0, bias=0.5, variant="critic"
+    root,
+    name,
+    seeds=(0, 1, 2),
+    crash=0.1,
+    rc=0.9,
+    value=4.0,
+    bias=0.5,
+    variant="critic",
+    td_loss="smooth_l1",
 ):
     """Runs of a robust preset ``name`` beside a study (closed loop, Table II, profile)."""
     for seed in seeds:
@@ -262,7 +270,7 @@ def write_preset(
             "critic_objective": "smooth",
             "critic_beta": 1.0,
             "perturb_blocks": ["lidar"],
-            "loss_function": "smooth_l1",
+            "loss_function": td_loss,
         }
         record = {
             "config": {"seed": seed, "loss": loss},
@@ -385,3 +393,25 @@ def test_a_preset_without_frm_is_a_baseline_not_a_candidate(report, tmp_path):
     lines = report.beyond_section(runs, beyond, tmp_path / "b.png", tmp_path / "page.md")
     assert any(line.startswith("| cat_l2loss | no FRM; TD loss smooth_l1 |") for line in lines)
     assert not any(line.startswith("Recommendation") for line in lines)
+
+
+def test_each_candidate_meets_the_cat_of_its_own_td_loss(report, tmp_path):
+    # cat (Huber) has value deviation 13 and crash 0.10 (write_study); the l2 baseline 20 and
+    # 0.05: an l2 candidate at 4 and 0.15 is 0.20x and +0.100 against it, not against cat
+    write_study(tmp_path / "s")
+    write_preset(tmp_path / "s", "cat_l2loss", variant="cat", td_loss="l2", value=20.0, crash=0.05)
+    write_preset(tmp_path / "s", "critic_l2loss", td_loss="l2", value=4.0, crash=0.15)
+    write_preset(tmp_path / "s", "critic_smooth_l2", value=6.5)
+    groups = {"cat": report.load_study(tmp_path / "s")["cat"]}
+    groups.update(
+        report.load_study(tmp_path / "s", ("cat_l2loss", "critic_l2loss", "critic_smooth_l2"))
+    )
+    candidates = {k: v for k, v in groups.items() if k not in ("cat", "cat_l2loss")}
+    rows = {
+        line.split(" | ")[0][2:]: line
+        for line in report.baseline_lines(groups, candidates)
+        if line.startswith("| critic")
+    }
+    assert rows["critic_l2loss"].startswith("| critic_l2loss | cat_l2loss | 3 | 0.20x |")
+    assert "| +0.100 | +0.100 |" in rows["critic_l2loss"]
+    assert rows["critic_smooth_l2"].startswith("| critic_smooth_l2 | cat | 3 | 0.50x |")
