@@ -33,6 +33,7 @@ from cli import ArgumentParser
 VARIANTS = ("cat", "actor", "critic", "joint")
 FRM = ("actor", "critic", "joint")
 COLORS = {"actor": "C0", "cat": "C1", "critic": "C2", "joint": "C3"}  # as Fig. 2 (plot.py)
+EXTRA_COLORS = ("C4", "C5", "C6", "C7", "C8", "C9", "black", "sienna", "teal")  # the presets
 MODES = ("normal", "adversarial")
 TABLE2 = (
     ("value_deviation_mean", "mean abs Q(f)-Q(f')"),
@@ -719,7 +720,8 @@ def gradient_section(groups: dict[str, list[dict]], out: Path, page: Path) -> li
     for i, (name, group) in enumerate(profiles.items()):
         values = np.array([[p["blocks"][b] for b in BLOCKS] for p in group])
         xs = np.arange(len(BLOCKS)) + (i - (len(profiles) - 1) / 2) * width
-        color = COLORS.get(name, f"C{4 + i}")
+        extra = sum(n not in COLORS for n in list(profiles)[:i])
+        color = COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)])
         ax.bar(xs, values.mean(0), width, yerr=values.std(0), label=name, capsize=2, color=color)
     ax.set_xticks(np.arange(len(BLOCKS)), BLOCKS, fontsize=8)
     ax.set(yscale="log", ylabel="mean |dQ/df| (head 0)")
