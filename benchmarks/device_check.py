@@ -253,11 +253,7 @@ def main(argv: list[str] | None = None) -> dict:
         value["ok"] for value in report.values() if isinstance(value, dict) and "ok" in value
     )
     report["seconds"] = round(time.perf_counter() - start, 1)
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    _module(ROOT / "benchmarks" / "device_syncs.py", "device_syncs").print_report(report, args.out)
     return report
 
 

@@ -250,12 +250,17 @@ def main(argv: list[str] | None = None) -> dict:
         "update": out["update"]["syncs"] <= TARGETS["update"],
         "evaluation_step": out["evaluation_step"]["syncs"] <= TARGETS["evaluation_step"],
     }
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    print_report(out, args.out)
     return out
+
+
+def print_report(report: dict, out: Path | None) -> None:
+    """Print ``report`` as JSON, and write it to ``out`` too when given."""
+    text = json.dumps(report, indent=2)
+    print(text)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -144,22 +144,31 @@ def calibration(cfg: dict, loss, states: TensorDict) -> dict:
     }
 
 
-def extra_sections(cfg: dict, loss, states: TensorDict, eps: float) -> dict:
+EXTRA_SECTIONS = ("gradient_profile", "calibration", "table2_perception")
+
+
+def extra_sections(
+    cfg: dict, loss, states: TensorDict, eps: float, sections=EXTRA_SECTIONS
+) -> dict:
     """The gradient profile, the calibration and Table II with the perception blocks attacked.
 
     The last compares every run on the blocks a perception-masked run trains against (the
-    attack may move those 84 features only), like with like.
+    attack may move those 84 features only), like with like. Only ``sections`` are measured
+    (a run measured before one of them existed gets just that one; Table II is the dear one).
     """
-    profile = gradient_profile(loss, states, OBSERVATION_LAYOUT)
-    table = robustness_metrics(loss, states, eps=eps, mask=feature_mask(list(PERCEPTION_BLOCKS)))
-    return {
-        "gradient_profile": profile,
-        "calibration": calibration(cfg, loss, states),
-        "table2_perception": {
+    out = {}
+    if "gradient_profile" in sections:
+        out["gradient_profile"] = gradient_profile(loss, states, OBSERVATION_LAYOUT)
+    if "calibration" in sections:
+        out["calibration"] = calibration(cfg, loss, states)
+    if "table2_perception" in sections:
+        mask = feature_mask(list(PERCEPTION_BLOCKS))
+        table = robustness_metrics(loss, states, eps=eps, mask=mask)
+        out["table2_perception"] = {
             "blocks": list(PERCEPTION_BLOCKS),
             **{k: v for k, v in table.items() if isinstance(v, float)},
-        },
-    }
+        }
+    return out
 
 
 def wanted_sections(cfg: dict) -> set[str]:
@@ -244,7 +253,7 @@ def main(argv: list[str] | None = None) -> None:
                 if "value_bias" in missing:
                     measured["value_bias"] = measure_value_bias(cfg, loss)
                 torch.manual_seed(0)
-                measured.update(extra_sections(cfg, loss, states, args.eps))
+                measured.update(extra_sections(cfg, loss, states, args.eps, missing))
                 write_json(out, measured)
                 print(f"added {sorted(missing)} to {out}")
                 continue
