@@ -11,8 +11,11 @@ copy of a host-made tensor onto the device (``torch.rand(...).to(device)``), whi
 transfer but no wait. A kernel launch is counted for every dispatched op that writes new memory
 (outputs that alias no input).
 
-Counted per env step of the batched backend at each ``--sizes`` N (with its automatic resets,
-over a rollout of ``--steps``, so resets are amortised), per reset of all N envs, per
+The batched backend is counted on its GPU path (``dense=True``, what it runs on any device but
+the CPU: the same bits as the CPU's compacted path, with no data-dependent shapes), on whatever
+``--device``. Counted per env step of the batched backend at each ``--sizes`` N (with its
+automatic resets, over a rollout of ``--steps``, so resets are amortised), per reset of all N
+envs, per
 ``UpdateStep`` call of the recipe (TD3 with joint FRM), per collected batch of the recipe's
 collector and per step of CAT's evaluation protocol.
 
@@ -20,7 +23,10 @@ collector and per step of CAT's evaluation protocol.
         [--out results/benchmarks/device_syncs.json]
 
 Targets (issue: the GPU path): at most 4 syncs per env step at every N, 0 per update, at most 2
-per evaluation step; ``targets_met`` says which hold.
+per evaluation step; ``targets_met`` says which hold. ``own_syncs`` counts those this package's
+code asks for (``by_site``); the rest come from TorchRL's ``EnvBase`` (``rollout``'s done checks
+and ``reset``'s partial-reset checks, one ``any()`` per done key), which ``env_step_own`` leaves
+out.
 """
 
 from __future__ import annotations
@@ -131,13 +137,20 @@ def count(fn, repeats: int = 1, sites: bool = False) -> dict:
     }
     if sites:
         out["by_site"] = {k: v / repeats for k, v in counter.sites.most_common()}
+        # The package's own syncs; the rest are TorchRL's (rollout and reset machinery).
+        out["own_syncs"] = sum(counter.sites.values()) / repeats
     return out
 
 
 def env_counts(num_envs: int, steps: int, device: torch.device) -> dict:
     """Per env step (resets amortised over a rollout) and per full reset, at ``num_envs``."""
     env = make_driving_env(
-        "batched", num_envs, adversarial_probability=0.5, terminate_on_crash=True, device=device
+        "batched",
+        num_envs,
+        adversarial_probability=0.5,
+        terminate_on_crash=True,
+        device=device,
+        dense=True,
     )
     policy = IDMLaneKeeper().as_policy()
     with torch.no_grad():
@@ -175,6 +188,7 @@ def recipe_counts(device: torch.device) -> dict:
         ]
     )
     env = utils.make_env(cfg, device)
+    env.dense = True  # the GPU path, whatever the device
     actor, qvalue = utils.make_networks(cfg, env, device)
     loss, updater = utils.make_loss(cfg, actor, qvalue, env, device)
     step = utils.UpdateStep(cfg, loss, utils.make_optimizers(cfg, loss), updater)
@@ -204,6 +218,7 @@ def evaluation_counts(device: torch.device, scenes: int) -> dict:
         scenario_order="cycle",
         terminate_on_crash=True,
         device=device,
+        dense=True,
     )
     policy = IDMLaneKeeper().as_policy()
     steps = Counter()
@@ -212,11 +227,12 @@ def evaluation_counts(device: torch.device, scenes: int) -> dict:
         steps["n"] += 1
         return policy(td)
 
-    counts = count(lambda: cat_evaluation(env, counted, list(TEST_IDS)[:scenes]))
+    counts = count(lambda: cat_evaluation(env, counted, list(TEST_IDS)[:scenes]), sites=True)
     n = max(steps["n"], 1)
     return {
         "steps": n,
         "syncs": counts["syncs"] / n,
+        "own_syncs": counts["own_syncs"] / n,
         "by_kind": {k: v / n for k, v in counts["by_kind"].items()},
         "launches": counts["launches"] / n,
     }
@@ -240,6 +256,7 @@ def main(argv: list[str] | None = None) -> dict:
         "machine": platform.machine(),
         "device": str(device),
         "torch": torch.__version__,
+        "path": "dense (the GPU path)",
         "env": envs,
         **recipe_counts(device),
         "evaluation_step": evaluation_counts(device, args.eval_scenes),
@@ -247,6 +264,7 @@ def main(argv: list[str] | None = None) -> dict:
     worst_step = max(e["step"]["syncs"] for e in envs)
     out["targets_met"] = {
         "env_step": worst_step <= TARGETS["env_step"],
+        "env_step_own": max(e["step"]["own_syncs"] for e in envs) <= TARGETS["env_step"],
         "update": out["update"]["syncs"] <= TARGETS["update"],
         "evaluation_step": out["evaluation_step"]["syncs"] <= TARGETS["evaluation_step"],
     }

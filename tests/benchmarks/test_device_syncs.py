@@ -47,4 +47,30 @@ def test_counter_sees_every_kind_of_host_sync():
 def test_the_recipe_update_reads_nothing_back():
     out = load().recipe_counts(torch.device("cpu"))
     assert out["update"]["syncs"] == 0 and out["update"]["launches"] > 0
-    assert out["collected_batch"]["syncs"] > 0  # the env does, today: the benchmark sees it
+    assert out["collected_batch"]["syncs"] > 0  # TorchRL's collector checks for done envs
+
+
+def test_the_dense_env_step_reads_back_only_the_reset_rows():
+    """The GPU path's own syncs: none per step, one per partial reset (which rows), at any N."""
+    syncs = load()
+    for num_envs in (4, 64):
+        out = syncs.env_counts(num_envs, steps=6, device=torch.device("cpu"))
+        sites = out["step"]["by_site"]
+        # At most one site: the reset's ``nonzero`` of the rows to reset.
+        assert len(sites) <= 1 and all(
+            site.startswith("batched.py:") and site.endswith(" nonzero") for site in sites
+        ), sites
+        assert out["step"]["own_syncs"] <= 1.0
+
+
+def test_the_compacted_env_step_is_counted_too():
+    """The counter is not blind to the env: the CPU path's compaction shows as syncs."""
+    from torchrl_frm.envs import make_driving_env
+    from torchrl_frm.envs.scripted import IDMLaneKeeper
+
+    env = make_driving_env("batched", 16, adversarial_probability=0.5, dense=False)
+    policy = IDMLaneKeeper().as_policy()
+    with torch.no_grad():
+        env.rollout(2, policy, break_when_any_done=False)
+        out = load().count(lambda: env.rollout(4, policy, break_when_any_done=False), sites=True)
+    assert out["own_syncs"] / 4 > 20

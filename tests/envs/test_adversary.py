@@ -137,6 +137,23 @@ def test_scores_agree_with_highway_env_polygon_checks(bank):
                 )
 
 
+def test_dense_scores_equal_compacted_scores(bank):
+    """Scoring without data-dependent shapes (the GPU path) gives the compacted scores' bits."""
+    batch = bank.batch([401, 455, 470, 488], dtype=torch.float64)
+    cands = CATAdversary().candidates(batch)
+    ego, valid = reference_trajectory(batch)
+    generator = torch.Generator().manual_seed(0)
+    # Five stored trajectories per scene: the reference one and four shifted copies.
+    shift = torch.randn(4, 5, 1, 3, generator=generator, dtype=torch.float64) * 2
+    stored = ego[:, None] + shift * torch.tensor([1.0, 1.0, 0.05], dtype=torch.float64)
+    stored_valid = valid[:, None].expand(-1, 5, -1)
+    args = (cands.samples(), cands.prior, cands.feasible, stored, stored_valid)
+    compacted, dense = score_candidates(*args), score_candidates(*args, dense=True)
+    for name in ("score", "first_overlap", "closest"):
+        assert torch.equal(getattr(dense, name), getattr(compacted, name)), name
+    assert (compacted.first_overlap >= 0).sum() > 20
+
+
 def test_generate_targets_the_stored_trajectory(bank):
     batch = bank.batch(range(400, 500), dtype=torch.float64)
     ego, valid = reference_trajectory(batch)
@@ -187,6 +204,24 @@ def test_ego_memory_keeps_the_last_five():
         poses[0, :2, 0, 0].tolist() == [7.0, 9.0] and valid[0, :2].all() and not valid[0, 2:].any()
     )
     assert poses[1, 0, 0, 0].item() == 8.0
+
+
+def test_ego_memory_masked_push_equals_pushing_the_kept_rows_one_at_a_time():
+    """A masked push with an id 7 times over stores what 7 single pushes of the kept rows do."""
+    generator = torch.Generator().manual_seed(0)
+    ids = torch.tensor([2, 0, 2, 2, 1, 2, 2, 2, 0, 2, 2])
+    mask = torch.tensor([1, 1, 1, 0, 1, 1, 1, 1, 0, 1, 1], dtype=torch.bool)
+    poses = torch.rand(len(ids), 4, 3, generator=generator)
+    valid = torch.rand(len(ids), 4, generator=generator) < 0.8
+    batched, single = (EgoMemory(num_scenarios=3, capacity=5, num_samples=4) for _ in range(2))
+    for memory in (batched, single):  # an occupied ring to start from
+        memory.push(torch.tensor([2, 2, 1]), poses[:3] + 5, valid[:3])
+    batched.push(ids, poses, valid, mask)
+    for row in mask.nonzero().flatten().tolist():
+        single.push(ids[row : row + 1], poses[row : row + 1], valid[row : row + 1])
+    for name in ("poses", "valid", "next_slot"):
+        assert torch.equal(getattr(batched, name), getattr(single, name)), name
+    assert batched.get(torch.tensor([2]))[1].any()
 
 
 def test_adversarial_schedule():

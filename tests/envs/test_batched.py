@@ -221,6 +221,46 @@ def test_draw_state_continues_the_scene_and_adversary_draws():
     assert torch.equal(first["observation"], second["observation"])
 
 
+def test_dense_steps_equal_compacted_steps_with_resets_and_memory(keeper):
+    """The GPU path's env (``dense=True``) gives the CPU path's outputs and memory, bit for bit.
+
+    A collector-style loop with automatic partial resets, half the resets adversarial, so that
+    plans are drawn from the memory that finished episodes wrote.
+    """
+    envs = [
+        BatchedDrivingEnv(12, adversarial_probability=0.5, terminate_on_crash=True, dense=dense)
+        for dense in (False, True)
+    ]
+    tds = []
+    for env in envs:
+        env.set_seed(5)
+        tds.append(env.reset())
+    assert not envs[0].dense and envs[1].dense
+    resets = 0
+    for _ in range(40):
+        outs = [env.step(keeper(td)) for env, td in zip(envs, tds, strict=True)]
+        for key in ("observation", "reward", "done", "crashed", "scenario_id", "adversarial"):
+            assert torch.equal(outs[0]["next", key], outs[1]["next", key]), key
+        done = outs[0]["next", "done"]
+        resets += int(done.sum())
+        tds = []
+        for env, out in zip(envs, outs, strict=True):
+            td = out["next"].clone()
+            if done.any():
+                td.update(env.reset(TensorDict(_reset=done, batch_size=[12])))
+            tds.append(td)
+    for name in ("poses", "valid", "next_slot"):
+        assert torch.equal(getattr(envs[0].memory, name), getattr(envs[1].memory, name)), name
+    assert resets > 3
+
+
+def test_dense_env_checks_actions_on_the_device():
+    env = BatchedDrivingEnv(2, dense=True)
+    env.reset()
+    with pytest.raises(RuntimeError, match="non-finite"):
+        env.step(TensorDict(action=torch.full((2, 2), torch.nan), batch_size=[2]))
+
+
 # ------------------------------------------------- fast versions of the slow guarantees above
 def test_seeded_runs_repeat_fast(keeper):
     # test_seeded_runs_repeat at 2 envs and 12 steps: scene draws and dynamics repeat per seed

@@ -56,18 +56,19 @@ def test_boxes_overlap_matches_highway_env_polygons():
     np.testing.assert_array_equal(ours, np.asarray(theirs))
 
 
-def test_ray_to_boxes_distances():
+@pytest.mark.parametrize("dense", [False, True])
+def test_ray_to_boxes_distances(dense):
     origin = torch.zeros(1, 2, dtype=torch.float64)
     angles = torch.tensor([[0.0, math.pi, math.pi / 2]], dtype=torch.float64)
     boxes = torch.tensor([[[20.0, 0.0, 0.0], [0.0, 10.0, math.pi / 2]]], dtype=torch.float64)
     present = torch.tensor([[True, True]])
-    d = ray_to_boxes(origin, angles, boxes, present, 50.0)
+    d = ray_to_boxes(origin, angles, boxes, present, 50.0, dense=dense)
     torch.testing.assert_close(d, torch.tensor([[17.5, 50.0, 7.5]], dtype=torch.float64))
     # An absent box is not seen; the origin inside a box reads 0.
-    d = ray_to_boxes(origin, angles, boxes, torch.tensor([[False, True]]), 50.0)
+    d = ray_to_boxes(origin, angles, boxes, torch.tensor([[False, True]]), 50.0, dense=dense)
     assert d[0, 0] == 50.0
     inside = ray_to_boxes(
-        torch.tensor([[20.5, 0.3]], dtype=torch.float64), angles, boxes, present, 50.0
+        torch.tensor([[20.5, 0.3]], dtype=torch.float64), angles, boxes, present, 50.0, dense=dense
     )
     torch.testing.assert_close(inside, torch.zeros(1, 3, dtype=torch.float64))
 
@@ -108,6 +109,19 @@ def test_ray_to_boxes_matches_ray_marching_near_the_range_limit():
     assert ray_to_boxes(
         origin, angles, boxes[:2].unsqueeze(0), torch.ones(1, 2, dtype=torch.bool), 50.0
     ).tolist() == [[49.5, 50.0]]
+
+
+def test_ray_to_boxes_dense_equals_compacted_bit_for_bit():
+    """Masking the far boxes gives the compacted list's bits, near the range limit included."""
+    generator = torch.Generator().manual_seed(0)
+    poses = torch.rand(32, 16, 3, generator=generator, dtype=torch.float64) * 140 - 70
+    present = torch.rand(32, 16, generator=generator) < 0.7
+    origin = torch.rand(32, 2, generator=generator, dtype=torch.float64) * 10
+    angles = torch.rand(32, 72, generator=generator, dtype=torch.float64) * 2 * math.pi
+    compacted = ray_to_boxes(origin, angles, poses, present, 50.0)
+    dense = ray_to_boxes(origin, angles, poses, present, 50.0, dense=True)
+    assert torch.equal(dense, compacted)
+    assert 0.05 < (compacted < 50.0).double().mean() < 0.95
 
 
 def test_ray_to_lines_distances():

@@ -146,7 +146,8 @@ def test_collision_precheck_pairs_equal_the_dense_all_pairs_check():
     traffic.state = torch.stack([x, y, torch.zeros_like(x), speed], -1)
     traffic.present = torch.rand(shape, generator=generator) < 0.8
     dt = 0.1
-    b, i, j = precheck_pairs(traffic, dt)
+    pairs = precheck_pairs(traffic, dt)
+    b, i, j = pairs.env, pairs.first, pairs.second
     found = {(int(p), int(q), int(r)) for p, q, r in zip(b, i, j, strict=True)}
     assert len(found) == len(b)  # no pair twice
     distance = (traffic.state[:, None, :, :2] - traffic.state[:, :, None, :2]).norm(dim=-1)
@@ -160,3 +161,58 @@ def test_collision_precheck_pairs_equal_the_dense_all_pairs_check():
     expected = {tuple(map(int, pair)) for pair in dense.nonzero()}
     assert found == expected and len(expected) > 300
     assert not any(pair[0] < 4 for pair in found)
+    every = precheck_pairs(traffic, dt, dense=True)  # the GPU path: every pair, masked
+    rows, column = every.passed.nonzero(as_tuple=True)
+    masked = {
+        (int(p), int(every.first[0, c]), int(every.second[0, c]))
+        for p, c in zip(rows, column, strict=True)
+    }
+    assert masked == expected
+
+
+def _clone(traffic):
+    from dataclasses import fields
+
+    from torchrl_frm.envs.traffic import Traffic
+
+    return Traffic(**{f.name: getattr(traffic, f.name).clone() for f in fields(traffic)})
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dense_frames_equal_compacted_frames_bit_for_bit(dtype):
+    """The GPU path (no data-dependent shapes) simulates the same bits as the compacted one.
+
+    64 envs, half adversarial, 40 s of traffic with lane changes, replayed opponents, crashes and
+    impacts; the ego brakes hard and steers so that it is hit and rammed.
+    """
+    from dataclasses import fields
+
+    from torchrl_frm.envs.adversary import SIM_DT
+    from torchrl_frm.envs.traffic import simulate_frame
+
+    env = BatchedDrivingEnv(64, dtype=dtype)
+    request = TensorDict(
+        reset_scenario_id=torch.arange(64).unsqueeze(-1),
+        reset_adversarial=(torch.arange(64) % 2).unsqueeze(-1),
+        batch_size=[64],
+    )
+    env.reset(request)
+    compacted, dense = _clone(env.traffic), _clone(env.traffic)
+    generator = torch.Generator().manual_seed(1)
+    impacts = crashes = changes = 0
+    for frame in range(400):
+        if frame % 5 == 0:  # a new ego action every decision step, as the env applies them
+            ego = torch.rand(64, 2, generator=generator, dtype=dtype) * torch.tensor(
+                [10.0, 0.6], dtype=dtype
+            ) - torch.tensor([7.0, 0.3], dtype=dtype)
+            for traffic in (compacted, dense):
+                traffic.action = torch.cat([ego.unsqueeze(1), traffic.action[:, 1:]], 1)
+        simulate_frame(compacted, SIM_DT)
+        simulate_frame(dense, SIM_DT, dense=True)
+        for field in fields(compacted):
+            got, want = getattr(dense, field.name), getattr(compacted, field.name)
+            assert torch.equal(got, want), (frame, field.name)
+        impacts += int(compacted.has_impact.sum())
+        changes += int((compacted.lane != compacted.target_lane).sum())
+    crashes = int(compacted.crashed.sum())
+    assert impacts > 0 and crashes > 5 and changes > 50

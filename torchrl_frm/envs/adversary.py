@@ -246,6 +246,7 @@ def score_candidates(
     feasible: torch.Tensor,
     ego: torch.Tensor,
     ego_valid: torch.Tensor,
+    dense: bool = False,
 ) -> CandidateScores:
     """CAT's score of each candidate against the stored ego trajectories.
 
@@ -255,6 +256,8 @@ def score_candidates(
         feasible: ``[B, J]`` bool.
         ego: ``[B, M, K, 3]`` stored ego poses at the same sample times.
         ego_valid: ``[B, M, K]`` bool; a trajectory with no valid sample has ``P2 = 0``.
+        dense: box-test every pose pair and mask the far ones (no data-dependent shape: no host
+            sync on a GPU) instead of compacting the near ones; the same result.
     """
     samples = min(opponent.shape[2], ego.shape[2])
     opponent, ego, ego_valid = (
@@ -266,10 +269,13 @@ def score_candidates(
     distance = torch.where(ego_valid.unsqueeze(1), distance, torch.full_like(distance, torch.inf))
     # Boxes further apart than their diagonal cannot overlap: only the near pairs (a few percent)
     # go through the box test. The margin only admits more pairs, so the result is exact.
-    near = (distance <= VEHICLE_DIAGONAL + 1e-3).nonzero(as_tuple=True)
-    overlap = torch.zeros_like(distance, dtype=torch.bool)
-    b, j, m, k = near
-    overlap[near] = boxes_overlap(opponent[b, j, k], ego[b, m, k])  # [B, J, M, K]
+    near = distance <= VEHICLE_DIAGONAL + 1e-3
+    if dense:
+        overlap = near & boxes_overlap(opponent.unsqueeze(2), ego.unsqueeze(1))  # [B, J, M, K]
+    else:
+        overlap = torch.zeros_like(near)
+        b, j, m, k = near = near.nonzero(as_tuple=True)
+        overlap[near] = boxes_overlap(opponent[b, j, k], ego[b, m, k])
     hit = overlap.any(-1)
     first = torch.where(hit, overlap.int().argmax(-1), torch.full_like(hit, -1, dtype=torch.int64))
     # 0.99 ** (k + 1) from a fixed table: a tensor power's rounding depends on the layout.
@@ -332,17 +338,13 @@ def reference_trajectory(
     return poses, t <= batch.time_budget[:, None] + 1e-6
 
 
-def _first_occurrences(ids: torch.Tensor) -> torch.Tensor:
-    """Bool mask of the first occurrence of each value in a 1-D tensor."""
-    earlier = (ids[:, None] == ids[None, :]).tril(diagonal=-1)
-    return ~earlier.any(-1)
-
-
 class EgoMemory:
     """Per-scenario ring buffer of the ego's last ``capacity`` executed trajectories.
 
     Trajectories are poses at the sample times ``0.5 (k + 1)`` s, ``[K, 3]`` with a ``[K]`` valid
-    mask (samples after the episode ended are invalid).
+    mask (samples after the episode ended are invalid). ``poses [S, capacity, K, 3]`` and
+    ``valid [S, capacity, K]`` are views of storage with one scratch scenario more, where
+    :meth:`push` sends the rows it does not store, so that no shape depends on the data.
     """
 
     def __init__(
@@ -355,31 +357,49 @@ class EgoMemory:
         if capacity < 1 or num_samples < 1 or num_scenarios < 1:
             raise ValueError("num_scenarios, capacity and num_samples must all be >= 1")
         self.capacity, self.num_samples = capacity, num_samples
-        self.poses = torch.zeros(num_scenarios, capacity, num_samples, 3, device=device)
-        self.valid = torch.zeros(
-            num_scenarios, capacity, num_samples, dtype=torch.bool, device=device
+        self._poses = torch.zeros(num_scenarios + 1, capacity, num_samples, 3, device=device)
+        self._valid = torch.zeros(
+            num_scenarios + 1, capacity, num_samples, dtype=torch.bool, device=device
         )
         self.next_slot = torch.zeros(num_scenarios, dtype=torch.int64, device=device)
 
-    def push(self, scenario_ids: torch.Tensor, poses: torch.Tensor, valid: torch.Tensor) -> None:
+    @property
+    def poses(self) -> torch.Tensor:
+        """``[S, capacity, K, 3]`` stored poses."""
+        return self._poses[:-1]
+
+    @property
+    def valid(self) -> torch.Tensor:
+        """``[S, capacity, K]`` bool, which stored samples are valid."""
+        return self._valid[:-1]
+
+    def push(
+        self,
+        scenario_ids: torch.Tensor,
+        poses: torch.Tensor,
+        valid: torch.Tensor,
+        mask: torch.Tensor | None = None,
+    ) -> None:
         """Store one trajectory per id (``poses [B, K, 3]``, ``valid [B, K]``), evicting the oldest.
 
-        An id repeated in one call stores each of its trajectories, in order.
+        Only the rows where ``mask [B]`` is true are stored (default: all). An id repeated in one
+        call stores each of its trajectories, in order (the last ``capacity`` of them stay).
         """
-        ids = scenario_ids.to(self.next_slot.device).long()
-        first = _first_occurrences(ids)
-        if not first.all():  # store repeated ids one round at a time, keeping their order
-            self.push(ids[first], poses[first.to(poses.device)], valid[first.to(valid.device)])
-            rest = ~first
-            self.push(ids[rest], poses[rest.to(poses.device)], valid[rest.to(valid.device)])
-            return
+        device = self.next_slot.device
+        ids = scenario_ids.to(device).long()
+        keep = torch.ones_like(ids, dtype=torch.bool) if mask is None else mask.to(device)
+        same = (ids[:, None] == ids[None, :]) & keep[:, None] & keep[None, :]  # [B, B]
+        rank = same.tril(diagonal=-1).sum(-1)  # earlier kept rows with the same id
+        stored = keep & (rank >= same.sum(-1) - self.capacity)
+        slot = (self.next_slot[ids] + rank) % self.capacity
+        row = torch.where(stored, ids, len(self.next_slot))  # the rest go to the scratch row
         k = min(poses.shape[1], self.num_samples)
-        slot = self.next_slot[ids]
-        self.poses[ids, slot] = 0.0
-        self.valid[ids, slot] = False
-        self.poses[ids, slot, :k] = poses[:, :k].to(self.poses)
-        self.valid[ids, slot, :k] = valid[:, :k].to(self.valid.device)
-        self.next_slot[ids] = (slot + 1) % self.capacity
+        self._poses[row, slot] = 0.0
+        self._valid[row, slot] = False
+        self._poses[row, slot, :k] = poses[:, :k].to(self._poses)
+        self._valid[row, slot, :k] = valid[:, :k].to(device)
+        counts = torch.zeros_like(self.next_slot).index_add_(0, ids, keep.long())
+        self.next_slot.add_(counts).remainder_(self.capacity)
 
     def get(self, scenario_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(poses [B, capacity, K, 3], valid [B, capacity, K])``; empty slots are all invalid."""
@@ -436,6 +456,7 @@ class CATAdversary:
         ego_poses: torch.Tensor,
         ego_valid: torch.Tensor,
         candidates: CandidateSamples | None = None,
+        dense: bool = False,
     ) -> OpponentPlan:
         """Choose each scenario's opponent plan against its stored ego trajectories.
 
@@ -445,6 +466,7 @@ class CATAdversary:
             ego_valid: ``[B, M, K]``.
             candidates: ``batch``'s candidates as ``self.candidates(batch).sampled()`` gives them
                 (kept from an earlier call); computed here when ``None``.
+            dense: score without data-dependent shapes (:func:`score_candidates`).
         """
         if candidates is None:
             candidates = self.candidates(batch).sampled()
@@ -454,6 +476,7 @@ class CATAdversary:
             candidates.feasible,
             ego_poses.to(candidates.poses),
             ego_valid.to(candidates.poses.device),
+            dense,
         )
         choice, collides = select_candidate(scores)
         rows = torch.arange(len(choice), device=choice.device)

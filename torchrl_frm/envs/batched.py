@@ -34,6 +34,7 @@ from torchrl_frm.envs.traffic import RowState, Traffic, closest_lane, simulate_f
 FRAMES_PER_STEP = round(SAMPLE_PERIOD / SIM_DT)
 NUM_SLOTS = 1 + MAX_BACKGROUND
 PLAN_FRAMES = round(PLAN_HORIZON / SIM_DT) + 1
+CANDIDATE_CHUNK = 128  # scenarios whose adversary candidates are rolled out at once
 
 
 @dataclass
@@ -74,6 +75,10 @@ class BatchedDrivingEnv(EnvBase):
         device: where every tensor lives (envs, adversary, memory).
         dtype: float dtype of the simulation (float64 for parity checks).
         lane_changes: MOBIL lane changes for the traffic (highway-env's default: on).
+        dense: step without ops whose output shape depends on the data, so that a step on a GPU
+            waits for no host sync (:class:`~torchrl_frm.envs.traffic.Selection`): the same bits,
+            more arithmetic. None (default): dense on every device but the CPU, where compacting
+            the few vehicles and pairs that need work is faster.
 
     Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
     :mod:`torchrl_frm.envs.specs`.
@@ -92,6 +97,7 @@ class BatchedDrivingEnv(EnvBase):
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
         lane_changes: bool = True,
+        dense: bool | None = None,
     ) -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -110,6 +116,7 @@ class BatchedDrivingEnv(EnvBase):
         self.reward_config = RewardConfig.from_dict(reward)
         self.dtype = dtype
         self.lane_changes = bool(lane_changes)
+        self.dense = self.device.type != "cpu" if dense is None else bool(dense)
         self.adversary = CATAdversary()
         self._all = self.bank.batch(range(len(self.bank)), device=self.device, dtype=dtype)
         self.memory = EgoMemory(len(self.bank), device=self.device)
@@ -121,6 +128,7 @@ class BatchedDrivingEnv(EnvBase):
         self._observation: torch.Tensor | None = None  # [N, OBS_DIM], the last one returned
         self._candidate_cache: CandidateSamples | None = None  # per bank scenario, filled lazily
         self._cached: torch.Tensor | None = None
+        self._bank_cached = False  # dense: every scenario's candidates are in the cache
         set_driving_specs(self, self.batch_size, self.device)
 
     @property
@@ -190,11 +198,14 @@ class BatchedDrivingEnv(EnvBase):
                 return torch.full((count,), -1, dtype=torch.int64, device=self.device)
             return tensordict[key].reshape(self.num_envs)[rows].to(self.device).long()
 
-        ids = requested("reset_scenario_id")
-        choose = ids < 0
-        if choose.any():
-            ids = torch.where(choose, self._draw_ids(count), ids)
-        self.bank.check_ids(ids)
+        if tensordict is None or "reset_scenario_id" not in tensordict.keys():
+            ids = self._draw_ids(count)  # from the checked pool: nothing to read back
+        else:  # requested ids (evaluation): checked on the host, once per reset
+            ids = requested("reset_scenario_id")
+            choose = ids < 0
+            if choose.any():
+                ids = torch.where(choose, self._draw_ids(count), ids)
+            self.bank.check_ids(ids)
         adversarial = requested("reset_adversarial")
         draw = (
             torch.rand(count, generator=self._generator).to(self.device)
@@ -236,7 +247,10 @@ class BatchedDrivingEnv(EnvBase):
             .expand(count, PLAN_FRAMES, 4)
             .clone()
         )
-        if adversarial.any():
+        if self.dense:  # every row's plan, kept where adversarial: no data-dependent shape
+            plans = self._plans(batch, ids, targets, None)
+            plan = torch.where(adversarial.view(-1, 1, 1), plans, plan)
+        elif adversarial.any():
             plan[adversarial] = self._plans(
                 batch.index(adversarial), ids[adversarial], targets, adversarial
             )
@@ -281,31 +295,44 @@ class BatchedDrivingEnv(EnvBase):
         return traffic, episode
 
     def _plans(
-        self, batch: ScenarioBatch, ids: torch.Tensor, targets, adversarial: torch.Tensor
+        self, batch: ScenarioBatch, ids: torch.Tensor, targets, adversarial: torch.Tensor | None
     ) -> torch.Tensor:
+        """The opponents' plans of ``batch`` (the reset rows where ``adversarial``; None: all)."""
         if targets is None:
             poses, valid = self.memory.get(ids)
+        elif adversarial is None:
+            poses, valid = targets
         else:
             poses, valid = targets[0][adversarial], targets[1][adversarial]
         return self.adversary.generate(
-            batch, poses.to(self.dtype), valid, self._candidates(ids)
+            batch, poses.to(self.dtype), valid, self._candidates(ids), dense=self.dense
         ).states
 
     def _candidates(self, ids: torch.Tensor) -> CandidateSamples:
         """The adversary's candidates of scenarios ``ids``, rolled out once per scenario."""
         if self._cached is None:
             self._cached = torch.zeros(len(self.bank), dtype=torch.bool, device=self.device)
-        missing = ids[~self._cached[ids]].unique()
-        if len(missing):
-            fresh = self.adversary.candidates(self._all.index(missing)).sampled()
+        if self.dense:  # the whole bank once, so that later resets read back nothing
+            if not self._bank_cached:
+                self._fill_candidates(torch.arange(len(self.bank), device=self.device))
+                self._bank_cached = True
+            return CandidateSamples(*(t[ids] for t in _tensors(self._candidate_cache)))
+        self._fill_candidates(ids[~self._cached[ids]].unique())
+        return CandidateSamples(*(t[ids] for t in _tensors(self._candidate_cache)))
+
+    def _fill_candidates(self, missing: torch.Tensor) -> None:
+        """Roll out and keep the candidates of the scenarios ``missing`` (unique ids)."""
+        if len(missing) == 0:
+            return
+        for chunk in missing.split(CANDIDATE_CHUNK):
+            fresh = self.adversary.candidates(self._all.index(chunk)).sampled()
             if self._candidate_cache is None:
                 self._candidate_cache = CandidateSamples(
                     *(t.new_zeros(len(self.bank), *t.shape[1:]) for t in _tensors(fresh))
                 )
             for kept, new in zip(_tensors(self._candidate_cache), _tensors(fresh), strict=True):
-                kept[missing] = new
-            self._cached[missing] = True
-        return CandidateSamples(*(t[ids] for t in _tensors(self._candidate_cache)))
+                kept[chunk] = new
+            self._cached[chunk] = True
 
     # ------------------------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -315,7 +342,9 @@ class BatchedDrivingEnv(EnvBase):
                 f"action must have shape ({self.num_envs}, {ACTION_DIM}), got {tuple(action.shape)}"
             )
         action = action.to(self.device, self.dtype)
-        if not torch.isfinite(action).all():
+        if self.dense:  # checked on the device, raised at the next sync
+            torch._assert_async(torch.isfinite(action).all(), "action has non-finite entries")
+        elif not torch.isfinite(action).all():
             raise ValueError("action has non-finite entries")
         action = action.clamp(-1.0, 1.0)
         traffic, episode = self.traffic, self.episode
@@ -324,7 +353,7 @@ class BatchedDrivingEnv(EnvBase):
         )
         traffic.action = torch.cat([ego_action.unsqueeze(1), traffic.action[:, 1:]], 1)
         for _ in range(FRAMES_PER_STEP):
-            simulate_frame(traffic, SIM_DT, self.lane_changes)
+            simulate_frame(traffic, SIM_DT, self.lane_changes, self.dense)
         episode.last_action = action
         episode.time = episode.time + SAMPLE_PERIOD
         episode.steps = episode.steps + 1
@@ -358,11 +387,15 @@ class BatchedDrivingEnv(EnvBase):
         live = ~episode.over
         k = (episode.steps - 1).clamp(0, MAX_SAMPLES - 1)
         rows = torch.arange(self.num_envs, device=self.device)
-        writable = live & (episode.steps - 1 < MAX_SAMPLES)
-        episode.executed[rows[writable], k[writable]] = ego[writable]
-        episode.executed_valid[rows[writable], k[writable]] = True
+        writable = (live & (episode.steps - 1 < MAX_SAMPLES)).unsqueeze(-1)
+        episode.executed[rows, k] = torch.where(writable, ego, episode.executed[rows, k])
+        episode.executed_valid[rows, k] |= writable.squeeze(-1)
         finished = live & ends
-        if finished.any():
+        if self.dense:
+            self.memory.push(
+                episode.scenario_id, episode.executed, episode.executed_valid, finished
+            )
+        elif finished.any():
             self.memory.push(
                 episode.scenario_id[finished],
                 episode.executed[finished],
@@ -391,6 +424,7 @@ class BatchedDrivingEnv(EnvBase):
             episode.route_length[rows],
             episode.time[rows],
             episode.time_budget[rows],
+            dense=self.dense,
         ).float()
         n = self.num_envs
         false = torch.zeros(n, dtype=torch.bool, device=self.device)

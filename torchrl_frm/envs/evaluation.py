@@ -146,9 +146,11 @@ def _run_chunk(env: EnvBase, policy, request: dict) -> list[torch.Tensor]:
         device=env.device,
     )
     td = env.reset(td)
-    finished = torch.zeros(width, dtype=torch.bool)
+    # Outcomes gather on the env's device; the one read-back per step is "all finished?".
+    device = td.device if td.device is not None else torch.device("cpu")
+    finished = torch.zeros(width, dtype=torch.bool, device=device)
     outcome = {
-        key: torch.zeros(width, dtype=dtype)
+        key: torch.zeros(width, dtype=dtype, device=device)
         for key, dtype in (
             ("crashed", torch.bool),
             ("route_completion", torch.float32),
@@ -156,30 +158,33 @@ def _run_chunk(env: EnvBase, policy, request: dict) -> list[torch.Tensor]:
             ("arrived", torch.bool),
         )
     }
-    poses = torch.zeros(width, MAX_SAMPLES, 3)
-    valid = torch.zeros(width, MAX_SAMPLES, dtype=torch.bool)
+    poses = torch.zeros(width, MAX_SAMPLES, 3, device=device)
+    valid = torch.zeros(width, MAX_SAMPLES, dtype=torch.bool, device=device)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for step in range(MAX_EPISODE_STEPS):
             td = env.step(policy(td))
             nxt = td["next"]
             live = ~finished
-            poses[live, step] = nxt["ego_pose"].reshape(width, 3).float().cpu()[live]
-            valid[live, step] = True
-            done = nxt["done"].reshape(width).cpu()
+            pose = nxt["ego_pose"].reshape(width, 3).float().to(device)
+            poses[:, step] = torch.where(live.unsqueeze(-1), pose, poses[:, step])
+            valid[:, step] = live
             for key in outcome:
-                value = nxt[key].reshape(width).cpu()
-                outcome[key] = torch.where(live, value.to(outcome[key].dtype), outcome[key])
-            finished |= done
+                value = nxt[key].reshape(width).to(device, outcome[key].dtype)
+                outcome[key] = torch.where(live, value, outcome[key])
+            finished |= nxt["done"].reshape(width).to(device)
             if finished.all():
                 break
             td = step_mdp(td)
     return [
-        outcome["crashed"],
-        outcome["route_completion"],
-        outcome["out_of_road"],
-        outcome["arrived"],
-        poses.unsqueeze(1),
-        valid.unsqueeze(1),
+        tensor.cpu()
+        for tensor in (
+            outcome["crashed"],
+            outcome["route_completion"],
+            outcome["out_of_road"],
+            outcome["arrived"],
+            poses.unsqueeze(1),
+            valid.unsqueeze(1),
+        )
     ]
 
 

@@ -32,6 +32,7 @@ def make_driving_env(
     parallel: bool = True,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
+    dense: bool | None = None,
 ) -> EnvBase:
     """A TorchRL driving env ready for a ``Collector``.
 
@@ -55,6 +56,8 @@ def make_driving_env(
         parallel: see ``num_envs``.
         device: the batched backend's device (``"highway"`` runs on the CPU only).
         dtype: the batched backend's float dtype.
+        dense: the batched backend steps without data-dependent shapes (no host sync on a GPU;
+            the same bits); None: on every device but the CPU (``BatchedDrivingEnv``'s ``dense``).
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway
@@ -66,6 +69,8 @@ def make_driving_env(
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if backend == "highway" and torch.device(device).type != "cpu":
         raise ValueError("the highway backend runs on the CPU; use backend='batched' for a device")
+    if backend == "highway" and dense:
+        raise ValueError("dense is a batched-backend option; the highway backend has no GPU path")
     ids = [int(i) for i in scenario_ids]
     if not ids:
         raise ValueError("scenario_ids is empty")
@@ -84,7 +89,9 @@ def make_driving_env(
     if backend == "batched":
         from torchrl_frm.envs.batched import BatchedDrivingEnv
 
-        return BatchedDrivingEnv(num_envs, scenario_ids=ids, device=device, dtype=dtype, **base)
+        return BatchedDrivingEnv(
+            num_envs, scenario_ids=ids, device=device, dtype=dtype, dense=dense, **base
+        )
     configs = [{**base, "scenario_ids": ids[w::num_envs]} for w in range(num_envs)]
     first = _make_highway(configs[0])  # builds here, so a bad config fails in this process
     if num_envs == 1:

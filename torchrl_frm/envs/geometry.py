@@ -161,6 +161,7 @@ def ray_to_boxes(
     max_range: float,
     length: float = VEHICLE_LENGTH,
     width: float = VEHICLE_WIDTH,
+    dense: bool = False,
 ) -> torch.Tensor:
     """Lidar: distance along rays to the nearest oriented box (slab test in each box's frame).
 
@@ -172,19 +173,26 @@ def ray_to_boxes(
         max_range: sensor range [m], returned where no box is hit.
         length: box length [m].
         width: box width [m].
+        dense: cast against every box and mask the far ones (no data-dependent shape: no host
+            sync on a GPU) instead of a compacted list of the near ones; the same bits.
 
     Returns:
         ``[B, R]`` distances in ``[0, max_range]`` (0 if the origin lies inside a box).
     """
-    # Only boxes that can reach into the range are cast against (a compacted list of pairs).
+    # Only boxes that can reach into the range count: compacted ([P]) or masked ([B, V]).
     rel = origin.unsqueeze(1) - poses[..., :2]  # [B, V, 2]
     reach = max_range + math.hypot(length, width) / 2
-    b, v = (present & (_dot(rel, rel) <= reach * reach)).nonzero(as_tuple=True)
-    rel, heading, angles_b = rel[b, v], poses[b, v, 2], angles[b]  # [P, 2], [P], [P, R]
+    near = present & (_dot(rel, rel) <= reach * reach)
+    if dense:
+        b = torch.arange(len(rel), device=rel.device).unsqueeze(-1)
+        v = torch.arange(rel.shape[1], device=rel.device).unsqueeze(0)
+    else:
+        b, v = near.nonzero(as_tuple=True)
+    rel, heading, angles_b = rel[b, v], poses[b, v, 2], angles[b]  # [..., 2], [...], [..., R]
     c, s = torch.cos(heading).unsqueeze(-1), torch.sin(heading).unsqueeze(-1)
-    # Ray origin and direction in each box frame: [P, R].
-    ox = rel[:, :1] * c + rel[:, 1:] * s
-    oy = -rel[:, :1] * s + rel[:, 1:] * c
+    # Ray origin and direction in each box frame: [..., R].
+    ox = rel[..., :1] * c + rel[..., 1:] * s
+    oy = -rel[..., :1] * s + rel[..., 1:] * c
     rel_angle = angles_b - heading.unsqueeze(-1)
     dx, dy = torch.cos(rel_angle), torch.sin(rel_angle)
     t_near = torch.zeros_like(dx)
@@ -205,6 +213,9 @@ def ray_to_boxes(
         )
         t_near, t_far = torch.maximum(t_near, lo), torch.minimum(t_far, hi)
     distance = torch.where(t_near <= t_far, t_near, torch.full_like(t_near, max_range))
+    if dense:
+        distance = torch.where(near.unsqueeze(-1), distance, max_range)
+        return distance.amin(1).clamp(max=max_range)
     nearest = torch.full_like(angles, max_range)
     nearest = nearest.scatter_reduce(0, b.unsqueeze(-1).expand_as(distance), distance, "amin")
     return nearest.clamp(max=max_range)

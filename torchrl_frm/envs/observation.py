@@ -51,6 +51,7 @@ def observe(
     route_length: torch.Tensor,
     time: torch.Tensor,
     time_budget: torch.Tensor,
+    dense: bool = False,
 ) -> torch.Tensor:
     """The observation of ``B`` egos.
 
@@ -64,6 +65,7 @@ def observe(
         route_length: ``[B]`` route length [m].
         time: ``[B]`` elapsed time [s].
         time_budget: ``[B]`` time budget [s].
+        dense: the lidar without data-dependent shapes (see ``geometry.ray_to_boxes``).
 
     Returns:
         ``[B, 101]`` float tensor in [0, 1], laid out as in :data:`OBSERVATION_LAYOUT`.
@@ -111,7 +113,9 @@ def observe(
     lane_lines = ray_to_lines(y, _ray_angles(heading, LANE_RAYS), dividers, LANE_RANGE) / LANE_RANGE
     poses = others[..., :3]
     lidar = (
-        ray_to_boxes(ego[:, :2], _ray_angles(heading, LIDAR_RAYS), poses, present, LIDAR_RANGE)
+        ray_to_boxes(
+            ego[:, :2], _ray_angles(heading, LIDAR_RAYS), poses, present, LIDAR_RANGE, dense=dense
+        )
         / LIDAR_RANGE
     )
     nearest = _nearest_vehicles(ego, others, present)

@@ -101,6 +101,43 @@ def take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return values.gather(1, expanded)
 
 
+@dataclass
+class Selection:
+    """The ``(env, slot)`` pairs a rare per-vehicle computation runs on, and how to write back.
+
+    Compacted (``dense=False``): ``rows, slots`` are ``[P]`` indices of the selected vehicles, one
+    ``nonzero`` (a host sync on a GPU) sizes them. Dense: ``rows [B, 1]``, ``slots [1, N]`` index
+    every vehicle and ``mask [B, N]`` says which are selected, so no shape depends on the data.
+    Code indexed with ``(rows, slots)`` runs unchanged either way, and every op here rounds alike
+    wherever an element sits, so both give the same bits.
+    """
+
+    rows: torch.Tensor
+    slots: torch.Tensor
+    mask: torch.Tensor | None = None
+
+    @classmethod
+    def of(cls, mask: torch.Tensor, dense: bool) -> Selection:
+        """The vehicles where ``mask [B, N]`` is true."""
+        if not dense:
+            rows, slots = mask.nonzero(as_tuple=True)
+            return cls(rows, slots)
+        batch, n = mask.shape
+        rows = torch.arange(batch, device=mask.device).unsqueeze(-1)
+        return cls(rows, torch.arange(n, device=mask.device).unsqueeze(0), mask)
+
+    def empty(self) -> bool:
+        """True when nothing is selected (known without a sync only when compacted)."""
+        return self.mask is None and len(self.rows) == 0
+
+    def put(self, target: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+        """``target [B, N, ...]`` with the selected vehicles' entries replaced by ``values``."""
+        if self.mask is None:
+            return target.index_put((self.rows, self.slots), values)
+        mask = self.mask.reshape(*self.mask.shape, *([1] * (target.dim() - 2)))
+        return torch.where(mask, values, target)
+
+
 def idm_acceleration(
     follower: torch.Tensor,
     target_speed: torch.Tensor,
@@ -170,7 +207,9 @@ class LaneNeighbours:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(front, has_front, rear, has_rear)`` of vehicles ``(rows, slots)`` in ``lane``.
 
-        All arguments and outputs are ``[P]``; lanes outside the table have neither.
+        ``rows``, ``slots`` and ``lane`` broadcast together (``[P]`` compacted, or a
+        :class:`Selection`'s dense ``[B, 1]``, ``[1, N]``, ``[..., B, N]``); the outputs have
+        their broadcast shape. Lanes outside the table have neither.
         """
         lanes = self.members.shape[1]
         inside = (lane >= 0) & (lane < lanes)
@@ -229,11 +268,12 @@ def steering_control(state: torch.Tensor, target_lane: torch.Tensor) -> torch.Te
     return torch.atan(2 * torch.tan(slip)).clamp(-MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
 
-def act(traffic: Traffic, lane_changes: bool = True) -> None:
+def act(traffic: Traffic, lane_changes: bool = True, dense: bool = False) -> None:
     """Decisions of the IDM vehicles for one frame (``IDMVehicle.act``), in place.
 
     Car following is evaluated for every vehicle; lane-change decisions and the braking towards a
-    target lane only for the few vehicles that make or follow one this frame (compacted rows).
+    target lane only for the few vehicles that make or follow one this frame (a
+    :class:`Selection`: compacted rows, or every vehicle masked when ``dense``).
     """
     active = traffic.is_idm & traffic.present & ~traffic.crashed
     state, speed_target = traffic.state, traffic.target_speed
@@ -241,14 +281,15 @@ def act(traffic: Traffic, lane_changes: bool = True) -> None:
     front, has_front = table.ahead(traffic.lane)
     accel = idm_acceleration(state, speed_target, take(state, front), has_front)
     if lane_changes:
-        change_lane_policy(traffic, active, table, accel)
-    rows, slots = (active & (traffic.lane != traffic.target_lane)).nonzero(as_tuple=True)
-    if len(rows):
+        change_lane_policy(traffic, active, table, accel, dense)
+    chosen = Selection.of(active & (traffic.lane != traffic.target_lane), dense)
+    if not chosen.empty():
+        rows, slots = chosen.rows, chosen.slots
         lane_front, has_lane_front, _, _ = table.at(rows, slots, traffic.target_lane[rows, slots])
         toward = idm_acceleration(
             state[rows, slots], speed_target[rows, slots], state[rows, lane_front], has_lane_front
         )
-        accel = accel.index_put((rows, slots), torch.minimum(accel[rows, slots], toward))
+        accel = chosen.put(accel, torch.minimum(accel[rows, slots], toward))
     steering = steering_control(state, traffic.target_lane)
     traffic.action = torch.where(
         active.unsqueeze(-1),
@@ -258,7 +299,11 @@ def act(traffic: Traffic, lane_changes: bool = True) -> None:
 
 
 def change_lane_policy(
-    traffic: Traffic, active: torch.Tensor, table: LaneNeighbours, accel: torch.Tensor
+    traffic: Traffic,
+    active: torch.Tensor,
+    table: LaneNeighbours,
+    accel: torch.Tensor,
+    dense: bool = False,
 ) -> None:
     """MOBIL (``IDMVehicle.change_lane_policy``) with politeness 0; ``accel`` = car following.
 
@@ -266,61 +311,64 @@ def change_lane_policy(
     vehicle just ahead targets the same lane, where vehicles earlier in the list already carry this
     frame's decisions. Decisions depend on positions only, so they are made first; the abort check
     then sees the earlier vehicles' new targets (two passes resolve an abort that cancels a rival).
+    ``dense``: see :class:`Selection`.
     """
     state, lane, target = traffic.state, traffic.lane, traffic.target_lane
     changing = lane != target
     decide = active & ~changing & (traffic.timer > LANE_CHANGE_DELAY)
     traffic.timer = torch.where(decide, torch.zeros_like(traffic.timer), traffic.timer)
     decided = target
-    rows, slots = decide.nonzero(as_tuple=True)
-    if len(rows):
-        # Both side lanes at once: [2, D] (left = lane - 1, right = lane + 1).
+    chosen = Selection.of(decide, dense)
+    if not chosen.empty():
+        rows, slots = chosen.rows, chosen.slots
+        # Both side lanes at once: [2, ...] (left = lane - 1, right = lane + 1).
         my_lane = lane[rows, slots]
         candidate = torch.stack([my_lane - 1, my_lane + 1])
-        rows2, slots2 = rows.expand(2, -1), slots.expand(2, -1)
-        new_front, has_new_front, new_rear, has_new_rear = table.at(rows2, slots2, candidate)
-        me = state[rows2, slots2]
+        new_front, has_new_front, new_rear, has_new_rear = table.at(rows, slots, candidate)
+        me = state[rows, slots].expand(2, *my_lane.shape, 4)
         # What the new follower would brake behind us; what we would get behind the new leader.
         imposed, predicted = idm_acceleration(
-            torch.stack([state[rows2, new_rear], me]),
+            torch.stack([state[rows, new_rear], me]),
             torch.stack(
-                [traffic.target_speed[rows2, new_rear], traffic.target_speed[rows2, slots2]]
+                [
+                    traffic.target_speed[rows, new_rear],
+                    traffic.target_speed[rows, slots].expand_as(new_rear),
+                ]
             ),
-            torch.stack([me, state[rows2, new_front]]),
+            torch.stack([me, state[rows, new_front]]),
             torch.stack([torch.ones_like(has_new_front), has_new_front]),
         )
         passes = (
             (candidate >= 0)
-            & (candidate < traffic.lanes[rows2])
+            & (candidate < traffic.lanes[rows])
             & (me[..., 3].abs() >= 1)
             & ~(has_new_rear & (imposed < -LANE_CHANGE_MAX_BRAKING_IMPOSED))
             & ~(predicted - accel[rows, slots] < LANE_CHANGE_MIN_ACC_GAIN)
         )
         # highway-env tries the left lane, then the right one: the right one wins if both pass.
         choice = torch.where(passes[1], candidate[1], torch.where(passes[0], candidate[0], my_lane))
-        decided = target.index_put((rows, slots), choice)
+        decided = chosen.put(target, choice)
     final = decided
-    rows, slots = (changing & active).nonzero(as_tuple=True)
-    if len(rows):
+    chosen = Selection.of(changing & active, dense)
+    if not chosen.empty():
+        rows, slots = chosen.rows, chosen.slots
         me, my_target = state[rows, slots], target[rows, slots]
-        others = state[rows]  # [P, N, 4]: every vehicle of each changing vehicle's env
-        gap = others[..., 0] - me[:, None, 0]
-        near = (gap > 0) & (gap < desired_gap(me.unsqueeze(1), others))
+        others = state[rows]  # [..., N, 4]: every vehicle of each changing vehicle's env
+        gap = others[..., 0] - me[..., None, 0]
+        near = (gap > 0) & (gap < desired_gap(me.unsqueeze(-2), others))
         index = torch.arange(state.shape[1], device=state.device)
         rival = (
             traffic.is_idm[rows]
             & traffic.present[rows]
-            & (index != slots[:, None])
-            & (lane[rows] != my_target[:, None])
+            & (index != slots[..., None])
+            & (lane[rows] != my_target[..., None])
             & near
         )
-        earlier = index < slots[:, None]
+        earlier = index < slots[..., None]
         for _ in range(2):
             seen = torch.where(earlier, final[rows], target[rows])  # targets as i sees them
-            abort = (rival & (seen == my_target[:, None])).any(-1)
-            final = decided.index_put(
-                (rows, slots), torch.where(abort, lane[rows, slots], my_target)
-            )
+            abort = (rival & (seen == my_target[..., None])).any(-1)
+            final = chosen.put(decided, torch.where(abort, lane[rows, slots], my_target))
     traffic.target_lane = final
 
 
@@ -351,37 +399,63 @@ def move(traffic: Traffic, dt: float) -> None:
     )
     new_state = torch.where((traffic.present & ~traffic.is_replay).unsqueeze(-1), driven, state)
     traffic.plan_frame = (traffic.plan_frame + 1).clamp(max=traffic.plan.shape[1] - 1)
-    rows, slots = traffic.is_replay.nonzero(as_tuple=True)
-    new_state[rows, slots] = traffic.plan[rows, traffic.plan_frame[rows]]
-    traffic.state = new_state
+    frame = traffic.plan_frame.reshape(-1, 1, 1).expand(-1, 1, 4)
+    replayed = traffic.plan.gather(1, frame)  # [B, 1, 4]
+    traffic.state = torch.where(traffic.is_replay.unsqueeze(-1), replayed, new_state)
     traffic.crashed = crashed | (traffic.has_impact & traffic.present)
     traffic.has_impact = torch.zeros_like(traffic.has_impact)
     traffic.impact = torch.zeros_like(traffic.impact)
     traffic.timer = torch.where(traffic.is_idm, traffic.timer + dt, traffic.timer)
-    traffic.lane = closest_lane(new_state[..., 1], traffic.lanes)
+    traffic.lane = closest_lane(traffic.state[..., 1], traffic.lanes)
 
 
-def precheck_pairs(traffic: Traffic, dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(env, i, j)`` of the pairs ``i < j`` that pass highway-env's spherical pre-check.
+@dataclass
+class Pairs:
+    """Vehicle pairs ``i < j`` of the same env: ``env``, ``first`` (i), ``second`` (j) indices.
 
-    A pair passes when the centres are at most ``VEHICLE_DIAGONAL + speed_i dt`` apart. Vehicles
-    are sorted by x and compared with the vehicle ``k`` places further, ``k = 1, 2, ...``, until
-    no such pair is within the largest reach in x: the x gap only grows with ``k``.
+    Compacted: ``[P]`` each, the pairs that pass the pre-check, ``passed`` None. Dense: every
+    pair of every env, ``env [B, 1]``, ``first`` and ``second`` ``[1, N (N - 1) / 2]`` in
+    highway-env's ``(i, j)`` order, and ``passed [B, N (N - 1) / 2]`` the pre-check's verdict.
+    """
+
+    env: torch.Tensor
+    first: torch.Tensor
+    second: torch.Tensor
+    passed: torch.Tensor | None = None
+
+
+def precheck_pairs(traffic: Traffic, dt: float, dense: bool = False) -> Pairs:
+    """The pairs ``i < j`` that pass highway-env's spherical pre-check.
+
+    A pair passes when the centres are at most ``VEHICLE_DIAGONAL + speed_i dt`` apart (the
+    speed of the pair's earlier vehicle in highway-env's list). Compacted, vehicles are sorted by
+    x and compared with the vehicle ``k`` places further, ``k = 1, 2, ...``, until no such pair
+    is within the largest reach in x (the x gap only grows with ``k``); dense, every pair is
+    tested and none is dropped (:class:`Pairs`).
     """
     state, present = traffic.state, traffic.present
+    reach = VEHICLE_DIAGONAL + state[..., 3] * dt
+    if dense:
+        batch, n = present.shape
+        first, second = torch.triu_indices(n, n, 1, device=state.device)
+        a, b = state[:, first], state[:, second]
+        # |x_j - x_i| and |y_j - y_i| are the compacted path's sorted differences, bit for bit.
+        distance = torch.stack([b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]], -1).norm(dim=-1)
+        passed = present[:, first] & present[:, second] & (distance <= reach[:, first])
+        rows = torch.arange(batch, device=state.device).unsqueeze(-1)
+        return Pairs(rows, first.unsqueeze(0), second.unsqueeze(0), passed)
     x, order = torch.where(present, state[..., 0], torch.inf).sort(-1)  # absent last, at inf
     ranked = state.gather(1, order.unsqueeze(-1).expand_as(state))
     ranked_present = present.gather(1, order)
-    reach = VEHICLE_DIAGONAL + ranked[..., 3] * dt
-    farthest = torch.where(ranked_present, reach, -torch.inf).max()
+    ranked_reach = reach.gather(1, order)
+    farthest = torch.where(ranked_present, ranked_reach, -torch.inf).max()
     found = []
     for k in range(1, state.shape[1]):
         dx = x[:, k:] - x[:, :-k]  # >= 0; inf or NaN next to absent vehicles
         if not (dx <= farthest).any():
             break
         low, high = order[:, :-k], order[:, k:]
-        # The pre-check uses the speed of the pair's earlier vehicle in highway-env's list.
-        pair_reach = torch.where(low < high, reach[:, :-k], reach[:, k:])
+        pair_reach = torch.where(low < high, ranked_reach[:, :-k], ranked_reach[:, k:])
         dy = ranked[:, k:, 1] - ranked[:, :-k, 1]
         distance = torch.stack([dx, dy], -1).norm(dim=-1)  # as highway-env: norm vs reach
         near = ranked_present[:, :-k] & ranked_present[:, k:] & (distance <= pair_reach)
@@ -390,50 +464,62 @@ def precheck_pairs(traffic: Traffic, dt: float) -> tuple[torch.Tensor, torch.Ten
         found.append((rows, torch.minimum(low, high), torch.maximum(low, high)))
     if not found:
         empty = order.new_zeros(0)
-        return empty, empty, empty
-    return tuple(torch.cat(parts) for parts in zip(*found, strict=True))
+        return Pairs(empty, empty, empty)
+    return Pairs(*(torch.cat(parts) for parts in zip(*found, strict=True)))
 
 
-def collide(traffic: Traffic, dt: float) -> None:
+def collide(traffic: Traffic, dt: float, dense: bool = False) -> None:
     """Pairwise collision checks (``Road.step``'s ``handle_collisions``), in place.
 
     Pairs run in highway-env's ``(i, j)`` order: both boxes are flagged crashed when they overlap,
     and each pair that will overlap sets (overwrites) both impacts, so the last pair wins. Only the
-    pairs that pass highway-env's spherical pre-check reach the box test.
+    pairs that pass highway-env's spherical pre-check count (:func:`precheck_pairs`; ``dense``
+    box-tests every pair and masks the rest, with no data-dependent shape).
     """
     state = traffic.state
-    n = state.shape[1]
-    b, i, j = precheck_pairs(traffic, dt)
-    if len(b) == 0:
+    batch, n = traffic.present.shape
+    pairs = precheck_pairs(traffic, dt, dense)
+    if pairs.passed is None and len(pairs.env) == 0:
         return
-    first, second = state[b, i], state[b, j]
-    heading = torch.stack([first[:, 2], second[:, 2]], -1)
-    speed = torch.stack([first[:, 3], second[:, 3]], -1)
+    env, i, j = pairs.env, pairs.first, pairs.second
+    first, second = state[env, i], state[env, j]
+    heading = torch.stack([first[..., 2], second[..., 2]], -1)
+    speed = torch.stack([first[..., 3], second[..., 3]], -1)
     velocity = speed.unsqueeze(-1) * torch.stack([torch.cos(heading), torch.sin(heading)], -1) * dt
     intersecting, will, translation = box_collisions(
-        first[:, :3], second[:, :3], velocity[:, 0], velocity[:, 1]
+        first[..., :3], second[..., :3], velocity[..., 0, :], velocity[..., 1, :]
     )
-    crashed = traffic.crashed.clone()
-    crashed[b[intersecting], i[intersecting]] = True
-    crashed[b[intersecting], j[intersecting]] = True
-    traffic.crashed = crashed
-    if will.any():
-        b, i, j, half = b[will], i[will], j[will], translation[will] / 2
-        slots = torch.cat([b * n + i, b * n + j])
-        order = torch.cat([i * n + j, i * n + j])
-        last = torch.full((state.shape[0] * n,), -1, dtype=order.dtype, device=state.device)
-        last = last.scatter_reduce(0, slots, order, "amax")
-        wins = order == last[slots]
-        impact = traffic.impact.reshape(-1, 2).clone()
-        impact[slots[wins]] = torch.cat([half, -half])[wins]
-        traffic.impact = impact.reshape(traffic.impact.shape)
-        has_impact = traffic.has_impact.reshape(-1).clone()
-        has_impact[slots] = True
-        traffic.has_impact = has_impact.reshape(traffic.has_impact.shape)
+    if pairs.passed is not None:
+        intersecting, will = intersecting & pairs.passed, will & pairs.passed
+    # Per slot (env * n + slot) of both vehicles of every pair, flattened.
+    slots = torch.cat(
+        [(env * n + i).expand_as(will).reshape(-1), (env * n + j).expand_as(will).reshape(-1)]
+    )
+    hits = torch.cat([intersecting.reshape(-1), intersecting.reshape(-1)]).long()
+    hit = torch.zeros(batch * n, dtype=torch.long, device=state.device).index_add_(0, slots, hits)
+    traffic.crashed = traffic.crashed | (hit > 0).reshape(batch, n)
+    order = torch.where(will, i * n + j, -1).reshape(-1)
+    order = torch.cat([order, order])
+    last = torch.full((batch * n,), -1, dtype=order.dtype, device=state.device)
+    last = last.scatter_reduce(0, slots, order, "amax")
+    wins = (order >= 0) & (order == last[slots])
+    half = (translation / 2).reshape(-1, 2)
+    pushed = torch.where(wins.unsqueeze(-1), torch.cat([half, -half]), 0.0)
+    impact = torch.zeros(batch * n, 2, dtype=state.dtype, device=state.device)
+    impact = impact.index_add_(0, slots, pushed).reshape(batch, n, 2)
+    struck = (last >= 0).reshape(batch, n)
+    traffic.impact = torch.where(struck.unsqueeze(-1), impact, traffic.impact)
+    traffic.has_impact = traffic.has_impact | struck
 
 
-def simulate_frame(traffic: Traffic, dt: float, lane_changes: bool = True) -> None:
-    """One frame of ``AbstractEnv._simulate``: act, integrate, check collisions (in place)."""
-    act(traffic, lane_changes)
+def simulate_frame(
+    traffic: Traffic, dt: float, lane_changes: bool = True, dense: bool = False
+) -> None:
+    """One frame of ``AbstractEnv._simulate``: act, integrate, check collisions (in place).
+
+    ``dense``: no op whose output shape depends on the data (no host sync on a GPU); the same
+    bits as the compacted default (:class:`Selection`, :class:`Pairs`).
+    """
+    act(traffic, lane_changes, dense)
     move(traffic, dt)
-    collide(traffic, dt)
+    collide(traffic, dt, dense)
