@@ -51,7 +51,7 @@ def test_the_recipe_update_reads_nothing_back():
 
 
 def test_the_dense_env_step_reads_back_only_the_reset_rows():
-    """The GPU path's own syncs: none per step, one per partial reset (which rows), at any N."""
+    """The GPU path's syncs: none per step, one per partial reset (which rows), at any N."""
     syncs = load()
     for num_envs in (4, 64):
         out = syncs.env_counts(num_envs, steps=6, device=torch.device("cpu"))
@@ -61,6 +61,8 @@ def test_the_dense_env_step_reads_back_only_the_reset_rows():
             site.startswith("batched.py:") and site.endswith(" nonzero") for site in sites
         ), sites
         assert out["step"]["own_syncs"] <= 1.0
+        assert out["reset"]["syncs"] <= 1  # TorchRL's done-after-reset check is skipped
+        assert out["step"]["syncs"] <= 4  # the issue's target, TorchRL's rollout included
 
 
 def test_the_compacted_env_step_is_counted_too():

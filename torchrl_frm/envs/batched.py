@@ -190,6 +190,13 @@ class BatchedDrivingEnv(EnvBase):
         out.update(self.full_done_spec.zero())
         return out
 
+    def _reset_check_done(self, tensordict, tensordict_reset) -> None:
+        # TorchRL's check that no done entry is set after a reset reads one ``any()`` back per
+        # done key. ``_reset`` returns every done entry zero by construction, so the dense path
+        # (no host syncs) skips it; the CPU path keeps TorchRL's check.
+        if not self.dense:
+            super()._reset_check_done(tensordict, tensordict_reset)
+
     def _requests(self, tensordict: TensorDictBase | None, rows: torch.Tensor):
         count = len(rows)
 
