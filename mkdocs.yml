@@ -14,6 +14,7 @@ nav:
   - Driving envs: driving.md
   - Recipes: recipes.md
   - Results: results.md
+  - Testing: testing.md
   - API reference: api.md
 markdown_extensions:
   - admonition

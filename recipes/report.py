@@ -937,6 +937,7 @@ def beyond_section(
         *lines,
         *baseline_lines(groups, candidates),
         *target_lines(candidates, runs.get("cat", []), rng),
+        *same_loss_target_lines(groups, candidates, rng),
         "The gradient profile of the new critics:",
         "",
         *gradient_section(groups, out, page),
@@ -1005,9 +1006,9 @@ def target_lines(
         "| variant | " + " | ".join(title for title, *_ in TARGETS) + " | met |",
         "|---|" + "---|" * (len(TARGETS) + 1),
     ]
-    held, by_mean = {}, {}
+    held, by_mean, verdicts_of = {}, {}, {}
     for name, group in candidates.items():
-        verdicts = target_verdicts(group, cat, rng)
+        verdicts = verdicts_of[name] = target_verdicts(group, cat, rng)
         held[name] = sum(v == "held" for v, _ in verdicts)
         by_mean[name] = sum(
             met_by_mean(point, side, bound)
@@ -1032,10 +1033,57 @@ def target_lines(
             if winners
             else f"no variant meets the target yet; closest: {best} ({held[best]} of "
             f"{len(TARGETS)} criteria held, {by_mean[best]} met by the mean, "
-            f"{seeds} seed{'s' if seeds != 1 else ''})."
+            f"{seeds} seed{'s' if seeds != 1 else ''}). What stops it: "
+            + short_of(verdicts_of[best])
+            + "."
         ),
         "",
     ]
+
+
+def same_loss_target_lines(
+    groups: dict[str, list[dict]], candidates: dict[str, list[dict]], rng: np.random.Generator
+) -> list[str]:
+    """The target against the cat trained with the candidate's own TD loss, where that differs.
+
+    The l2 TD loss changes cat itself (its value deviation and crash rates), so a candidate on l2
+    is also held to its own baseline.
+    """
+    study_loss = td_loss(groups["cat"]) if groups.get("cat") else "smooth_l1"
+    baselines = {
+        td_loss(group): name
+        for name, group in groups.items()
+        if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
+    }
+    rows = []
+    for name, group in candidates.items():
+        base = baselines.get(td_loss(group))
+        if td_loss(group) == study_loss or base is None:
+            continue
+        verdicts = target_verdicts(group, groups[base], rng)
+        held = sum(v == "held" for v, _ in verdicts)
+        cells = [f"{v} ({point:.3f})" for v, point in verdicts]
+        rows.append(f"| {name} | {base} | " + " | ".join(cells) + f" | {held} |")
+    if not rows:
+        return []
+    return [
+        "The same target against the cat trained with the variant's own TD loss:",
+        "",
+        "| variant | baseline | " + " | ".join(title for title, *_ in TARGETS) + " | held |",
+        "|---|---|" + "---|" * (len(TARGETS) + 1),
+        *rows,
+        "",
+    ]
+
+
+def short_of(verdicts: list[tuple[str, float]]) -> str:
+    """The criteria a variant does not hold, each with its verdict and statistic at the means."""
+    missed = []
+    for (verdict, point), (title, _, _, side, bound) in zip(verdicts, TARGETS, strict=True):
+        if verdict != "held":
+            by_mean = ", met by the mean" if met_by_mean(point, side, bound) else ""
+            missed.append(f"{title} is {verdict} ({point:.3f}{by_mean})")
+    return "; ".join(missed)
 
 
 def overestimation_section(runs: dict[str, list[dict]], out: Path, page: Path) -> list[str]:

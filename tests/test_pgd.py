@@ -315,3 +315,247 @@ def test_bad_masks_raise(mask, match):
 def test_bad_norm_raises():
     with pytest.raises(ValueError, match="norm must be one of"):
         PGDConfig(norm="l1")
+
+
+# ------------------------------------------- what the mutation run's survivors asked for (#27)
+def test_the_defaults_are_valid_and_every_bad_value_is_named():
+    from torchrl_frm.pgd import check_pgd_args
+
+    check_pgd_args(0.05, 0.01, 3)  # defaults: sign steps, zero start, no restart, l_inf
+    check_pgd_args(0, 1, 0, "gradient", "random", 2, "l2")
+    for kwargs, message in [
+        (dict(eps=True), "eps must be a real number, got True."),
+        (dict(step_size="0.1"), "step_size must be a real number, got '0.1'."),
+        (dict(eps=-0.1), "eps must be >= 0, got -0.1."),
+        (dict(step_size=0), "step_size must be > 0, got 0."),
+        (dict(eps=math.inf), "eps must be finite, got inf."),
+        (dict(num_steps=True), "num_steps must be a non-negative integer, got True."),
+        (dict(restarts=-1), "restarts must be a non-negative integer, got -1."),
+        (dict(step_rule="adam"), "step_rule must be one of ('sign', 'gradient'), got 'adam'."),
+        (dict(start="box"), "start must be one of ('zero', 'random'), got 'box'."),
+        (dict(norm="l1"), "norm must be one of ('linf', 'l2'), got 'l1'."),
+    ]:
+        args = dict(eps=0.05, step_size=0.01, num_steps=3) | kwargs
+        with pytest.raises(ValueError) as error:
+            check_pgd_args(**args)
+        assert str(error.value) == message
+        with pytest.raises(ValueError) as error:
+            feature_pgd(lambda x: x.sum(), torch.zeros(2, 3), **args)
+        assert str(error.value) == message
+
+
+def test_bad_features_and_masks_are_named():
+    for features, message in [
+        ([1.0, 2.0], "features must be a torch.Tensor, got list."),
+        (torch.ones(2, dtype=torch.int32), "features must have a floating dtype, got torch.int32."),
+        (torch.tensor(1.0), "features must have at least one dimension (the feature dimension)."),
+        (torch.tensor([1.0, math.nan]), "features contain NaN or infinite values."),
+    ]:
+        with pytest.raises(ValueError) as error:
+            feature_pgd(lambda x: x.sum(), features, eps=0.1, step_size=0.1, num_steps=1)
+        assert str(error.value) == message
+    nan = torch.tensor([[0.0, math.nan]])  # unchecked: no error, the NaN goes through
+    out = feature_pgd(
+        lambda x: x.sum(), nan, eps=0.1, step_size=0.1, num_steps=1, check_finite=False
+    )
+    assert out.delta.shape == (1, 2)
+    with pytest.raises(ValueError) as error:
+        feature_pgd(
+            lambda x: x.sum(),
+            torch.zeros(2, 3),
+            eps=0.1,
+            step_size=0.1,
+            num_steps=1,
+            mask=torch.ones(2, dtype=torch.bool),
+        )
+    assert str(error.value) == "mask must have shape [feature_dim] = (3,), got (2,)."
+    from torchrl_frm.pgd import check_feature_mask
+
+    kept = check_feature_mask(torch.tensor([True, False]), torch.zeros(4, 2, dtype=torch.float64))
+    assert kept.dtype == torch.float64 and kept.tolist() == [1.0, 0.0]
+    assert check_feature_mask(None, torch.zeros(2)) is None
+
+
+def test_no_step_returns_the_start_and_no_objective_value():
+    generator = torch.Generator().manual_seed(0)
+    features = torch.zeros(2000, 10)
+    out = feature_pgd(
+        lambda x: x.sum(-1),
+        features,
+        eps=0.1,
+        step_size=0.1,
+        num_steps=0,
+        start="random",
+        generator=generator,
+    )
+    assert out.objective_at_start is None and out.objective_at_end is None
+    # l_inf: uniform in the box, so every coordinate spreads over [-eps, eps] and the l2 norm
+    # of a 10-dim sample (mean eps sqrt(10 / 3) = 0.18) exceeds the radius
+    assert out.delta.abs().max() <= 0.1 and out.delta.abs().max() > 0.099
+    assert out.delta.mean().abs() < 0.003 and out.delta.norm(dim=-1).mean() > 0.15
+    l2 = feature_pgd(
+        lambda x: x.sum(-1),
+        features,
+        eps=0.1,
+        step_size=0.1,
+        num_steps=0,
+        start="random",
+        norm="l2",
+        generator=generator,
+    ).delta
+    norms = l2.norm(dim=-1)
+    # l2: a uniform direction at radius eps U^(1/d): mean radius eps d / (d + 1) = 0.0909
+    assert norms.max() <= 0.1 + 1e-6 and abs(norms.mean().item() - 0.1 * 10 / 11) < 0.002
+    masked = feature_pgd(
+        lambda x: x.sum(-1),
+        features[:, :4],
+        eps=0.1,
+        step_size=0.1,
+        num_steps=0,
+        start="random",
+        norm="l2",
+        mask=torch.tensor([True, True, False, False]),
+        generator=generator,
+    ).delta
+    assert (masked[:, 2:] == 0).all()
+    # the masked ball is 2-dimensional: mean radius eps 2 / 3
+    assert abs(masked.norm(dim=-1).mean().item() - 0.1 * 2 / 3) < 0.003
+
+
+def test_l2_steps_normalise_over_the_feature_dimension_of_any_batch_shape():
+    w = torch.tensor([3.0, 4.0, 0.0, 0.0, 0.0])
+    features = torch.randn(2, 3, 5)
+    delta = feature_pgd(
+        lambda x: (x * w).sum(-1), features, eps=0.2, step_size=0.5, num_steps=2, norm="l2"
+    ).delta
+    torch.testing.assert_close(delta, (0.2 * w / 5).expand(2, 3, 5))
+
+
+def test_restarts_work_with_any_batch_shape_and_keep_the_step_rule():
+    # A linear objective w.x from zero features, eps 1, two raw-gradient steps of 0.1: the
+    # zero start ends at 0.2 w; the restart starts uniform in the box (the generator's first
+    # draw) and moves by the same 0.2 w, and is kept per sample where it ends higher.
+    w = torch.tensor([1.0, 0.1])
+    features = torch.zeros(2, 3, 2)
+    out = feature_pgd(
+        lambda x: (x * w).sum(-1),
+        features,
+        eps=1.0,
+        step_size=0.1,
+        num_steps=2,
+        step_rule="gradient",
+        restarts=1,
+        generator=torch.Generator().manual_seed(0),
+    )
+    start = 2 * torch.rand((2, 3, 2), generator=torch.Generator().manual_seed(0)) - 1
+    candidate = (start + 0.2 * w).clamp(-1, 1)
+    better = (candidate * w).sum(-1) > (0.2 * w * w).sum()
+    expected = torch.where(better.unsqueeze(-1), candidate, 0.2 * w)
+    assert 0 < int(better.sum()) < 6  # both outcomes occur
+    torch.testing.assert_close(out.delta, expected)
+    torch.testing.assert_close(out.objective_at_end, (expected * w).sum(-1))
+
+
+def test_restarts_draw_their_starts_in_the_attack_ball():
+    # no steps: a restart is its random start, kept where the objective is larger; the
+    # objective, |delta|_1, prefers the box's corners (l1 about d eps / 2) to an l2 ball's points
+    features = torch.zeros(200, 50)
+    delta = feature_pgd(
+        lambda x: x.abs().sum(-1),
+        features,
+        eps=0.1,
+        step_size=0.1,
+        num_steps=0,
+        restarts=1,
+        generator=torch.Generator().manual_seed(0),
+    ).delta
+    assert delta.abs().sum(-1).min() > 1.5  # l2-ball starts of radius 0.1 reach at most 0.71
+
+
+def test_evaluation_config_is_exactly_the_documented_attack():
+    assert PGDConfig.evaluation(0.08) == PGDConfig(0.08, 0.02, 20, "sign", "random", 2, "linf")
+    assert PGDConfig.evaluation(0.0).step_size == 1.0
+    assert PGDConfig.evaluation(0.1, num_steps=5, restarts=0, norm="l2") == PGDConfig(
+        0.1, 0.025, 5, "sign", "random", 0, "l2"
+    )
+
+
+def test_config_run_passes_every_setting_through():
+    features = torch.randn(6, 4)
+    mask = torch.tensor([True, True, True, False])
+    w = torch.tensor([1.0, -2.0, 0.5, 3.0])
+    cfg = PGDConfig(0.3, 0.05, 4, "gradient", "random", 1, "l2")
+
+    def objective(x):
+        return ((x - features) * w).sum(-1) + ((x - features) ** 2).sum(-1)
+
+    got = cfg.run(objective, features, torch.Generator().manual_seed(3), mask=mask)
+    want = feature_pgd(
+        objective,
+        features,
+        eps=0.3,
+        step_size=0.05,
+        num_steps=4,
+        step_rule="gradient",
+        start="random",
+        restarts=1,
+        norm="l2",
+        mask=mask,
+        generator=torch.Generator().manual_seed(3),
+    )
+    assert torch.equal(got.delta, want.delta) and torch.equal(
+        got.objective_at_end, want.objective_at_end
+    )
+    assert (got.delta[:, 3] == 0).all()
+    nan = torch.tensor([[math.nan, 0.0, 0.0, 0.0]])
+    PGDConfig().run(lambda x: x.sum(), nan, check_finite=False)
+    with pytest.raises(ValueError, match="NaN"):
+        PGDConfig().run(lambda x: x.sum(), nan)
+
+
+def test_random_starts_keep_the_features_dtype_and_batch_shape():
+    generator = torch.Generator().manual_seed(0)
+    features = torch.zeros(400, 3, 10, dtype=torch.float64)
+    for norm in ("linf", "l2"):
+        delta = feature_pgd(
+            lambda x: x.sum(-1),
+            features,
+            eps=0.1,
+            step_size=0.1,
+            num_steps=0,
+            start="random",
+            norm=norm,
+            generator=generator,
+        ).delta
+        assert delta.dtype == torch.float64
+    radii = delta.norm(dim=-1)  # l2: one radius per sample, over the last (10-dim) axis
+    assert abs(radii.mean().item() - 0.1 * 10 / 11) < 0.002
+    assert (radii[:, 0] != radii[:, 1]).all()
+    masked = feature_pgd(
+        lambda x: x.sum(-1),
+        features,
+        eps=0.1,
+        step_size=0.1,
+        num_steps=1,
+        mask=torch.zeros(10, dtype=torch.bool).index_fill(0, torch.tensor([2]), True),
+    ).delta
+    assert (masked[..., 2] == 0.1).all() and masked.abs().sum() == pytest.approx(0.1 * 1200)
+
+
+def test_restarts_keep_the_clean_objective_and_name_their_error():
+    features = torch.randn(5, 3)
+    out = feature_pgd(
+        lambda x: x.sum(-1),
+        features,
+        eps=0.1,
+        step_size=0.1,
+        num_steps=1,
+        restarts=1,
+        generator=torch.Generator().manual_seed(0),
+    )
+    torch.testing.assert_close(out.objective_at_start, features.sum(-1))
+    with pytest.raises(ValueError) as error:
+        feature_pgd(lambda x: x.sum(), features, eps=0.1, step_size=0.1, num_steps=1, restarts=1)
+    assert str(error.value) == "restarts need a per-sample objective of shape (5,), got ()."
+    assert PGDConfig.evaluation() == PGDConfig.evaluation(0.05)
+    assert PGDConfig.evaluation().eps == 0.05

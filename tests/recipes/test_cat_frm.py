@@ -35,7 +35,8 @@ TINY = [
 
 def load(name):
     sys.path.insert(0, str(RECIPES))
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", RECIPES / f"{name}.py")
+    # Named by its path, as mutmut (benchmarks/mutation.py) names the functions it mutates.
+    spec = importlib.util.spec_from_file_location(f"recipes.{name}", RECIPES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -328,7 +328,12 @@ def test_beyond_section_verdicts_follow_the_target_and_flip(report, tmp_path):
     cells = [cell.split(" (")[0] for cell in target.split(" | ")[1:6]]
     assert cells == ["held", "not held", "not held", "held", "not held"]
     assert "| not held (0.200) |" in target and "| not held (8.000) |" in target
-    assert any(x.startswith("Recommendation: no variant meets the target yet") for x in lines)
+    recommendation = next(x for x in lines if x.startswith("Recommendation: no variant"))
+    stops = recommendation.split("What stops it: ")[1]
+    assert stops == (
+        "crash normal <= cat + 0.04 is not held (0.200); crash adversarial <= cat + 0.04 is not "
+        "held (0.200); abs(value bias) <= 2 is not held (8.000)."
+    )
     # one seed of the preset: nothing is decided, but the statistics at the means are shown
     write_study(tmp_path / "one")
     write_preset(tmp_path / "one", "critic_smooth_l2", seeds=(0,), crash=0.3)
@@ -337,6 +342,9 @@ def test_beyond_section_verdicts_follow_the_target_and_flip(report, tmp_path):
     assert target.count("inconclusive") == 5 and target.endswith("| 0 (3 by the mean) |")
     assert any(
         "closest: critic_smooth_l2 (0 of 5 criteria held, 3 met by the mean" in x for x in lines
+    )
+    assert any(
+        "value deviation <= cat / 3 is inconclusive (0.308, met by the mean)" in x for x in lines
     )
 
 
@@ -415,3 +423,10 @@ def test_each_candidate_meets_the_cat_of_its_own_td_loss(report, tmp_path):
     assert rows["critic_l2loss"].startswith("| critic_l2loss | cat_l2loss | 3 | 0.20x |")
     assert "| +0.100 | +0.100 |" in rows["critic_l2loss"]
     assert rows["critic_smooth_l2"].startswith("| critic_smooth_l2 | cat | 3 | 0.50x |")
+    # The target against the own-loss baseline: only the l2 candidate gets a row; value
+    # deviation 0.20x of cat_l2loss's is held, crash +0.10 over its 0.05 is not.
+    same = report.same_loss_target_lines(groups, candidates, report.np.random.default_rng(0))
+    (row,) = [line for line in same if line.startswith("| critic")]
+    cells = [cell.split(" (")[0] for cell in row.split(" | ")[2:7]]
+    assert row.startswith("| critic_l2loss | cat_l2loss | held (0.200) |")
+    assert cells == ["held", "not held", "not held", "held", "held"] and row.endswith("| 3 |")
