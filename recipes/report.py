@@ -950,13 +950,18 @@ def td_loss(group: list[dict]) -> str:
     return group[0]["record"]["config"]["loss"].get("loss_function", "smooth_l1")
 
 
-def baseline_lines(groups: dict[str, list[dict]], candidates: dict[str, list[dict]]) -> list[str]:
-    """Each candidate against the cat runs trained with the same TD loss (means over seeds)."""
-    baselines = {
+def cat_baselines(groups: dict[str, list[dict]]) -> dict[str, str]:
+    """``{TD loss: name}`` of the groups of cat runs (no FRM), one per TD loss."""
+    return {
         td_loss(group): name
         for name, group in groups.items()
         if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
     }
+
+
+def baseline_lines(groups: dict[str, list[dict]], candidates: dict[str, list[dict]]) -> list[str]:
+    """Each candidate against the cat runs trained with the same TD loss (means over seeds)."""
+    baselines = cat_baselines(groups)
     rows = []
     for name, group in candidates.items():
         base = baselines.get(td_loss(group))
@@ -1050,11 +1055,7 @@ def same_loss_target_lines(
     is also held to its own baseline.
     """
     study_loss = td_loss(groups["cat"]) if groups.get("cat") else "smooth_l1"
-    baselines = {
-        td_loss(group): name
-        for name, group in groups.items()
-        if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
-    }
+    baselines = cat_baselines(groups)
     rows = []
     for name, group in candidates.items():
         base = baselines.get(td_loss(group))

@@ -376,10 +376,9 @@ def test_bad_features_and_masks_are_named():
     assert check_feature_mask(None, torch.zeros(2)) is None
 
 
-def test_no_step_returns_the_start_and_no_objective_value():
-    generator = torch.Generator().manual_seed(0)
-    features = torch.zeros(2000, 10)
-    out = feature_pgd(
+def _random_start(features, generator, **kwargs):
+    """PGD with no step from a random start in the 0.1 ball: the start itself."""
+    return feature_pgd(
         lambda x: x.sum(-1),
         features,
         eps=0.1,
@@ -387,36 +386,25 @@ def test_no_step_returns_the_start_and_no_objective_value():
         num_steps=0,
         start="random",
         generator=generator,
+        **kwargs,
     )
+
+
+def test_no_step_returns_the_start_and_no_objective_value():
+    generator = torch.Generator().manual_seed(0)
+    features = torch.zeros(2000, 10)
+    out = _random_start(features, generator)
     assert out.objective_at_start is None and out.objective_at_end is None
     # l_inf: uniform in the box, so every coordinate spreads over [-eps, eps] and the l2 norm
     # of a 10-dim sample (mean eps sqrt(10 / 3) = 0.18) exceeds the radius
     assert out.delta.abs().max() <= 0.1 and out.delta.abs().max() > 0.099
     assert out.delta.mean().abs() < 0.003 and out.delta.norm(dim=-1).mean() > 0.15
-    l2 = feature_pgd(
-        lambda x: x.sum(-1),
-        features,
-        eps=0.1,
-        step_size=0.1,
-        num_steps=0,
-        start="random",
-        norm="l2",
-        generator=generator,
-    ).delta
+    l2 = _random_start(features, generator, norm="l2").delta
     norms = l2.norm(dim=-1)
     # l2: a uniform direction at radius eps U^(1/d): mean radius eps d / (d + 1) = 0.0909
     assert norms.max() <= 0.1 + 1e-6 and abs(norms.mean().item() - 0.1 * 10 / 11) < 0.002
-    masked = feature_pgd(
-        lambda x: x.sum(-1),
-        features[:, :4],
-        eps=0.1,
-        step_size=0.1,
-        num_steps=0,
-        start="random",
-        norm="l2",
-        mask=torch.tensor([True, True, False, False]),
-        generator=generator,
-    ).delta
+    mask = torch.tensor([True, True, False, False])
+    masked = _random_start(features[:, :4], generator, norm="l2", mask=mask).delta
     assert (masked[:, 2:] == 0).all()
     # the masked ball is 2-dimensional: mean radius eps 2 / 3
     assert abs(masked.norm(dim=-1).mean().item() - 0.1 * 2 / 3) < 0.003
@@ -517,16 +505,7 @@ def test_random_starts_keep_the_features_dtype_and_batch_shape():
     generator = torch.Generator().manual_seed(0)
     features = torch.zeros(400, 3, 10, dtype=torch.float64)
     for norm in ("linf", "l2"):
-        delta = feature_pgd(
-            lambda x: x.sum(-1),
-            features,
-            eps=0.1,
-            step_size=0.1,
-            num_steps=0,
-            start="random",
-            norm=norm,
-            generator=generator,
-        ).delta
+        delta = _random_start(features, generator, norm=norm).delta
         assert delta.dtype == torch.float64
     radii = delta.norm(dim=-1)  # l2: one radius per sample, over the last (10-dim) axis
     assert abs(radii.mean().item() - 0.1 * 10 / 11) < 0.002

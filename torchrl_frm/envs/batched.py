@@ -319,12 +319,11 @@ class BatchedDrivingEnv(EnvBase):
         """The adversary's candidates of scenarios ``ids``, rolled out once per scenario."""
         if self._cached is None:
             self._cached = torch.zeros(len(self.bank), dtype=torch.bool, device=self.device)
-        if self.dense:  # the whole bank once, so that later resets read back nothing
-            if not self._bank_cached:
-                self._fill_candidates(torch.arange(len(self.bank), device=self.device))
-                self._bank_cached = True
-            return CandidateSamples(*(t[ids] for t in _tensors(self._candidate_cache)))
-        self._fill_candidates(ids[~self._cached[ids]].unique())
+        if not self.dense:
+            self._fill_candidates(ids[~self._cached[ids]].unique())
+        elif not self._bank_cached:  # the whole bank once, so that later resets read back nothing
+            self._fill_candidates(torch.arange(len(self.bank), device=self.device))
+            self._bank_cached = True
         return CandidateSamples(*(t[ids] for t in _tensors(self._candidate_cache)))
 
     def _fill_candidates(self, missing: torch.Tensor) -> None:
