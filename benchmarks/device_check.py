@@ -60,7 +60,6 @@ TINY = [
 
 
 def _module(path: Path, name: str):
-    sys.path.insert(0, str(path.parent))
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

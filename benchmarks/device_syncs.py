@@ -33,11 +33,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import logging
 import platform
-import sys
 import traceback
 from collections import Counter
 from pathlib import Path
@@ -45,6 +43,17 @@ from pathlib import Path
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from frm_recipes.config import load_config
+from frm_recipes.factories import (
+    make_collector,
+    make_env,
+    make_exploration_policy,
+    make_loss,
+    make_networks,
+    make_optimizers,
+    make_replay_buffer,
+)
+from frm_recipes.update import UpdateStep
 from torchrl_frm.envs import TEST_IDS, make_driving_env
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.scripted import IDMLaneKeeper
@@ -164,20 +173,9 @@ def env_counts(num_envs: int, steps: int, device: torch.device) -> dict:
     return {"num_envs": num_envs, "step": step, "reset": reset}
 
 
-def load_recipe_utils():
-    """``recipes/utils.py`` as a module (the recipes are scripts, not a package)."""
-    recipes = Path(__file__).resolve().parents[1] / "recipes"
-    sys.path.insert(0, str(recipes))
-    spec = importlib.util.spec_from_file_location("utils", recipes / "utils.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def recipe_counts(device: torch.device) -> dict:
     """Per ``UpdateStep`` call (TD3, joint FRM) and per collected batch of the recipe."""
-    utils = load_recipe_utils()
-    cfg = utils.load_config(
+    cfg = load_config(
         [
             f"env.device={device}",
             "env.num_envs=16",
@@ -187,14 +185,14 @@ def recipe_counts(device: torch.device) -> dict:
             "replay_buffer.batch_size=64",
         ]
     )
-    env = utils.make_env(cfg, device)
+    env = make_env(cfg, device)
     env.dense = True  # the GPU path, whatever the device
-    actor, qvalue = utils.make_networks(cfg, env, device)
-    loss, updater = utils.make_loss(cfg, actor, qvalue, env, device)
-    step = utils.UpdateStep(cfg, loss, utils.make_optimizers(cfg, loss), updater)
-    buffer = utils.make_replay_buffer(cfg, device)
-    collector = utils.make_collector(
-        cfg, env, utils.make_exploration_policy(cfg, actor, env, device), 0, device
+    actor, qvalue = make_networks(cfg, env, device)
+    loss, updater = make_loss(cfg, actor, qvalue, env, device)
+    step = UpdateStep(cfg, loss, make_optimizers(cfg, loss), updater)
+    buffer = make_replay_buffer(cfg, device)
+    collector = make_collector(
+        cfg, env, make_exploration_policy(cfg, actor, env, device), 0, device
     )
     batches = iter(collector)
     for _ in range(2):

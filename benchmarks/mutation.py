@@ -6,9 +6,7 @@ tree (the tracked files; the tree itself is never touched) with mutmut (pinned i
 extra), against the test files that mirror it. Mutants of the functions a row does not cover are
 not run. Score = killed / (all - equivalent); an equivalent mutant (one that cannot change any
 behaviour) is excluded only when ``benchmarks/mutation_equivalents.toml`` names it with its
-reason. Not in CI: the whole table takes about an hour on the 2-core machine. The recipe's
-checkpoint and resume code (``recipes/utils.py``) is not a row yet: the recipes import it as a
-bare ``utils`` through ``sys.path``, and mutmut only knows a module imported by its path's name.
+reason. Not in CI: the whole table takes about an hour on the 2-core machine.
 
     python benchmarks/mutation.py [--modules pgd objectives ...] [--jobs 2]
         [--out results/benchmarks/mutation.json] [--docs docs/testing.md] [--keep DIR]
@@ -72,24 +70,22 @@ ROWS = {
         ("torchrl_frm/envs/evaluation.py",), ("tests/envs/test_evaluation.py",), 0.75
     ),
     "report claims": Row(
-        ("recipes/report.py",),
-        ("tests/recipes/test_report.py",),
+        ("frm_recipes/report/claims.py", "frm_recipes/report/statistics.py"),
+        ("tests/frm_recipes/test_report.py",),
+        0.75,
+    ),
+    "checkpoint/resume": Row(
+        ("frm_recipes/runs.py",),
+        ("tests/frm_recipes/test_runs.py",),
         0.75,
         (
-            "x_claims",
-            "x_bootstrap",
-            "x_interval",
-            "x_verdict_above",
-            "x_lowest_of_all",
-            "x_enough",
-            "x_target_verdicts",
-            "x_met_by_mean",
-            "x_short_of",
-            "x_average_ranks",
-            "x_rank_correlation",
-            "x__ratio",
-            "x__difference",
-            "x__size",
+            "x_rng_state",
+            "x_restore_rng_state",
+            "x__byte_tensor",
+            "x_save_checkpoint",
+            "x_save_training_state",
+            "x_load_training_state",
+            "xǁRunRecordǁ*",
         ),
     ),
 }

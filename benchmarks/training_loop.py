@@ -36,12 +36,11 @@ import torch
 from torchrl._utils import timeit
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import frm_update  # noqa: E402
 
-import utils  # noqa: E402
+from frm_recipes import config, factories  # noqa: E402
 
 VARIANTS = ("td3_cat", "td3_actor", "td3_critic", "td3_joint", "sac_joint")
 PARTS = (
@@ -148,18 +147,18 @@ def env_sweep(sizes: list[int], frames: int) -> dict:
     device = torch.device("cpu")
     out = {}
     for num_envs in sizes:
-        cfg = utils.load_config(
+        cfg = config.load_config(
             [
                 f"env.num_envs={num_envs}",
                 f"collector.total_frames={frames}",
                 "collector.init_random_frames=0",
             ]
         )
-        env = timed_env(utils.make_env)(cfg, device)
+        env = timed_env(factories.make_env)(cfg, device)
         env.set_adversarial_probability(MEAN_ADVERSARIAL_PROBABILITY)
-        actor, _ = utils.make_networks(cfg, env, device)
-        policy = utils.make_exploration_policy(cfg, actor, env, device)
-        collector = utils.make_collector(cfg, env, policy, 0, device)
+        actor, _ = factories.make_networks(cfg, env, device)
+        policy = factories.make_exploration_policy(cfg, actor, env, device)
+        collector = factories.make_collector(cfg, env, policy, 0, device)
         timeit.erase()
         start, collected = time.perf_counter(), 0
         with timeit("collect"):
@@ -190,7 +189,7 @@ def main() -> None:
     parser.add_argument("--env-sweep-frames", type=int, default=3200)
     args = parser.parse_args()
     if args.num_envs is None:
-        args.num_envs = utils.load_config([])["env"]["num_envs"]
+        args.num_envs = config.load_config([])["env"]["num_envs"]
     os.environ.setdefault("WANDB_MODE", "offline")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     recipe = load_recipe()

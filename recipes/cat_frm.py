@@ -28,46 +28,35 @@ from torchrl._utils import timeit
 from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
-from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
-from torchrl_frm.envs.batched import BatchedDrivingEnv
-from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
-from torchrl_frm.metrics import gradient_profile, robustness_metrics
-
-from utils import (
-    CONFIG_DIR,
-    NonFiniteError,
-    NonFiniteGuard,
-    RunRecord,
-    UpdateStep,
-    adversary_probability_at,
-    checked_config,
-    eps_at,
+from frm_recipes.config import CONFIG_DIR, checked_config, grid_points, load_config, resolve_device
+from frm_recipes.factories import (
     eval_scenarios,
-    evaluated_actor_state,
-    final_metrics,
-    grid_points,
-    load_config,
-    lr_at,
     make_collector,
     make_env,
     make_eval_env,
     make_exploration_policy,
     make_logger,
     make_loss,
-    make_n_step,
     make_networks,
     make_optimizers,
     make_replay_buffer,
-    make_run_dir,
-    resolve_device,
-    restore_rng_state,
-    rng_state,
-    save_checkpoint,
-    set_lr,
-    step_size_at,
-    timed,
-    timeout_as_terminal,
 )
+from frm_recipes.runs import (
+    CHECKPOINT,
+    RECORD,
+    RunRecord,
+    final_metrics,
+    load_training_state,
+    make_run_dir,
+    save_final_networks,
+    save_training_state,
+)
+from frm_recipes.schedules import adversary_probability_at, eps_at, lr_at, set_lr, step_size_at
+from frm_recipes.transitions import make_n_step, timeout_as_terminal
+from frm_recipes.update import NonFiniteError, NonFiniteGuard, UpdateStep, timed
+from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
+from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
+from torchrl_frm.metrics import gradient_profile, robustness_metrics
 
 
 def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
@@ -108,12 +97,12 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 def train(cfg: dict) -> Path:
-    """Train with a checked config (:func:`utils.load_config`); returns the run folder."""
+    """Train with a checked config (``frm_recipes.config.load_config``); returns the run folder."""
     if cfg["threads"] is not None:
         torch.set_num_threads(cfg["threads"])
     device = resolve_device(cfg["env"]["device"])
     run_dir = make_run_dir(cfg)
-    record = RunRecord(run_dir / "record.json", cfg)
+    record = RunRecord(run_dir / RECORD, cfg)
     if record.finished:
         print(f"already finished: {run_dir}")
         return run_dir
@@ -128,18 +117,10 @@ def train(cfg: dict) -> Path:
     buffer, n_step = make_replay_buffer(cfg, device), make_n_step(cfg)
     frames = updates = 0
     wall_before = 0.0  # loop seconds of earlier segments, up to their last checkpoint
-    checkpoint = run_dir / "checkpoint.pt"
+    checkpoint = run_dir / CHECKPOINT
     if checkpoint.exists():
-        state = torch.load(checkpoint, map_location=device, weights_only=False)
-        frames, updates = state["frames"], state["updates"]
-        wall_before = state.get("wall_s", 0.0)
-        loss.load_state_dict(state["loss"])
-        for name, optimizer in optimizers.items():
-            optimizer.load_state_dict(state["optimizers"][name])
-        buffer.load_state_dict(state["buffer"])
-        if "memory" in state:
-            env.memory.load_state_dict(state["memory"])
-        restore_rng_state(state["rng"], env)
+        counters = load_training_state(checkpoint, device, loss, buffer, optimizers, env)
+        frames, updates, wall_before = counters["frames"], counters["updates"], counters["wall_s"]
         print(f"resuming {run_dir} at {frames} frames")
     record.rewind(frames)
     record.start_segment(frames)
@@ -171,22 +152,14 @@ def train(cfg: dict) -> Path:
     saved_frames = frames if checkpoint.exists() else None
 
     def save(final: bool = False) -> None:
-        state = {
+        counters = {
             "frames": frames,
             "updates": updates,
-            "loss": loss.state_dict(),
-            "buffer": buffer.state_dict(),
-            "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
-            "rng": rng_state(env),
             "wall_s": wall_before + time.perf_counter() - start,
         }
-        if isinstance(env, BatchedDrivingEnv):  # its ego memory: the adversary's targets
-            state["memory"] = env.memory.state_dict()
-        save_checkpoint(checkpoint, state)
+        save_training_state(checkpoint, counters, loss, buffer, optimizers, env)
         if final:
-            torch.save(evaluated_actor_state(cfg, actor, loss), run_dir / "policy.pt")
-            # the Q ensemble, for robustness metrics of the saved run (recipes/study.py)
-            torch.save(loss.qvalue_network_params.state_dict(), run_dir / "critic.pt")
+            save_final_networks(run_dir, cfg, actor, loss)
 
     batches = iter(collector)
     try:
@@ -283,7 +256,7 @@ def train(cfg: dict) -> Path:
             f"  {metric:<17} {pair(final, metric)} (last evaluation: "
             f"{pair(final['last'], metric)}; random policy: {pair(random, metric)})"
         )
-    print(f"results: {run_dir / 'record.json'} (metrics), {run_dir / 'policy.pt'} (actor weights)")
+    print(f"results: {run_dir / RECORD} (metrics), {run_dir / 'policy.pt'} (actor weights)")
     return run_dir
 
 

@@ -21,12 +21,13 @@ from pathlib import Path
 
 import torch
 
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.config import load_config
+from frm_recipes.factories import eval_scenarios, make_eval_env
+from frm_recipes.runs import POLICY, RECORD, load_networks, missing_files, saved_config
 from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.attribution import crash_attribution
 from torchrl_frm.envs.scenarios import TEST_IDS
-
-from cli import ArgumentParser
-from utils import load_config, make_eval_env, make_networks
 
 SCRIPTED = "idm"
 
@@ -62,10 +63,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.bank_seed is not None and args.bank_seed < 0:
         parser.error(f"--bank-seed must be >= 0, got {args.bank_seed}")
     if args.run_dir != SCRIPTED:
-        run = Path(args.run_dir)
-        for name in ("record.json", "policy.pt"):
-            if not (run / name).is_file():
-                parser.error(f"{run} has no {name}: not a finished run folder (or use 'idm')")
+        for name in missing_files(Path(args.run_dir), (RECORD, POLICY)):
+            parser.error(f"{args.run_dir} has no {name}: not a finished run folder (or use 'idm')")
     return args
 
 
@@ -73,9 +72,9 @@ def run_config(args: argparse.Namespace) -> dict:
     """The run's config (the defaults for ``idm``) with the command line's bank and scene count."""
     if args.run_dir == SCRIPTED:
         cfg = load_config(["logger.backend=none"])
+        cfg["env"]["device"] = "cpu"
     else:
-        cfg = json.loads((Path(args.run_dir) / "record.json").read_text())["config"]
-    cfg["env"]["device"] = "cpu"
+        cfg = saved_config(Path(args.run_dir))
     if args.bank_seed is not None:
         cfg["env"]["bank_seed"] = args.bank_seed
     if args.num_scenarios is not None:
@@ -87,10 +86,7 @@ def load_policy(args: argparse.Namespace, cfg: dict, env) -> torch.nn.Module:
     """The run's saved actor (or the scripted IDM keeper)."""
     if args.run_dir == SCRIPTED:
         return IDMLaneKeeper().as_policy()
-    actor, _ = make_networks(cfg, env, torch.device("cpu"))
-    state = torch.load(Path(args.run_dir) / "policy.pt", map_location="cpu", weights_only=True)
-    actor.load_state_dict(state)
-    return actor
+    return load_networks(Path(args.run_dir), cfg, env, critic=False)[0]
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -102,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     env = make_eval_env(cfg, torch.device("cpu"))
     policy = load_policy(args, cfg, env)
     torch.manual_seed(0)
-    evaluation = cat_evaluation(env, policy, list(TEST_IDS)[: cfg["eval"]["num_scenarios"]])
+    evaluation = cat_evaluation(env, policy, eval_scenarios(cfg))
     metrics = evaluation.summary()
     if args.attribution:
         attribution = crash_attribution(

@@ -14,14 +14,13 @@ evaluation and the saved policy on an unseen bank (``<run>/unseen_bank<k>.json``
 from __future__ import annotations
 
 import json
-import re
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from cli import ArgumentParser
-from utils import final_metrics
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.runs import RECORD, final_metrics, group_name, load_record
 
 COLUMNS = [
     ("normal/crash_rate", "crash normal"),
@@ -30,11 +29,6 @@ COLUMNS = [
     ("adversarial/route_completion", "RC adversarial"),
     ("normal/mean_speed", "speed normal [m/s]"),
 ]
-
-
-def group_name(run_dir: Path) -> str:
-    """The folder name without a trailing ``_seed<k>``."""
-    return re.sub(r"_seed\d+$", "", run_dir.name)
 
 
 def run_figures(record: dict, policy: str = "online") -> dict[str, float]:
@@ -57,8 +51,8 @@ def table(run_dirs: list[Path], policy: str = "online", unfinished: bool = False
     groups: dict[str, list[dict]] = defaultdict(list)
     budgets: dict[str, tuple[int, int]] = {}
     for run in run_dirs:
-        record = json.loads((run / "record.json").read_text())
-        name = group_name(run)
+        record = load_record(run)
+        name = group_name(run.name)
         if not record.get("finished"):
             if not unfinished:
                 continue
@@ -101,7 +95,7 @@ def targets_table(run_dirs: list[Path], policy: str = "online") -> str:
     lines = [header, "|---|" + "---|" * len(TARGETS)]
     columns: dict[str, list[float]] = defaultdict(list)
     for run in run_dirs:
-        record = json.loads((run / "record.json").read_text())
+        record = load_record(run)
         figures = run_figures(record, policy)
         last = record["final"]["last"]
         unseen = sorted(run.glob("unseen_bank*.json"))
@@ -134,9 +128,9 @@ def main(argv: list[str] | None = None) -> str:
         help="also stopped runs, over the evaluations they reached",
     )
     args = parser.parse_args(argv)
-    missing = [str(d) for d in args.run_dirs if not (d / "record.json").is_file()]
+    missing = [str(d) for d in args.run_dirs if not (d / RECORD).is_file()]
     if missing:
-        parser.error(f"no record.json in {', '.join(missing)}")
+        parser.error(f"no {RECORD} in {', '.join(missing)}")
     try:
         if args.targets:
             text = targets_table(args.run_dirs, args.policy)

@@ -2,19 +2,18 @@
 
     python recipes/sweep_local.py                                   # recipes/sweep_eps.yaml
     python recipes/sweep_local.py --sweep my.yaml collector.total_frames=20000
-    python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --jobs 2 threads=1
-    python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --status threads=1
+    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --jobs 2 threads=1
+    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --status threads=1
 
 ``sweeps.next_run`` (the engine behind ``wandb sweep``) proposes the next point from the finished
 trials; each trial is ``recipes/cat_frm.py`` with the proposed ``key=value`` overrides plus the
 extra ones given here, in W&B offline mode unless ``WANDB_MODE`` says otherwise. A summary of
 every trial goes to ``<output.dir>/sweep_<name>.json``, beside the trials' runs (``output.dir``
-may be a sweep parameter, as in ``sweep_study_eps.yaml``).
+may be a sweep parameter, as in ``study/sweep_eps.yaml``).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -24,10 +23,18 @@ from pathlib import Path
 import sweeps
 import yaml
 
-from cli import ArgumentParser
-from utils import load_config, run_name, run_state, state_lines, write_json
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.config import CONFIG_DIR, ROOT, load_config
+from frm_recipes.runs import (
+    CHECKPOINT,
+    RECORD,
+    load_record,
+    run_name,
+    run_state,
+    state_lines,
+    write_json,
+)
 
-HERE = Path(__file__).parent
 POLL_SECONDS = 1.0
 
 
@@ -58,7 +65,7 @@ def status_lines(sweep_path: Path, extra: list[str]) -> list[str]:
     for overrides in grid_trials(yaml.safe_load(sweep_path.read_text()), extra):
         cfg = load_config(overrides)
         run_dir = Path(cfg["output"]["dir"]) / run_name(cfg)
-        states.append((run_dir.name, run_state(run_dir / "record.json", run_dir / "checkpoint.pt")))
+        states.append((run_dir.name, run_state(run_dir / RECORD, run_dir / CHECKPOINT)))
     return state_lines(states)
 
 
@@ -66,8 +73,9 @@ def trial_summary(
     proposal: sweeps.SweepRun, cfg: dict, overrides: list[str], code: int, metric: str
 ) -> tuple[sweeps.SweepRun, dict]:
     """The finished trial as W&B's engine sees it, and its summary for ``sweep_<name>.json``."""
-    record_path = Path(cfg["output"]["dir"]) / run_name(cfg) / "record.json"
-    record = json.loads(record_path.read_text()) if record_path.exists() else {}
+    run_dir = Path(cfg["output"]["dir"]) / run_name(cfg)
+    record_path = run_dir / RECORD
+    record = load_record(run_dir) if record_path.exists() else {}
     # the run's final figure: the mean of its last evaluations, keyed without "eval/"
     value = (record.get("final") or {}).get(metric.removeprefix("eval/"))
     run = sweeps.SweepRun(
@@ -100,7 +108,7 @@ def run_sweep(
     if violations:
         raise ValueError(f"{sweep_path} is not a valid sweep config: {violations}")
     metric = sweep_config.get("metric", {}).get("name")
-    program = HERE / Path(sweep_config["program"]).name
+    program = ROOT / sweep_config["program"]
     env = {**os.environ, "WANDB_MODE": os.environ.get("WANDB_MODE", "offline")}
     finished: list[sweeps.SweepRun] = []
     summaries: dict[int, dict] = {}
@@ -153,7 +161,7 @@ def run_sweep(
 def main(argv: list[str] | None = None) -> None:
     """Command line entry point."""
     parser = ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sweep", type=Path, default=HERE / "sweep_eps.yaml")
+    parser.add_argument("--sweep", type=Path, default=CONFIG_DIR / "sweep_eps.yaml")
     parser.add_argument("--max-trials", type=int, default=None)
     parser.add_argument(
         "--jobs", type=int, default=1, help="trials at once (with threads=1: one per core)"

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -83,3 +86,29 @@ def batch() -> TensorDict:
 def _seeded():
     """Random starts draw from the global RNG: seed it so every test is reproducible."""
     torch.manual_seed(1234)
+
+
+# ------------------------------------------------------------------ the recipes' scripts
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+TINY = [
+    "env.num_envs=8",
+    "collector.total_frames=640",
+    "collector.init_random_frames=160",
+    "collector.frames_per_batch=80",
+    "optim.updates_per_batch=2",
+    "eval.interval_frames=320",
+    "eval.num_scenarios=4",
+    "eval.robustness_batch=16",
+    "output.checkpoint_interval_frames=160",
+    "logger.backend=none",
+]
+
+
+def load(name):
+    """A recipe script as a module; ``name``: its path under ``recipes/`` without ``.py``."""
+    # Named by its path, as mutmut (benchmarks/mutation.py) names the functions it mutates.
+    module_name = "recipes." + name.replace("/", ".")
+    spec = importlib.util.spec_from_file_location(module_name, RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -24,7 +24,8 @@ the head TD3's actor maximises); every ``delta`` is the attack's worst case in
   (one that did not train with this policy, e.g. a cat run of another seed: a miscalibrated own
   critic cannot blunt it), ``"random"`` draws ``delta`` uniformly in the ball.
 
-Beside them, :func:`value_bias` checks the critic against the returns its policy earns in closed
+Beside them, [`value_bias`][torchrl_frm.metrics.value_bias] checks the critic against the returns
+its policy earns in closed
 loop (overestimation, and whether Q tracks the mean or the median of its TD targets).
 """
 
@@ -229,7 +230,8 @@ def gradient_profile(
             ``OBSERVATION_LAYOUT``): adds each block's mean over its features.
         dead_below: a feature whose mean ``|dQ/df_j|`` is below this counts as dead (Q units per
             feature unit; the features of the driving env are in [0, 1]).
-        **probe_kwargs: :class:`PolicyProbe` keyword arguments (``qvalue_head``, ...).
+        **probe_kwargs: [`PolicyProbe`][torchrl_frm.metrics.PolicyProbe] keyword arguments
+            (``qvalue_head``, ...).
 
     Returns:
         ``per_feature`` (list of ``feature_dim`` floats), ``blocks`` (``{name: float}``, empty
@@ -328,10 +330,12 @@ def robustness_metrics(
         loss: the trained loss module (TD3 or SAC, plain or FRM).
         batch: states with the actions taken in them, ``batch_size=[N]``.
         eps: the l_inf radius of every attack.
-        config: the attack; :meth:`PGDConfig.evaluation` at ``eps`` by default.
+        config: the attack; [`PGDConfig.evaluation`][torchrl_frm.pgd.PGDConfig.evaluation] at
+            ``eps`` by default.
         mask: optional boolean ``[feature_dim]``: the features every attack may perturb (the
             gradient norm stays the full one).
-        **probe_kwargs: passed to :class:`PolicyProbe` (``qvalue_head``, ``td3_sigma``, ...).
+        **probe_kwargs: passed to [`PolicyProbe`][torchrl_frm.metrics.PolicyProbe] (``qvalue_head``,
+            ``td3_sigma``, ...).
 
     Returns:
         A dict: ``value_deviation_mean``, ``value_deviation_q95``, ``policy_kl_mean``,
@@ -393,7 +397,7 @@ class AttackedPolicy(TensorDictModuleBase):
     ``config.eps == 0``) and writes ``mu(f + delta)`` to the action entry: the clean
     observation stays in the TensorDict, only what the policy acts on is attacked. ``critic``:
     the other critic of the ``"transfer"`` attack. Usable as the policy of
-    :func:`~torchrl_frm.envs.evaluation.cat_evaluation` (CAT's protocol under attack).
+    [`cat_evaluation`][torchrl_frm.envs.evaluation.cat_evaluation] (CAT's protocol under attack).
     """
 
     def __init__(
@@ -529,7 +533,7 @@ def value_bias(
         truncation_is_terminal: ``True`` when the critic was trained with time-outs as the task's
             end (``env.timeout_terminal``); with ``False`` only episodes that ended by
             ``terminated`` count, and a truncated step bootstraps.
-        **probe_kwargs: :class:`PolicyProbe` keyword arguments.
+        **probe_kwargs: [`PolicyProbe`][torchrl_frm.metrics.PolicyProbe] keyword arguments.
 
     Returns:
         ``q_mean``, ``return_mean``, ``value_bias_mean``, ``value_bias_median``,

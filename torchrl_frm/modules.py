@@ -15,10 +15,11 @@ from torchrl_frm.pgd import PGDConfig
 class FeaturePerturbation(TensorDictModuleBase):
     """Replace a feature entry by its worst case in a ball (l_inf or l2), against an objective.
 
-    Reads ``in_key`` (shape ``[*batch, feature_dim]``), runs :func:`~torchrl_frm.feature_pgd`
+    Reads ``in_key`` (shape ``[*batch, feature_dim]``), runs
+    [`feature_pgd`][torchrl_frm.pgd.feature_pgd]
     on ``objective`` and writes ``f + delta`` to ``out_key`` (``in_key`` itself by default:
     in place). Optionally writes ``delta`` to ``delta_key``. Usable inside a
-    :class:`~tensordict.nn.TensorDictSequential`, e.g. in front of a policy to attack what it
+    `tensordict.nn.TensorDictSequential`, e.g. in front of a policy to attack what it
     acts on.
 
     Args:

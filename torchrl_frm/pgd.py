@@ -1,7 +1,8 @@
 """The one feature-space PGD routine of torchrl_frm.
 
 Every perturbation in the package (the FRM losses, the TensorDict transform, the robustness
-metrics and the closed-loop attacks) calls :func:`feature_pgd`. It is pure torch: it knows nothing
+metrics and the closed-loop attacks) calls [`feature_pgd`][torchrl_frm.pgd.feature_pgd]. It is pure
+torch: it knows nothing
 of TorchRL, networks or keys, only an objective of a feature tensor and a ball around it: the
 paper's l_inf ball or an l2 ball, optionally restricted to a subset of the features (a mask).
 """
@@ -26,7 +27,7 @@ _NORMS = ("linf", "l2")
 
 
 class PGDResult(NamedTuple):
-    """What :func:`feature_pgd` returns.
+    """What [`feature_pgd`][torchrl_frm.pgd.feature_pgd] returns.
 
     Attributes:
         delta: the perturbation, shape of ``features``, detached, ``|delta|_inf <= eps``.
@@ -222,7 +223,8 @@ def feature_pgd(
             non-finite feature shows as a non-finite loss.
 
     Returns:
-        A :class:`PGDResult` ``(delta, objective_at_start, objective_at_end)``.
+        A [`PGDResult`][torchrl_frm.pgd.PGDResult] ``(delta, objective_at_start,
+        objective_at_end)``.
 
     Raises:
         ValueError: on invalid settings, non-float or non-finite features, a bad mask, or a
@@ -278,10 +280,10 @@ def feature_pgd(
 
 @dataclass(frozen=True)
 class PGDConfig:
-    """Validated settings of one PGD attack; see :func:`feature_pgd` for their meaning.
+    """Validated settings of one PGD attack; see `feature_pgd` for their meaning.
 
     The defaults are the paper's training attack (eps 0.05, step 0.01, 3 steps, zero start).
-    :meth:`evaluation` builds the stronger attack used to *measure* robustness.
+    `evaluation` builds the stronger attack used to *measure* robustness.
     """
 
     eps: float = 0.05
@@ -323,7 +325,7 @@ class PGDConfig:
         check_finite: bool = True,
         mask: Tensor | None = None,
     ) -> PGDResult:
-        """Run :func:`feature_pgd` with these settings (``mask``: the perturbable features)."""
+        """Run `feature_pgd` with these settings (``mask``: the perturbable features)."""
         # the fields one by one: asdict deep-copies them, and under torch.compile a guard on
         # each float's identity would recompile for every new eps
         return feature_pgd(

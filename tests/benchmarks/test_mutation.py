@@ -21,12 +21,13 @@ def mutation():
 
 
 def test_a_row_keeps_only_the_mutants_of_its_functions(mutation):
-    row = mutation.Row(("recipes/utils.py",), (), 0.75, ("x_rng_state", "xǁRunRecordǁ*"))
-    assert mutation.keep("recipes.utils.x_rng_state__mutmut_3", row)
-    assert mutation.keep("recipes.utils.xǁRunRecordǁsave__mutmut_12", row)
-    assert not mutation.keep("recipes.utils.x_rng_state_bytes__mutmut_1", row)  # no prefix match
-    assert not mutation.keep("recipes.utils.x_load_config__mutmut_1", row)
-    assert mutation.keep("recipes.report.x_claims__mutmut_2", mutation.ROWS["report claims"])
+    row = mutation.Row(("frm_recipes/runs.py",), (), 0.75, ("x_rng_state", "xǁRunRecordǁ*"))
+    assert mutation.keep("frm_recipes.runs.x_rng_state__mutmut_3", row)
+    assert mutation.keep("frm_recipes.runs.xǁRunRecordǁsave__mutmut_12", row)
+    assert not mutation.keep("frm_recipes.runs.x_rng_state_bytes__mutmut_1", row)  # no prefix match
+    assert not mutation.keep("frm_recipes.runs.x_load_config__mutmut_1", row)
+    claims = mutation.ROWS["report claims"]
+    assert mutation.keep("frm_recipes.report.claims.x_claims__mutmut_2", claims)
     assert mutation.keep("torchrl_frm.pgd.x_feature_pgd__mutmut_1", mutation.ROWS["pgd"])
 
 
@@ -41,9 +42,12 @@ def test_the_settings_restrict_mutants_and_tests_to_the_row(mutation, tmp_path):
     (tmp_path / "pyproject.toml").write_text('[project]\nname = "x"\n')
     mutation.configure(tmp_path, mutation.ROWS["report claims"])
     settings = tomllib.loads((tmp_path / "pyproject.toml").read_text())["tool"]["mutmut"]
-    assert settings["source_paths"] == ["recipes/"]
-    assert settings["only_mutate"] == ["recipes/report.py"]
-    assert settings["pytest_add_cli_args_test_selection"] == ["tests/recipes/test_report.py"]
+    assert settings["source_paths"] == ["frm_recipes/"]
+    assert settings["only_mutate"] == [
+        "frm_recipes/report/claims.py",
+        "frm_recipes/report/statistics.py",
+    ]
+    assert settings["pytest_add_cli_args_test_selection"] == ["tests/frm_recipes/test_report.py"]
 
 
 def test_the_docs_table_is_rewritten_between_the_markers(mutation, tmp_path):

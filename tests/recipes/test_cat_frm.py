@@ -1,7 +1,6 @@
 """End-to-end checks of recipes/cat_frm.py, its config and the local sweep runner (tiny budgets)."""
 
 import copy
-import importlib.util
 import json
 import os
 import re
@@ -18,41 +17,26 @@ import torch
 import yaml
 from tensordict import TensorDict
 
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-TINY = [
-    "env.num_envs=8",
-    "collector.total_frames=640",
-    "collector.init_random_frames=160",
-    "collector.frames_per_batch=80",
-    "optim.updates_per_batch=2",
-    "eval.interval_frames=320",
-    "eval.num_scenarios=4",
-    "eval.robustness_batch=16",
-    "output.checkpoint_interval_frames=160",
-    "logger.backend=none",
-]
+from frm_recipes.config import (
+    LATER_LOSS_KEYS,
+    PERCEPTION_BLOCKS,
+    grid_points,
+    load_config,
+    profiles,
+    robust_presets,
+)
+from frm_recipes.factories import make_env, make_loss, make_networks, make_optimizers
+from frm_recipes.runs import run_name
+from frm_recipes.schedules import eps_at, lr_at, set_lr, step_size_at
+from torchrl_frm.envs import OBS_DIM
+from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 
-
-def load(name):
-    sys.path.insert(0, str(RECIPES))
-    # Named by its path, as mutmut (benchmarks/mutation.py) names the functions it mutates.
-    spec = importlib.util.spec_from_file_location(f"recipes.{name}", RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import RECIPES, TINY, load
 
 
 @pytest.fixture(scope="module")
 def recipe():
     return load("cat_frm")
-
-
-@pytest.fixture(scope="module")
-def utils():
-    load("cat_frm")
-    import utils as recipe_utils
-
-    return recipe_utils
 
 
 @pytest.mark.parametrize(
@@ -85,12 +69,12 @@ def utils():
         ("robust=critic_magic", "robust must be one of"),
     ],
 )
-def test_bad_config_fails_before_training(utils, override, match):
+def test_bad_config_fails_before_training(override, match):
     overrides = ["collector.total_frames=1000", "collector.init_random_frames=100", override]
     if "cuda" in override:
         pytest.importorskip("torch").cuda.is_available() and pytest.skip("a GPU is present")
     with pytest.raises(ValueError, match=match):
-        utils.load_config(overrides)
+        load_config(overrides)
 
 
 def test_unwritable_output_folder(recipe, tmp_path):
@@ -100,8 +84,8 @@ def test_unwritable_output_folder(recipe, tmp_path):
         recipe.main([*TINY, f"output.dir={blocker}"])
 
 
-def test_defaults_are_cat_td3_hyperparameters(utils):
-    cfg = utils.load_config([])
+def test_defaults_are_cat_td3_hyperparameters():
+    cfg = load_config([])
     assert (
         cfg["loss"]["algorithm"] == "td3"
         and cfg["optim"]["lr"] == 3e-4
@@ -114,32 +98,32 @@ def test_defaults_are_cat_td3_hyperparameters(utils):
     )
     assert cfg["loss"]["policy_noise"] == 0.2 and cfg["loss"]["noise_clip"] == 0.5
     assert cfg["loss"]["exploration_noise"] == 0.1 and cfg["network"]["hidden"] == [256, 256]
-    assert utils.eps_at({"loss": {"eps": 0.05, "eps_warmup_frames": 100}}, 50) == pytest.approx(
+    assert eps_at({"loss": {"eps": 0.05, "eps_warmup_frames": 100}}, 50) == pytest.approx(
         0.025
     )
 
 
-def test_lr_decays_linearly_after_the_warm_up(utils):
-    cfg = utils.load_config(
+def test_lr_decays_linearly_after_the_warm_up():
+    cfg = load_config(
         ["collector.total_frames=1100", "collector.init_random_frames=100", "optim.lr=1.0"]
     )
-    assert [utils.lr_at(cfg, f) for f in (0, 100, 1100)] == [1.0, 1.0, 1.0]
+    assert [lr_at(cfg, f) for f in (0, 100, 1100)] == [1.0, 1.0, 1.0]
     cfg["optim"]["lr_end_factor"] = 0.1
-    assert [utils.lr_at(cfg, f) for f in (0, 100, 600, 1100, 2000)] == pytest.approx(
+    assert [lr_at(cfg, f) for f in (0, 100, 600, 1100, 2000)] == pytest.approx(
         [1.0, 1.0, 0.55, 0.1, 0.1]
     )
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_set_lr_scales_adams_first_step(utils, compiled):
+def test_set_lr_scales_adams_first_step(compiled):
     # Adam's first step is lr * sign(grad): the step taken shows the lr in force
-    cfg = utils.load_config(["optim.lr_end_factor=0.5", f"compile.compile={str(compiled).lower()}"])
+    cfg = load_config(["optim.lr_end_factor=0.5", f"compile.compile={str(compiled).lower()}"])
     loss = torch.nn.Module()
     loss.actor_network_params = TensorDict({"w": torch.nn.Parameter(torch.zeros(3))})
     loss.qvalue_network_params = TensorDict({"w": torch.nn.Parameter(torch.zeros(3))})
-    optimizers = utils.make_optimizers(cfg, loss)
+    optimizers = make_optimizers(cfg, loss)
     assert isinstance(optimizers["actor"].param_groups[0]["lr"], torch.Tensor) == compiled
-    utils.set_lr(optimizers, 0.25)
+    set_lr(optimizers, 0.25)
     weight = loss.actor_network_params["w"]
     weight.grad = torch.tensor([1.0, -2.0, 3.0])
     optimizers["actor"].step()
@@ -233,17 +217,6 @@ def test_kill_and_resume_reaches_the_same_total(tmp_path):
     assert "already finished" in again.stdout
 
 
-def test_rewind_drops_the_evaluations_after_the_resume_point(utils, tmp_path):
-    record = utils.RunRecord(tmp_path / "record.json", {})
-    for frames in (320, 640, 960):
-        record.log(frames, {"eval/normal/crash_rate": frames / 1000})
-    record.rewind(640)
-    on_disk = json.loads((tmp_path / "record.json").read_text())
-    assert [h["frames"] for h in on_disk["history"]] == [320, 640]
-    record.rewind(0)
-    assert record.data["history"] == []
-
-
 @pytest.mark.slow
 def test_a_restart_without_checkpoint_does_not_keep_the_stale_history(recipe, tmp_path):
     stale = {"frames": 320, "eval/normal/crash_rate": -1.0}
@@ -269,31 +242,31 @@ def test_sweep_config_is_a_valid_wandb_sweep():
     assert proposal.config["loss.step_ratio"]["value"] == 5
 
 
-def test_study_sweep_proposes_the_six_joint_runs_on_the_driver_profile(utils):
-    config = yaml.safe_load((RECIPES / "sweep_study_eps.yaml").read_text())
+def test_study_sweep_proposes_the_six_joint_runs_on_the_driver_profile():
+    config = yaml.safe_load((RECIPES / "study" / "sweep_eps.yaml").read_text())
     assert sweeps.schema_violations_from_proposed_config(config) == []
     sweep_local = load("sweep_local")
     finished, cells = [], set()
     while (proposal := sweeps.next_run(config, finished)) is not None:
-        cfg = utils.load_config(sweep_local.trial_overrides(proposal))
+        cfg = load_config(sweep_local.trial_overrides(proposal))
         assert cfg["profile"] == "driver" and cfg["loss"]["variant"] == "joint"
-        cells.add((cfg["loss"]["eps"], cfg["seed"], utils.step_size_at(cfg, cfg["loss"]["eps"])))
+        cells.add((cfg["loss"]["eps"], cfg["seed"], step_size_at(cfg, cfg["loss"]["eps"])))
         finished.append(
             sweeps.SweepRun(name=str(len(finished)), config=proposal.config, state="finished")
         )
     assert cells == {(eps, seed, eps / 5) for eps in (0.02, 0.1) for seed in (0, 1, 2)}
 
 
-def test_step_ratio_ties_the_pgd_step_to_eps(utils):
-    fixed = utils.load_config(["loss.eps=0.1"])
-    assert utils.step_size_at(fixed, 0.1) == 0.01  # the paper's fixed alpha
-    tied = utils.load_config(["loss.eps=0.1", "loss.step_ratio=5", "loss.eps_warmup_frames=100"])
-    assert utils.step_size_at(tied, utils.eps_at(tied, 50)) == pytest.approx(0.05 / 5)
-    assert utils.step_size_at(tied, 0.0) == pytest.approx(0.02)  # warm-up start: PGD is off
-    assert utils.step_size_at(utils.load_config(["loss.step_ratio=5"]), 0.05) == 0.01
-    env = utils.make_env(utils.load_config(["env.num_envs=2"]), torch.device("cpu"))
-    actor, qvalue = utils.make_networks(tied, env, torch.device("cpu"))
-    loss, _ = utils.make_loss(tied, actor, qvalue, env, torch.device("cpu"))
+def test_step_ratio_ties_the_pgd_step_to_eps():
+    fixed = load_config(["loss.eps=0.1"])
+    assert step_size_at(fixed, 0.1) == 0.01  # the paper's fixed alpha
+    tied = load_config(["loss.eps=0.1", "loss.step_ratio=5", "loss.eps_warmup_frames=100"])
+    assert step_size_at(tied, eps_at(tied, 50)) == pytest.approx(0.05 / 5)
+    assert step_size_at(tied, 0.0) == pytest.approx(0.02)  # warm-up start: PGD is off
+    assert step_size_at(load_config(["loss.step_ratio=5"]), 0.05) == 0.01
+    env = make_env(load_config(["env.num_envs=2"]), torch.device("cpu"))
+    actor, qvalue = make_networks(tied, env, torch.device("cpu"))
+    loss, _ = make_loss(tied, actor, qvalue, env, torch.device("cpu"))
     assert loss.step_size == pytest.approx(0.02) and loss.eps == 0.1
 
 
@@ -318,7 +291,7 @@ sys.exit(0 if paired else 3)
 def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path, monkeypatch):
     sweep_local = load("sweep_local")
     (tmp_path / "paired.py").write_text(PAIRED_TRIAL)  # exits 3 unless a partner runs beside it
-    monkeypatch.setattr(sweep_local, "HERE", tmp_path)
+    monkeypatch.setattr(sweep_local, "ROOT", tmp_path)
     monkeypatch.setattr(sweep_local, "POLL_SECONDS", 0.02)
     sweep = {
         "program": "paired.py",
@@ -352,7 +325,7 @@ def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path,
     assert len(json.loads((other / "sweep_sweep.json").read_text())["trials"]) == 1
 
 
-def test_local_sweep_status_sorts_trials_into_done_partial_and_todo(tmp_path, utils):
+def test_local_sweep_status_sorts_trials_into_done_partial_and_todo(tmp_path):
     sweep_local = load("sweep_local")
     sweep = {
         "program": "recipes/cat_frm.py",
@@ -362,7 +335,7 @@ def test_local_sweep_status_sorts_trials_into_done_partial_and_todo(tmp_path, ut
     path = tmp_path / "sweep.yaml"
     path.write_text(yaml.safe_dump(sweep))
     extra = [f"output.dir={tmp_path}", "threads=1"]
-    names = [utils.run_name(utils.load_config([f"loss.eps={e}", *extra])) for e in (0.0, 0.02)]
+    names = [run_name(load_config([f"loss.eps={e}", *extra])) for e in (0.0, 0.02)]
     (tmp_path / names[0]).mkdir()
     (tmp_path / names[0] / "record.json").write_text(json.dumps({"finished": True}))
     (tmp_path / names[1]).mkdir()
@@ -420,26 +393,26 @@ def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
     assert record["finished"] and record["final"]["frames"] == 640
 
 
-def test_a_profile_applies_before_the_command_line(utils):
-    cfg = utils.load_config(["profile=driver", "collector.total_frames=30000"])
+def test_a_profile_applies_before_the_command_line():
+    cfg = load_config(["profile=driver", "collector.total_frames=30000"])
     profile = yaml.safe_load((RECIPES / "profile" / "driver.yaml").read_text())
     assert cfg["profile"] == "driver" and cfg["loss"]["variant"] == profile["loss"]["variant"]
     assert cfg["optim"]["updates_per_batch"] == profile["optim"]["updates_per_batch"]
     assert cfg["collector"]["total_frames"] == 30000  # the command line wins
-    assert utils.load_config([])["loss"]["variant"] != profile["loss"]["variant"]
+    assert load_config([])["loss"]["variant"] != profile["loss"]["variant"]
 
 
-def test_unknown_profiles_and_profile_keys_are_refused(utils, tmp_path):
+def test_unknown_profiles_and_profile_keys_are_refused(tmp_path):
     with pytest.raises(ValueError, match=r"profile must be one of \['driver'\], got 'fast'"):
-        utils.load_config(["profile=fast"])
+        load_config(["profile=fast"])
     shutil.copytree(RECIPES / "profile", tmp_path / "profile")
     shutil.copy(RECIPES / "config.yaml", tmp_path)
     (tmp_path / "profile" / "broken.yaml").write_text(
         "# @package _global_\nprofile: broken\nloss:\n  epsilon: 0.1\n"
     )
-    assert utils.profiles(tmp_path) == ["broken", "driver"]
+    assert profiles(tmp_path) == ["broken", "driver"]
     with pytest.raises(ValueError, match="profile 'broken': unknown config key 'loss.epsilon'"):
-        utils.load_config(["profile=broken"], config_dir=tmp_path)
+        load_config(["profile=broken"], config_dir=tmp_path)
 
 
 @pytest.mark.parametrize(
@@ -451,14 +424,14 @@ def test_unknown_profiles_and_profile_keys_are_refused(utils, tmp_path):
         ("loss.eps=[1,2", "cannot parse 'loss.eps=\\[1,2'"),
     ],
 )
-def test_hydra_grammar_errors_are_one_line_naming_the_key(utils, override, match):
+def test_hydra_grammar_errors_are_one_line_naming_the_key(override, match):
     with pytest.raises(ValueError, match=match) as error:
-        utils.load_config([override])
+        load_config([override])
     assert "\n" not in str(error.value)
 
 
-def test_hydra_overrides_keep_types_and_merge_sections(utils):
-    cfg = utils.load_config(
+def test_hydra_overrides_keep_types_and_merge_sections():
+    cfg = load_config(
         [
             "optim.lr=1e-4",
             "network.hidden=[64,64]",
@@ -478,8 +451,8 @@ def test_hydra_overrides_keep_types_and_merge_sections(utils):
     assert "hydra" not in cfg and "defaults" not in cfg
 
 
-def test_grid_points_expand_like_hydras_multirun(utils):
-    assert utils.grid_points(["seed=0,1", "loss.eps=0.02,0.1", "threads=1"]) == [
+def test_grid_points_expand_like_hydras_multirun():
+    assert grid_points(["seed=0,1", "loss.eps=0.02,0.1", "threads=1"]) == [
         ["seed=0", "loss.eps=0.02", "threads=1"],
         ["seed=0", "loss.eps=0.1", "threads=1"],
         ["seed=1", "loss.eps=0.02", "threads=1"],
@@ -561,74 +534,41 @@ def test_multirun_trains_each_point_into_its_run_folder(tmp_path):
     assert {p.name for p in tmp_path.iterdir() if not p.is_dir()} == {"multirun.yaml"}
 
 
-def test_a_robust_preset_builds_its_loss(utils):
+def test_a_robust_preset_builds_its_loss():
     # robust=critic_smooth_l2_mask: the smooth critic in the l2 ball on the perception blocks
-    cfg = utils.load_config(["profile=driver", "robust=critic_smooth_l2_mask", "env.num_envs=2"])
+    cfg = load_config(["profile=driver", "robust=critic_smooth_l2_mask", "env.num_envs=2"])
     assert cfg["robust"] == "critic_smooth_l2_mask" and cfg["profile"] == "driver"
-    env = utils.make_env(cfg, torch.device("cpu"))
-    actor, qvalue = utils.make_networks(cfg, env, torch.device("cpu"))
-    loss, _ = utils.make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    env = make_env(cfg, torch.device("cpu"))
+    actor, qvalue = make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
     assert (loss.frm_side, loss.critic_objective, loss.pgd_config.norm) == (
         "critic",
         "smooth",
         "l2",
     )
     assert loss.pgd_config.start == "random" and loss.eps == 0.11
-    layout = utils.OBSERVATION_LAYOUT
-    kept = [i for i in range(utils.OBS_DIM) if loss.feature_mask[i]]
-    expected = [i for name in utils.PERCEPTION_BLOCKS for i in range(utils.OBS_DIM)[layout[name]]]
+    layout = OBSERVATION_LAYOUT
+    kept = [i for i in range(OBS_DIM) if loss.feature_mask[i]]
+    expected = [i for name in PERCEPTION_BLOCKS for i in range(OBS_DIM)[layout[name]]]
     assert kept == sorted(expected) and len(kept) == 84
 
 
-@pytest.mark.parametrize("preset", load("utils").robust_presets())
-def test_every_robust_preset_composes_and_validates(utils, preset):
-    cfg = utils.load_config(["profile=driver", f"robust={preset}"])
+@pytest.mark.parametrize("preset", robust_presets())
+def test_every_robust_preset_composes_and_validates(preset):
+    cfg = load_config(["profile=driver", f"robust={preset}"])
     assert cfg["robust"] == preset
     assert cfg["collector"]["total_frames"] == 250000  # the driver profile's budget stays
 
 
-def test_keys_added_after_the_study_keep_old_run_names(utils):
+def test_keys_added_after_the_study_keep_old_run_names():
     # a config at the new keys' defaults hashes as one saved before they existed
-    cfg = utils.load_config(["profile=driver", "loss.variant=joint", "seed=2"])
+    cfg = load_config(["profile=driver", "loss.variant=joint", "seed=2"])
     legacy = copy.deepcopy(cfg)
     legacy.pop("robust")
-    for key in utils.LATER_LOSS_KEYS:
+    for key in LATER_LOSS_KEYS:
         legacy["loss"].pop(key)
-    assert utils.run_name(cfg) == utils.run_name(legacy)
-    changed = utils.load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
-    assert utils.run_name(changed) != utils.run_name(cfg)
+    assert run_name(cfg) == run_name(legacy)
+    changed = load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
+    assert run_name(changed) != run_name(cfg)
 
 
-def test_rng_state_survives_a_checkpoint_mapped_to_another_device(utils, tmp_path):
-    # torch.load(map_location=device) moves every tensor; the saved random state is bytes, so
-    # it comes back intact and the run continues the same draws (torch's and the env's)
-    from torchrl_frm.envs import make_driving_env
-
-    env = make_driving_env("batched", num_envs=4, adversarial_probability=0.5)
-    env.set_seed(1)
-    env.reset()
-    torch.manual_seed(7)
-    utils.save_checkpoint(tmp_path / "c.pt", {"rng": utils.rng_state(env)})
-    expected = (torch.rand(3), env.reset()["scenario_id"])
-    state = torch.load(tmp_path / "c.pt", map_location="meta", weights_only=False)
-    torch.manual_seed(0)
-    env.set_seed(1)
-    utils.restore_rng_state(state["rng"], env)
-    assert torch.equal(torch.rand(3), expected[0])
-    assert torch.equal(env.reset()["scenario_id"], expected[1])
-    torch.manual_seed(5)  # a checkpoint from before: a plain CPU RNG tensor
-    older, draw = torch.get_rng_state(), torch.rand(2)
-    utils.restore_rng_state(older, env)
-    assert torch.equal(torch.rand(2), draw)
-
-
-def test_rng_state_of_a_highway_batch_keeps_to_torch_generators(utils):
-    # a SerialEnv / ParallelEnv forwards unknown attributes to its workers: the env's own draws
-    # are the batched backend's only, never asked of highway-env workers
-    from torchrl_frm.envs import make_driving_env
-
-    env = make_driving_env("highway", num_envs=2)  # a ParallelEnv: hasattr(env, any) is True
-    state = utils.rng_state(env)
-    assert set(state) <= {"cpu", "cuda"}
-    utils.restore_rng_state(state, env)
-    env.close()

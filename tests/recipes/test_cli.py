@@ -1,7 +1,8 @@
 """Every recipe script answers bad input with one line on stderr and exit status 2."""
 
 import pytest
-from test_cat_frm import load
+
+from conftest import load
 
 
 @pytest.mark.parametrize(
@@ -13,13 +14,13 @@ from test_cat_frm import load
         ("evaluate", ["idm", "--reaction-steps", "0"], "--reaction-steps must be >= 1"),
         ("evaluate", ["idm", "--bogus"], "unrecognized arguments: --bogus"),
         ("plot", ["nowhere"], "nowhere has no record.json"),
-        ("report", ["--study", "nowhere"], "no study folder at nowhere"),
-        ("study", ["--variants", "robust"], "--variants must be among"),
-        ("study", ["--seeds", "-1"], "--seeds must be >= 0"),
-        ("study", ["--profile", "fast"], "--profile must be one of ['driver']"),
-        ("study", ["loss.epsilon=1"], "unknown config key 'loss.epsilon'"),
+        ("study/report", ["--study", "nowhere"], "no study folder at nowhere"),
+        ("study/train", ["--variants", "robust"], "--variants must be among"),
+        ("study/train", ["--seeds", "-1"], "--seeds must be >= 0"),
+        ("study/train", ["--profile", "fast"], "--profile must be one of ['driver']"),
+        ("study/train", ["loss.epsilon=1"], "unknown config key 'loss.epsilon'"),
         ("summarize", ["nowhere"], "no record.json in nowhere"),
-        ("measure", ["nowhere"], "nowhere has no"),
+        ("study/measure", ["nowhere"], "nowhere has no"),
         ("sweep_local", ["--sweep", "nowhere.yaml"], "no sweep file at nowhere.yaml"),
         ("sweep_local", ["threads=0"], "threads must be null or an int >= 1"),
     ],

@@ -3,7 +3,8 @@
 import json
 
 import pytest
-from test_cat_frm import TINY, load
+
+from conftest import TINY, load
 
 
 @pytest.fixture(scope="module")

@@ -1,15 +1,19 @@
-"""recipes/measure.py: shared states, Table II, Fig. 3 and value bias of a saved run."""
+"""recipes/study/measure.py: shared states, Table II, Fig. 3 and value bias of a saved run."""
 
 import json
 
 import pytest
-from test_cat_frm import TINY, load
+
+from frm_recipes.config import load_config
+from frm_recipes.factories import make_env, make_loss, make_networks
+
+from conftest import TINY, load
 
 
 @pytest.mark.slow
 def test_measures_a_run_then_adds_only_missing_sections(tmp_path, capsys):
     run = load("cat_frm").main([*TINY, "loss.variant=joint", f"output.dir={tmp_path}"])
-    measure = load("measure")
+    measure = load("study/measure")
     states = tmp_path / "states.pt"
     measure.main([str(run), "--make-states", "--states", str(states)])
     measure.main([str(run), "--states", str(states), "--curve-eps", "0", "0.05"])
@@ -44,18 +48,17 @@ def test_refuses_a_run_that_has_not_finished(tmp_path, capsys):
         (tmp_path / name).write_bytes(b"")
     (tmp_path / "record.json").write_text(json.dumps({"finished": False}))
     with pytest.raises(SystemExit):
-        load("measure").main([str(tmp_path)])
+        load("study/measure").main([str(tmp_path)])
     assert "has not finished training" in capsys.readouterr().err
 
 
 def _constant_critic_loss(heads_bias):
     import torch
 
-    utils = load("utils")
-    cfg = utils.load_config(["env.num_envs=2"])
-    env = utils.make_env(cfg, torch.device("cpu"))
-    actor, qvalue = utils.make_networks(cfg, env, torch.device("cpu"))
-    loss, _ = utils.make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    cfg = load_config(["env.num_envs=2"])
+    env = make_env(cfg, torch.device("cpu"))
+    actor, qvalue = make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
     params = loss.qvalue_network_params
     params["module", "4", "weight"].data.zero_()
     params["module", "4", "bias"].data.copy_(torch.tensor(heads_bias)[:, None])
@@ -67,7 +70,7 @@ def test_achievable_bound_and_calibration_closed_form():
     import torch
     from tensordict import TensorDict
 
-    measure = load("measure")
+    measure = load("study/measure")
     cfg, loss = _constant_critic_loss([30.0, 34.0])
     obs = torch.rand(64, 101, generator=torch.Generator().manual_seed(0))
     states = TensorDict({"observation": obs, "action": torch.zeros(64, 2)}, [64])
@@ -83,7 +86,7 @@ def test_achievable_bound_and_calibration_closed_form():
 
 
 def test_every_run_wants_table_two_on_the_perception_blocks():
-    measure = load("measure")
+    measure = load("study/measure")
     plain = {"loss": {"variant": "critic"}}
     masked = {"loss": {"variant": "critic", "perturb_blocks": ["lidar"]}}
     assert measure.wanted_sections(plain) == measure.wanted_sections(masked)
@@ -105,7 +108,7 @@ def test_attack_suite_fills_its_cells_resumes_and_names_the_strongest(tmp_path):
         )
         for k in (0, 1)
     ]
-    attacks = load("measure_attacks")
+    attacks = load("study/measure_attacks")
     args = [str(runs[0]), "--scenes", "4", "--eps", "0.05", "--pgd-steps", "3", "--restarts", "0"]
     attacks.main([*args, "--attacks", "random", "critic"])
     first = json.loads((runs[0] / "attacks.json").read_text())
@@ -130,7 +133,7 @@ def test_attack_suite_fills_its_cells_resumes_and_names_the_strongest(tmp_path):
 
 
 def test_the_transfer_source_is_the_cat_run_of_the_next_seed(tmp_path):
-    attacks = load("measure_attacks")
+    attacks = load("study/measure_attacks")
     assert attacks.transfer_source(tmp_path / "critic_seed4") == tmp_path / "cat_seed0"
     assert attacks.transfer_source(tmp_path / "critic_smooth_l2_seed1") == tmp_path / "cat_seed2"
     with pytest.raises(ValueError, match="seed"):

@@ -3,7 +3,10 @@
 import json
 
 import pytest
-from test_cat_frm import load
+
+from frm_recipes.curves import curves
+
+from conftest import load
 
 
 def record(variant: str, crash: list[float], seed: int) -> dict:
@@ -42,9 +45,9 @@ def write(tmp_path, name, payload):
     return str(folder)
 
 
-def test_curves_are_the_mean_and_std_over_runs_up_to_the_shortest(plot):
+def test_curves_are_the_mean_and_std_over_runs_up_to_the_shortest():
     runs = [record("cat", [0.5, 0.3, 0.1], 0), record("cat", [0.7, 0.5], 1)]
-    frames, values = plot.curves(runs, "normal/crash_rate", "eval/")
+    frames, values = curves(runs, "normal/crash_rate", "eval/")
     assert frames.tolist() == [1000, 2000]
     assert values.mean(0) == pytest.approx([0.6, 0.4])
     assert values.std(0) == pytest.approx([0.1, 0.1])

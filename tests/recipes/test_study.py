@@ -1,4 +1,4 @@
-"""recipes/study.py: runs grid cells as recipe runs, publishes small files, skips and resumes."""
+"""recipes/study/train.py: runs grid cells as recipe runs, publishes small files, skips and resumes."""
 
 import json
 import os
@@ -8,12 +8,13 @@ import sys
 import time
 
 import pytest
-from test_cat_frm import RECIPES, TINY, load
+
+from conftest import RECIPES, TINY, load
 
 
 @pytest.fixture(scope="module")
 def study():
-    return load("study")
+    return load("study/train")
 
 
 def test_status_lists_done_and_todo_cells(study, tmp_path, capsys):
@@ -55,7 +56,7 @@ def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     ]
     command = [
         sys.executable,
-        str(RECIPES / "study.py"),
+        str(RECIPES / "study" / "train.py"),
         "--variants",
         "cat",
         "--seeds",

@@ -3,7 +3,8 @@
 import json
 
 import pytest
-from test_cat_frm import load
+
+from conftest import load
 
 
 def write_run(root, name, crash, completion, window=2, unseen=None):

@@ -4,19 +4,17 @@ import copy
 import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-sys.path.insert(0, str(RECIPES))
+from frm_recipes.config import load_config
+from frm_recipes.factories import make_loss, make_networks, make_optimizers
+from frm_recipes.transitions import make_n_step, timeout_as_terminal
+from frm_recipes.update import NonFiniteError, NonFiniteGuard, UpdateStep, timed
 
-from test_cat_frm import TINY  # noqa: E402
-
-import utils  # noqa: E402
+from conftest import RECIPES, TINY
 
 
 class FakeEnv:
@@ -29,13 +27,13 @@ class FakeEnv:
 
 
 def build(overrides, seed=0):
-    cfg = utils.load_config(["network.hidden=[32,32]", *overrides])
+    cfg = load_config(["network.hidden=[32,32]", *overrides])
     torch.manual_seed(seed)
     env, device = FakeEnv(), torch.device("cpu")
-    actor, qvalue = utils.make_networks(cfg, env, device)
-    loss, target_updater = utils.make_loss(cfg, actor, qvalue, env, device)
-    optimizers = utils.make_optimizers(cfg, loss)
-    return loss, utils.UpdateStep(cfg, loss, optimizers, target_updater)
+    actor, qvalue = make_networks(cfg, env, device)
+    loss, target_updater = make_loss(cfg, actor, qvalue, env, device)
+    optimizers = make_optimizers(cfg, loss)
+    return loss, UpdateStep(cfg, loss, optimizers, target_updater)
 
 
 def batch(seed, size=64):
@@ -128,11 +126,11 @@ def test_compiled_update_matches_eager():
 )
 def test_bad_update_settings_fail_before_training(override, match):
     with pytest.raises(ValueError, match=match):
-        utils.load_config([override])
+        load_config([override])
 
 
 def test_guard_names_the_first_non_finite_quantity_without_reading_back_per_update():
-    guard = utils.NonFiniteGuard()
+    guard = NonFiniteGuard()
     finite = {"loss_qvalue": torch.tensor(1.0), "grad_norm_critic": torch.tensor(2.0)}
     for update in (1, 2):
         guard.watch(finite, update)
@@ -140,16 +138,16 @@ def test_guard_names_the_first_non_finite_quantity_without_reading_back_per_upda
     guard.watch({"loss_qvalue": torch.tensor(1.0), "grad_norm_critic": torch.tensor(math.inf)}, 3)
     guard.watch({"loss_actor": torch.tensor(math.nan)}, 4)
     guard.watch({"loss_qvalue": torch.tensor(math.nan), "grad_norm_critic": torch.tensor(1.0)}, 5)
-    with pytest.raises(utils.NonFiniteError, match="non-finite grad_norm_critic at update 3"):
+    with pytest.raises(NonFiniteError, match="non-finite grad_norm_critic at update 3"):
         guard.check(frames=200)
 
 
 def test_guard_rejects_a_non_finite_batch():
     data = batch(0)
-    utils.NonFiniteGuard.check_batch(data, 64)
+    NonFiniteGuard.check_batch(data, 64)
     data["next", "observation"][5, 7] = math.nan
-    with pytest.raises(utils.NonFiniteError, match="non-finite next/observation"):
-        utils.NonFiniteGuard.check_batch(data, 64)
+    with pytest.raises(NonFiniteError, match="non-finite next/observation"):
+        NonFiniteGuard.check_batch(data, 64)
 
 
 @pytest.mark.slow
@@ -209,10 +207,10 @@ def collected(rewards, terminated):
 
 
 def test_n_step_returns_are_discounted_sums_and_the_target_uses_gamma_to_the_n():
-    cfg = utils.load_config(["replay_buffer.n_steps=3", "network.hidden=[32,32]"])
+    cfg = load_config(["replay_buffer.n_steps=3", "network.hidden=[32,32]"])
     gamma = cfg["optim"]["gamma"]
-    n_step = utils.make_n_step(cfg)
-    assert utils.make_n_step(utils.load_config([])) is None
+    n_step = make_n_step(cfg)
+    assert make_n_step(load_config([])) is None
     rewards = torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
     terminated = torch.zeros(2, 6, dtype=torch.bool)
     terminated[1, 2] = True  # env 1's episode ends at its third step
@@ -233,8 +231,8 @@ def test_n_step_returns_are_discounted_sums_and_the_target_uses_gamma_to_the_n()
         torch.manual_seed(0)
         cfg["loss"].update(variant=variant, policy_noise=0.0)
         env, device = FakeEnv(), torch.device("cpu")
-        actor, qvalue = utils.make_networks(cfg, env, device)
-        loss, _ = utils.make_loss(cfg, actor, qvalue, env, device)
+        actor, qvalue = make_networks(cfg, env, device)
+        loss, _ = make_loss(cfg, actor, qvalue, env, device)
         sample = batch(0, size=8)
         sample["steps_to_next_obs"] = torch.full((8, 1), 3)
         _, metadata = loss.value_loss(sample.clone())
@@ -253,18 +251,18 @@ def test_n_step_returns_are_discounted_sums_and_the_target_uses_gamma_to_the_n()
 
 @pytest.mark.parametrize("variant", ["cat", "critic"])
 def test_a_timeout_made_terminal_is_not_bootstrapped(variant):
-    cfg = utils.load_config(["network.hidden=[32,32]", f"loss.variant={variant}"])
+    cfg = load_config(["network.hidden=[32,32]", f"loss.variant={variant}"])
     cfg["loss"]["policy_noise"] = 0.0
     torch.manual_seed(0)
     env, device = FakeEnv(), torch.device("cpu")
-    actor, qvalue = utils.make_networks(cfg, env, device)
-    loss, _ = utils.make_loss(cfg, actor, qvalue, env, device)
+    actor, qvalue = make_networks(cfg, env, device)
+    loss, _ = make_loss(cfg, actor, qvalue, env, device)
     sample = batch(0, size=8)
     truncated = torch.tensor([True, False] * 4).unsqueeze(-1)
     sample["next", "truncated"] = truncated
     sample["next", "done"] = truncated.clone()
     _, kept = loss.value_loss(sample.clone())
-    ended_batch = utils.timeout_as_terminal(sample)
+    ended_batch = timeout_as_terminal(sample)
     assert not sample["next", "terminated"].any()  # the input batch is left as it was
     _, ended = loss.value_loss(ended_batch)
     reward = sample["next", "reward"].squeeze(-1)
@@ -321,7 +319,7 @@ def test_timers_wait_for_a_gpu_at_the_end_of_their_section(monkeypatch):
     monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: events.append("sync"))
     timeit.erase()
     for device in ("cpu", "cuda"):
-        with utils.timed(f"section/{device}", torch.device(device)):
+        with timed(f"section/{device}", torch.device(device)):
             events.append(f"work on {device}")
     assert events == ["work on cpu", "work on cuda", "sync"]
     assert {"section/cpu", "section/cuda"} <= set(timeit.todict())

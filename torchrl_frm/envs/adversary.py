@@ -15,7 +15,8 @@ At every adversarial reset, for each scenario in a batch:
 5. the simulator replays the chosen plan (``OpponentPlan.states``, one row per 0.1 s frame)
    non-reactively for the whole episode.
 
-Both backends call :meth:`CATAdversary.generate` unchanged.
+Both backends call [`CATAdversary.generate`][torchrl_frm.envs.adversary.CATAdversary.generate]
+unchanged.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ class Candidates:
         return self.states[:, :, FRAMES_PER_SAMPLE::FRAMES_PER_SAMPLE, :3]
 
     def sampled(self) -> CandidateSamples:
-        """What the scoring reads (:class:`CandidateSamples`), without the per-frame states."""
+        """What the scoring reads (`CandidateSamples`), without the per-frame states."""
         return CandidateSamples(self.samples(), self.prior, self.feasible)
 
 
@@ -117,7 +118,7 @@ class CandidateSamples:
     """The candidates as the scoring sees them.
 
     They depend on the scenario only, so a simulator may keep them per scenario and pass them to
-    :meth:`CATAdversary.generate`.
+    [`CATAdversary.generate`][torchrl_frm.envs.adversary.CATAdversary.generate].
 
     Attributes:
         poses: ``[B, J, K, 3]`` poses at the sample times ``0.5 (k + 1)`` s.
@@ -162,7 +163,7 @@ def rollout_maneuvers(
         start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``; heading is taken as 0 (along
             the road), as the bank spawns every vehicle.
         params: ``[J, 5]`` (the same manoeuvres for every row) or ``[B, J, 5]``, see
-            :func:`maneuver_parameters`.
+            [`maneuver_parameters`][torchrl_frm.envs.adversary.maneuver_parameters].
         horizon: seconds to roll out.
 
     Returns:
@@ -205,7 +206,8 @@ def opponent_candidates(
     """Roll out every manoeuvre of ``library`` from each opponent's start.
 
     Args:
-        start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``, see :func:`rollout_maneuvers`.
+        start: ``[B, 4]`` opponent start ``(x, y, heading, speed)``, see
+            [`rollout_maneuvers`][torchrl_frm.envs.adversary.rollout_maneuvers].
         lanes: ``[B]`` lane counts (to mark lane changes off the road infeasible).
         horizon: seconds to roll out.
         library: the manoeuvres.
@@ -344,7 +346,7 @@ class EgoMemory:
     Trajectories are poses at the sample times ``0.5 (k + 1)`` s, ``[K, 3]`` with a ``[K]`` valid
     mask (samples after the episode ended are invalid). ``poses [S, capacity, K, 3]`` and
     ``valid [S, capacity, K]`` are views of storage with one scratch scenario more, where
-    :meth:`push` sends the rows it does not store, so that no shape depends on the data.
+    `push` sends the rows it does not store, so that no shape depends on the data.
     """
 
     def __init__(
@@ -411,7 +413,7 @@ class EgoMemory:
         return {"poses": self.poses, "valid": self.valid, "next_slot": self.next_slot}
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore :meth:`state_dict`'s output (shapes must match)."""
+        """Restore `state_dict`'s output (shapes must match)."""
         for name in ("poses", "valid", "next_slot"):
             if state[name].shape != getattr(self, name).shape:
                 raise ValueError(
@@ -430,8 +432,10 @@ class CATAdversary:
     """Generates the opponent's plan for a batch of scenarios (see the module docstring).
 
     Args:
-        library: the manoeuvres (default :func:`maneuver_library`, 66 of them).
-        temperature: prior softness, see :func:`opponent_candidates`.
+        library: the manoeuvres (default
+            [`maneuver_library`][torchrl_frm.envs.adversary.maneuver_library], 66 of them).
+        temperature: prior softness, see
+            [`opponent_candidates`][torchrl_frm.envs.adversary.opponent_candidates].
     """
 
     def __init__(self, library: list[Maneuver] | None = None, temperature: float = 2.0) -> None:
@@ -462,11 +466,13 @@ class CATAdversary:
 
         Args:
             batch: the scenarios.
-            ego_poses: ``[B, M, K, 3]`` stored ego trajectories (e.g. :meth:`EgoMemory.get`).
+            ego_poses: ``[B, M, K, 3]`` stored ego trajectories (e.g.
+                [`EgoMemory.get`][torchrl_frm.envs.adversary.EgoMemory.get]).
             ego_valid: ``[B, M, K]``.
             candidates: ``batch``'s candidates as ``self.candidates(batch).sampled()`` gives them
                 (kept from an earlier call); computed here when ``None``.
-            dense: score without data-dependent shapes (:func:`score_candidates`).
+            dense: score without data-dependent shapes
+                ([`score_candidates`][torchrl_frm.envs.adversary.score_candidates]).
         """
         if candidates is None:
             candidates = self.candidates(batch).sampled()

@@ -1,6 +1,7 @@
 """Crash attribution: what kind of collision each test crash was, and could the ego avoid it.
 
-For every crashed episode of a :func:`~torchrl_frm.envs.evaluation.cat_evaluation`, the episode is
+For every crashed episode of a [`cat_evaluation`][torchrl_frm.envs.evaluation.cat_evaluation], the
+episode is
 replayed on the batched simulator (deterministic: same scene, same opponent plan, same policy), and
 the collision is classified from the colliding vehicle's position in the ego's frame at the crash:
 ``front`` (the ego drove into it, bearing within 30 degrees of the ego's heading), ``rear`` (it
@@ -88,7 +89,7 @@ class CrashAttribution:
     adversarial: PassAttribution
 
     def summary(self) -> dict[str, float]:
-        """``normal/crashes/...``, ``adversarial/crashes/...``: :meth:`PassAttribution.summary`."""
+        """``normal/crashes/...``, ``adversarial/crashes/...``: `PassAttribution.summary`."""
         return pass_summaries(self.normal.summary(), self.adversarial.summary())
 
 
@@ -103,7 +104,8 @@ def crash_attribution(
     """Classify every crash of ``evaluation`` and test whether the ego could have avoided it.
 
     Args:
-        env: a :class:`~torchrl_frm.envs.batched.BatchedDrivingEnv` of the evaluation's bank (its
+        env: a [`BatchedDrivingEnv`][torchrl_frm.envs.batched.BatchedDrivingEnv] of the evaluation's
+            bank (its
             bank, device and dtype are used; a new env with one row per replay is built).
         policy: the evaluated policy (``observation -> action``), run deterministically.
         evaluation: the result of ``cat_evaluation(env-like, policy, ids)``.

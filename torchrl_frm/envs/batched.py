@@ -1,8 +1,9 @@
 """The batched backend: the bank's scenarios simulated as tensor operations, ``N`` envs at once.
 
 Same scenarios, observation, reward, episode rules, adversary and output keys as the highway-env
-backend (:mod:`torchrl_frm.envs.highway`); traffic follows highway-env's models
-(:mod:`torchrl_frm.envs.traffic`). Runs on any device; no Python loop over envs or vehicles in
+backend ([`torchrl_frm.envs.highway`][torchrl_frm.envs.highway]); traffic follows highway-env's
+models
+(`torchrl_frm.envs.traffic`). Runs on any device; no Python loop over envs or vehicles in
 ``_step`` (only over the 5 frames of a decision).
 """
 
@@ -70,18 +71,18 @@ class BatchedDrivingEnv(EnvBase):
         scenario_order: ``"random"`` (a seeded torch generator) or ``"cycle"``.
         adversarial_probability: chance that an automatic reset is adversarial.
         terminate_on_crash: end the episode at a crash.
-        reward: :class:`~torchrl_frm.envs.rules.RewardConfig` fields to override.
+        reward: [`RewardConfig`][torchrl_frm.envs.rules.RewardConfig] fields to override.
         bank_seed: which scenario bank.
         device: where every tensor lives (envs, adversary, memory).
         dtype: float dtype of the simulation (float64 for parity checks).
         lane_changes: MOBIL lane changes for the traffic (highway-env's default: on).
         dense: step without ops whose output shape depends on the data, so that a step on a GPU
-            waits for no host sync (:class:`~torchrl_frm.envs.traffic.Selection`): the same bits,
+            waits for no host sync (`torchrl_frm.envs.traffic.Selection`): the same bits,
             more arithmetic. None (default): dense on every device but the CPU, where compacting
             the few vehicles and pairs that need work is faster.
 
     Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
-    :mod:`torchrl_frm.envs.specs`.
+    `torchrl_frm.envs.specs`.
     """
 
     def __init__(
@@ -164,7 +165,7 @@ class BatchedDrivingEnv(EnvBase):
         return {"generator": self._generator.get_state().numpy().tobytes(), "cycle": self._cycle}
 
     def set_draw_state(self, state: dict) -> None:
-        """Continue the draws from :meth:`draw_state`'s ``state``."""
+        """Continue the draws from `draw_state`'s ``state``."""
         generator = torch.frombuffer(bytearray(state["generator"]), dtype=torch.uint8)
         self._generator.set_state(generator)
         self._cycle = int(state["cycle"])

@@ -73,7 +73,7 @@ class CATEvaluation:
     adversarial: EpisodeOutcomes
 
     def summary(self) -> dict[str, float]:
-        """``normal/<metric>`` and ``adversarial/<metric>`` of :meth:`EpisodeOutcomes.summary`."""
+        """``normal/<metric>`` and ``adversarial/<metric>`` of `EpisodeOutcomes.summary`."""
         return pass_summaries(self.normal.summary(), self.adversarial.summary())
 
 

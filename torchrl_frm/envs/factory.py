@@ -37,7 +37,8 @@ def make_driving_env(
     """A TorchRL driving env ready for a ``Collector``.
 
     Args:
-        backend: ``"batched"`` (:class:`~torchrl_frm.envs.batched.BatchedDrivingEnv`, every env
+        backend: ``"batched"`` ([`BatchedDrivingEnv`][torchrl_frm.envs.batched.BatchedDrivingEnv],
+            every env
             in one batched tensor simulation, on ``device``) or ``"highway"`` (highway-env, the
             reference, one process per env, CPU).
         num_envs: how many envs. For ``"highway"`` with ``num_envs > 1``: a ``ParallelEnv``
@@ -51,7 +52,7 @@ def make_driving_env(
         adversarial_probability: initial chance that a reset is adversarial; change it later with
             ``env.set_adversarial_probability(p)`` (CAT's schedule).
         terminate_on_crash: end episodes at a crash (CAT: evaluation yes, training no).
-        reward: :class:`~torchrl_frm.envs.rules.RewardConfig` fields to override.
+        reward: [`RewardConfig`][torchrl_frm.envs.rules.RewardConfig] fields to override.
         bank_seed: which scenario bank.
         parallel: see ``num_envs``.
         device: the batched backend's device (``"highway"`` runs on the CPU only).

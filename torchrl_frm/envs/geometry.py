@@ -112,7 +112,7 @@ def boxes_overlap(
 ) -> torch.Tensor:
     """Whether two oriented rectangles overlap (separating axes; touching counts as overlap).
 
-    The same test as :func:`box_collisions`' first output, one axis at a time, so that large
+    The same test as `box_collisions`' first output, one axis at a time, so that large
     broadcasts (the adversary's ``[B, J, M, K]``) do not grow by the axis count.
 
     Args:

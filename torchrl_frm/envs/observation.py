@@ -1,7 +1,9 @@
 """The 101-dim observation, modelled on CAT's state vector; every entry is clipped into [0, 1].
 
-One function, :func:`observe`, computes it from batched vehicle states, for every backend. Blocks
-(:data:`OBSERVATION_LAYOUT`): ego state (6), navigation (10), side detector (30 rays to the road
+One function, [`observe`][torchrl_frm.envs.observation.observe], computes it from batched vehicle
+states, for every backend. Blocks
+([`OBSERVATION_LAYOUT`][torchrl_frm.envs.observation.OBSERVATION_LAYOUT]): ego state (6), navigation
+(10), side detector (30 rays to the road
 edges, 50 m), lane-line detector (12 rays to the lane dividers, 20 m), lidar (30 rays to vehicle
 boxes, 50 m), the 3 nearest vehicles' relative states (12), lateral road position (1). The entry
 by entry table, with scales, is in ``docs/driving.md``.
@@ -68,7 +70,8 @@ def observe(
         dense: the lidar without data-dependent shapes (see ``geometry.ray_to_boxes``).
 
     Returns:
-        ``[B, 101]`` float tensor in [0, 1], laid out as in :data:`OBSERVATION_LAYOUT`.
+        ``[B, 101]`` float tensor in [0, 1], laid out as in
+        [`OBSERVATION_LAYOUT`][torchrl_frm.envs.observation.OBSERVATION_LAYOUT].
     """
     x, y, heading, speed = ego.unbind(-1)
     dtype = ego.dtype

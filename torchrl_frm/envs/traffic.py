@@ -208,7 +208,7 @@ class LaneNeighbours:
         """``(front, has_front, rear, has_rear)`` of vehicles ``(rows, slots)`` in ``lane``.
 
         ``rows``, ``slots`` and ``lane`` broadcast together (``[P]`` compacted, or a
-        :class:`Selection`'s dense ``[B, 1]``, ``[1, N]``, ``[..., B, N]``); the outputs have
+        `Selection`'s dense ``[B, 1]``, ``[1, N]``, ``[..., B, N]``); the outputs have
         their broadcast shape. Lanes outside the table have neither.
         """
         lanes = self.members.shape[1]
@@ -241,7 +241,7 @@ def _lowest_bit(bits: torch.Tensor) -> torch.Tensor:
 
 
 def lane_neighbours(traffic: Traffic) -> LaneNeighbours:
-    """The :class:`LaneNeighbours` of the current positions (one sort by x)."""
+    """The `LaneNeighbours` of the current positions (one sort by x)."""
     x, y = traffic.state[..., 0], traffic.state[..., 1]
     batch, n = x.shape
     order = torch.where(traffic.present, x, torch.inf).argsort(-1)
@@ -273,7 +273,7 @@ def act(traffic: Traffic, lane_changes: bool = True, dense: bool = False) -> Non
 
     Car following is evaluated for every vehicle; lane-change decisions and the braking towards a
     target lane only for the few vehicles that make or follow one this frame (a
-    :class:`Selection`: compacted rows, or every vehicle masked when ``dense``).
+    `Selection`: compacted rows, or every vehicle masked when ``dense``).
     """
     active = traffic.is_idm & traffic.present & ~traffic.crashed
     state, speed_target = traffic.state, traffic.target_speed
@@ -311,7 +311,7 @@ def change_lane_policy(
     vehicle just ahead targets the same lane, where vehicles earlier in the list already carry this
     frame's decisions. Decisions depend on positions only, so they are made first; the abort check
     then sees the earlier vehicles' new targets (two passes resolve an abort that cancels a rival).
-    ``dense``: see :class:`Selection`.
+    ``dense``: see `Selection`.
     """
     state, lane, target = traffic.state, traffic.lane, traffic.target_lane
     changing = lane != target
@@ -431,7 +431,7 @@ def precheck_pairs(traffic: Traffic, dt: float, dense: bool = False) -> Pairs:
     speed of the pair's earlier vehicle in highway-env's list). Compacted, vehicles are sorted by
     x and compared with the vehicle ``k`` places further, ``k = 1, 2, ...``, until no such pair
     is within the largest reach in x (the x gap only grows with ``k``); dense, every pair is
-    tested and none is dropped (:class:`Pairs`).
+    tested and none is dropped (`Pairs`).
     """
     state, present = traffic.state, traffic.present
     reach = VEHICLE_DIAGONAL + state[..., 3] * dt
@@ -473,7 +473,7 @@ def collide(traffic: Traffic, dt: float, dense: bool = False) -> None:
 
     Pairs run in highway-env's ``(i, j)`` order: both boxes are flagged crashed when they overlap,
     and each pair that will overlap sets (overwrites) both impacts, so the last pair wins. Only the
-    pairs that pass highway-env's spherical pre-check count (:func:`precheck_pairs`; ``dense``
+    pairs that pass highway-env's spherical pre-check count (`precheck_pairs`; ``dense``
     box-tests every pair and masks the rest, with no data-dependent shape).
     """
     state = traffic.state
@@ -518,7 +518,7 @@ def simulate_frame(
     """One frame of ``AbstractEnv._simulate``: act, integrate, check collisions (in place).
 
     ``dense``: no op whose output shape depends on the data (no host sync on a GPU); the same
-    bits as the compacted default (:class:`Selection`, :class:`Pairs`).
+    bits as the compacted default (`Selection`, `Pairs`).
     """
     act(traffic, lane_changes, dense)
     move(traffic, dt)

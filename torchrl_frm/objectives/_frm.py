@@ -46,7 +46,7 @@ def _check_mask(mask: Tensor | None) -> Tensor | None:
 class RNGSnapshot:
     """The global RNG state (CPU, and the CUDA device of ``device``) at construction.
 
-    :meth:`restore` rewinds to it, so that every PGD step and the final loss draw the same
+    `restore` rewinds to it, so that every PGD step and the final loss draw the same
     reparameterisation noise, and the RNG ends where one plain loss call would leave it.
     """
 
@@ -79,7 +79,7 @@ def _infer_feature_key(
 class FRMMixin:
     """FRM settings and helpers mixed into a TorchRL actor-critic loss.
 
-    Owns: the side(s) FRM acts on, the training :class:`~torchrl_frm.pgd.PGDConfig` (ball and
+    Owns: the side(s) FRM acts on, the training [`PGDConfig`][torchrl_frm.pgd.PGDConfig] (ball and
     feature mask included), each side's objective and its weight (``kappa`` for ``worst``,
     ``critic_beta`` / ``actor_beta`` for ``smooth``), the schedulable ``eps``, the optional
     encoder, and the diagnostics. A subclass provides ``_qvalues(td, feature, params)``,
@@ -208,7 +208,7 @@ class FRMMixin:
         return {"eps": self.eps, "step_size": self.step_size}
 
     def set_extra_state(self, state: dict) -> None:
-        """Restore what :meth:`get_extra_state` saved (states without a step keep the current)."""
+        """Restore what `get_extra_state` saved (states without a step keep the current)."""
         self.eps = state["eps"]
         self.step_size = state.get("step_size", self.step_size)
 

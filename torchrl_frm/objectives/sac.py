@@ -20,7 +20,7 @@ class FRMSACLoss(FRMMixin, SACLoss):
     """SAC (v2, no state-value network) loss with the Feature-Space Robustness Module.
 
     Critic side (eqs. 6-9): the soft TD target is computed once per update from clean next
-    features (:meth:`SACLoss._compute_target_v2`); PGD maximises the TD loss of the Q ensemble over
+    features (`SACLoss._compute_target_v2`); PGD maximises the TD loss of the Q ensemble over
     the current features; the Q heads are regressed at ``f + delta``.
 
     Actor side (eqs. 10-12, with SAC's entropy term): PGD maximises the per-sample actor loss
@@ -35,8 +35,8 @@ class FRMSACLoss(FRMMixin, SACLoss):
     with ``mu`` the deterministic action (the tanh of the Normal's mean, at the action bounds).
 
     Feature entry, encoder rule, FRM keyword arguments (ball, mask, objectives) and diagnostics
-    are those of :class:`~torchrl_frm.FRMTD3Loss`; every other keyword goes to
-    :class:`~torchrl.objectives.SACLoss`. With ``frm_side="none"`` or ``eps=0`` every output
+    are those of [`FRMTD3Loss`][torchrl_frm.objectives.td3.FRMTD3Loss]; every other keyword goes to
+    `torchrl.objectives.SACLoss`. With ``frm_side="none"`` or ``eps=0`` every output
     equals SACLoss's exactly.
     """
 

@@ -30,15 +30,15 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
 
     The feature is the entry both networks read (``tensor_keys.feature``): by default the one
     input key the actor and the critic share, e.g. ``"observation"``. With ``encoder`` (a
-    :class:`~tensordict.nn.TensorDictModule` writing the feature from the observation), the
+    `tensordict.nn.TensorDictModule` writing the feature from the observation), the
     encoder output is perturbed instead; the encoder is trained by the critic loss only (the
     actor sees detached features, the SAC-AE / DrQ rule) and next-state features come from a
-    target encoder that :class:`~torchrl.objectives.SoftUpdate` updates with the other targets.
+    target encoder that `torchrl.objectives.SoftUpdate` updates with the other targets.
 
     Args:
-        actor_network: the deterministic actor, as :class:`~torchrl.objectives.TD3Loss`.
+        actor_network: the deterministic actor, as `torchrl.objectives.TD3Loss`.
         qvalue_network: the Q network (or list of them), as
-            :class:`~torchrl.objectives.TD3Loss`.
+            `torchrl.objectives.TD3Loss`.
 
     Keyword Args:
         frm_side: ``"none"``, ``"actor"``, ``"critic"`` or ``"both"`` (default, the paper).
@@ -64,7 +64,7 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
             mu(f)|_2^2``, the critic read at clean features. Needs ``start="random"``.
         critic_beta: weight of the smooth critic penalty (1.0).
         actor_beta: weight of the smooth actor penalty (1.0).
-        **kwargs: every other :class:`~torchrl.objectives.TD3Loss` keyword argument, e.g.
+        **kwargs: every other `torchrl.objectives.TD3Loss` keyword argument, e.g.
             ``loss_function`` (TorchRL's default ``"smooth_l1"``, Huber; ``"l2"`` is CAT's and
             Fujimoto's).
 
@@ -188,7 +188,7 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
     def _td_target(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         """TD3's target ``y`` from clean next features: drawn and computed once per update.
 
-        Mirrors :meth:`TD3Loss.value_loss` step for step, so the random draws match. Writes the
+        Mirrors `TD3Loss.value_loss` step for step, so the random draws match. Writes the
         next-state value into ``tensordict`` and returns ``(target_value, next_target_qvalue)``.
         """
         action = tensordict.get(self.tensor_keys.action)

@@ -1,9 +1,9 @@
 """The paper's grid: TD3 x {cat, actor, critic, joint} x seeds 0-4 on the driver profile.
 
-    python recipes/study.py                        # run what is left of the grid, two at a time
-    python recipes/study.py --variants cat --seeds 0 1 --jobs 1
-    python recipes/study.py --status               # what is done, running and left; no training
-    python recipes/study.py --variants critic_smooth_l2 cat_l2loss --seeds 0 1   # robust presets
+    python recipes/study/train.py                  # run what is left of the grid, two at a time
+    python recipes/study/train.py --variants cat --seeds 0 1 --jobs 1
+    python recipes/study/train.py --status         # what is done, running and left; no training
+    python recipes/study/train.py --variants critic_smooth_l2 cat_l2loss --seeds 0 1  # presets
 
 Each cell is an ordinary recipe run, ``python recipes/cat_frm.py profile=<profile>
 loss.variant=<v> seed=<k>`` (eps 0.05, PGD step 0.01, 3 steps: the recipe's defaults), trained in
@@ -19,33 +19,26 @@ thread each (``benchmarks/parallel_runs.py`` measures whether that beats one two
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(HERE))
-
-from cli import ArgumentParser  # noqa: E402
-from utils import (  # noqa: E402
-    VARIANTS,
-    load_config,
-    profiles,
-    robust_presets,
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.config import CONFIG_DIR, ROOT, VARIANTS, load_config, profiles, robust_presets
+from frm_recipes.runs import (
+    CHECKPOINT,
+    CRITIC,
+    POLICY,
+    RECORD,
+    cell_name,
+    load_record,
     run_state,
     state_lines,
 )
 
-ARTIFACTS = ("record.json", "policy.pt", "critic.pt")
-
-
-def cell_name(variant: str, seed: int) -> str:
-    """``<variant>_seed<k>``."""
-    return f"{variant}_seed{seed}"
+ARTIFACTS = (RECORD, POLICY, CRITIC)
 
 
 def cell_overrides(
@@ -71,15 +64,14 @@ def grid_cells(variants: list[str], seeds: list[int]) -> list[tuple[str, int]]:
 def cell_state(variant: str, seed: int, work: Path, results: Path) -> str:
     """``done`` (a finished record in ``results``), ``partial`` (a checkpoint) or ``todo``."""
     name = cell_name(variant, seed)
-    return run_state(results / name / "record.json", work / name / "checkpoint.pt")
+    return run_state(results / name / RECORD, work / name / CHECKPOINT)
 
 
 def publish(variant: str, seed: int, work: Path, results: Path) -> Path:
     """Copy a finished run's small files into ``results``; returns the folder."""
     name = cell_name(variant, seed)
     source, target = work / name, results / name
-    record = json.loads((source / "record.json").read_text())
-    if not record.get("finished"):
+    if not load_record(source).get("finished"):
         raise RuntimeError(f"{source} did not finish")
     target.mkdir(parents=True, exist_ok=True)
     for artifact in ARTIFACTS:
@@ -114,7 +106,7 @@ def run_grid(
             log = (work / f"{cell_name(variant, seed)}.log").open("a")
             print(f"start {cell_name(variant, seed)}", flush=True)
             running[(variant, seed)] = subprocess.Popen(
-                [sys.executable, str(HERE / "cat_frm.py"), *overrides, *extra],
+                [sys.executable, str(CONFIG_DIR / "cat_frm.py"), *overrides, *extra],
                 stdout=log,
                 stderr=subprocess.STDOUT,
             )

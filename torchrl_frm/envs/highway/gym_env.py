@@ -1,14 +1,7 @@
-"""The highway-env backend: a gymnasium env that runs one bank scenario on highway-env.
+"""``CATHighwayEnv``: a bank scenario on highway-env, the gymnasium env of this backend.
 
-Registered as ``"torchrl_frm/CATHighway-v0"``. Physics, background traffic (IDM + MOBIL) and
-collisions are highway-env's own; the scene, observation, reward and adversary are this package's
-shared ones. Decisions at 2 Hz, simulation at 10 Hz; actions ``[acceleration, steering]`` in
-[-1, 1], mapped by highway-env's ``ContinuousAction`` to +-5 m/s^2 and +-pi/12 rad
-(:data:`~torchrl_frm.envs.specs.STEERING_RANGE`, the same in both backends).
-
-``reset(options=...)`` accepts ``scenario_id`` (int), ``adversarial`` (bool) and
-``target_ego_poses`` / ``target_ego_valid`` (``[M, K, 3]`` / ``[M, K]``: the ego trajectories to
-generate the opponent against; default: this env's per-scenario memory).
+The package docstring ([`torchrl_frm.envs.highway`][torchrl_frm.envs.highway]) says what it runs and
+accepts.
 """
 
 from __future__ import annotations
@@ -21,9 +14,6 @@ from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import ObservationType
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
-from highway_env.vehicle.kinematics import Vehicle
-from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import EnvBase
 
 from torchrl_frm.envs.adversary import (
     MAX_SAMPLES,
@@ -33,6 +23,7 @@ from torchrl_frm.envs.adversary import (
     EgoMemory,
     reference_trajectory,
 )
+from torchrl_frm.envs.highway.vehicles import ReplayVehicle
 from torchrl_frm.envs.observation import OBS_DIM, observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
 from torchrl_frm.envs.scenarios import (
@@ -42,8 +33,7 @@ from torchrl_frm.envs.scenarios import (
     TRAIN_IDS,
     scenario_bank,
 )
-from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE, set_driving_specs
-from torchrl_frm.envs.traffic import Traffic
+from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
 
 SIMULATION_FREQUENCY = round(1 / SIM_DT)
 POLICY_FREQUENCY = round(1 / SAMPLE_PERIOD)
@@ -53,31 +43,6 @@ ACTION_CONFIG = {
     "steering_range": (-STEERING_RANGE, STEERING_RANGE),
 }
 RESET_OPTIONS = {"scenario_id", "adversarial", "target_ego_poses", "target_ego_valid", "config"}
-
-
-class ReplayVehicle(Vehicle):
-    """The adversarial opponent: replays a plan frame by frame, ignoring everyone (non-reactive).
-
-    It stays collidable, so highway-env checks its collisions; impacts do not move it.
-    """
-
-    def __init__(self, road: Road, plan: np.ndarray) -> None:
-        super().__init__(road, plan[0, :2], float(plan[0, 2]), float(plan[0, 3]))
-        self.plan = plan
-        self.frame = 0
-
-    def act(self, action: dict | str | None = None) -> None:
-        """Ignore actions: the plan decides."""
-
-    def step(self, dt: float) -> None:
-        """Move to the plan's next frame (plans have one row per ``SIM_DT``)."""
-        self.frame = min(self.frame + 1, len(self.plan) - 1)
-        x, y, heading, speed = self.plan[self.frame]
-        self.position = np.array([x, y], dtype=np.float64)
-        self.heading, self.speed = float(heading), float(speed)
-        if self.impact is not None:
-            self.crashed, self.impact = True, None
-        self.on_state_update()
 
 
 class _VectorObservation(ObservationType):
@@ -98,7 +63,7 @@ class CATHighwayEnv(AbstractEnv):
         scenario_order: ``"random"`` (uniform draws from ``np_random``) or ``"cycle"``.
         adversarial_probability: chance that a reset is adversarial (CAT's schedule sets it).
         terminate_on_crash: end the episode at a crash (CAT: True in evaluation, False in training).
-        reward: :class:`~torchrl_frm.envs.rules.RewardConfig` fields.
+        reward: [`RewardConfig`][torchrl_frm.envs.rules.RewardConfig] fields.
         bank_seed: which scenario bank.
 
     ``info`` after every reset and step: ``crashed`` (vehicle-vehicle), ``out_of_road``,
@@ -371,139 +336,3 @@ class CATHighwayEnv(AbstractEnv):
 
     def _is_truncated(self) -> bool:
         return self._last_outcome is not None and bool(self._last_outcome.truncated)
-
-
-class HighwayDrivingEnv(EnvBase):
-    """TorchRL env over one :class:`CATHighwayEnv` (batch size ``[]``, CPU).
-
-    Specs and reset requests: see :mod:`torchrl_frm.envs.specs`. Use
-    :func:`torchrl_frm.envs.make_driving_env` for several in parallel processes.
-
-    Args:
-        config: :class:`CATHighwayEnv` config keys.
-    """
-
-    def __init__(self, config: dict | None = None) -> None:
-        super().__init__(device="cpu", batch_size=torch.Size([]))
-        self.gym_env = CATHighwayEnv(config)
-        self._seed: int | None = None
-        set_driving_specs(self, self.batch_size, self.device)
-
-    def set_adversarial_probability(self, probability: float) -> None:
-        """Chance that later automatic resets are adversarial."""
-        self.gym_env.set_adversarial_probability(probability)
-
-    def set_scenarios(self, scenario_ids: list[int], order: str = "random") -> None:
-        """Draw later automatic resets from ``scenario_ids``."""
-        self.gym_env.set_scenarios(scenario_ids, order)
-
-    def _set_seed(self, seed: int | None) -> None:
-        self._seed = seed
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        options = {}
-        if tensordict is not None:
-            if (
-                "reset_scenario_id" in tensordict.keys()
-                and int(tensordict["reset_scenario_id"]) >= 0
-            ):
-                options["scenario_id"] = int(tensordict["reset_scenario_id"])
-            if (
-                "reset_adversarial" in tensordict.keys()
-                and int(tensordict["reset_adversarial"]) >= 0
-            ):
-                options["adversarial"] = bool(int(tensordict["reset_adversarial"]))
-            if "reset_ego_poses" in tensordict.keys():
-                options["target_ego_poses"] = tensordict["reset_ego_poses"].cpu().numpy()
-                options["target_ego_valid"] = tensordict["reset_ego_valid"].cpu().numpy()
-        seed, self._seed = self._seed, None
-        obs, info = self.gym_env.reset(seed=seed, options=options)
-        out = self._output(obs, info)
-        out.update(self.full_done_spec.zero())
-        return out
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict["action"].detach().cpu().numpy().astype(np.float64)
-        obs, reward, terminated, truncated, info = self.gym_env.step(action)
-        out = self._output(obs, info)
-        out["reward"] = torch.tensor([reward], dtype=torch.float32)
-        out["terminated"] = torch.tensor([terminated])
-        out["truncated"] = torch.tensor([truncated])
-        out["done"] = torch.tensor([terminated or truncated])
-        return out
-
-    @staticmethod
-    def _output(obs: np.ndarray, info: dict) -> TensorDict:
-        return TensorDict(
-            observation=torch.from_numpy(obs),
-            crashed=torch.tensor([info["crashed"]]),
-            out_of_road=torch.tensor([info["out_of_road"]]),
-            arrived=torch.tensor([info["arrived"]]),
-            adversarial=torch.tensor([info["adversarial"]]),
-            route_completion=torch.tensor([info["route_completion"]], dtype=torch.float32),
-            scenario_id=torch.tensor([info["scenario_id"]], dtype=torch.int64),
-            ego_pose=torch.as_tensor(info["ego_pose"], dtype=torch.float32),
-        )
-
-
-def highway_traffic(env: CATHighwayEnv, dtype: torch.dtype = torch.float64) -> Traffic:
-    """Read a highway-env scene into the batched simulator's :class:`Traffic` (one env).
-
-    Every vehicle's state, action, crash and impact flags, IDM target speed, lanes and MOBIL timer
-    is copied, so both simulators can be stepped from the same scene (the parity tests do).
-    """
-    from torchrl_frm.envs.batched import NUM_SLOTS, PLAN_FRAMES
-
-    vehicles = env.road.vehicles
-    if vehicles[0] is not env.vehicle:
-        raise ValueError("the ego must be the road's first vehicle")
-    if len(vehicles) > NUM_SLOTS:
-        raise ValueError(
-            f"the batched simulator holds {NUM_SLOTS} vehicles, the scene has {len(vehicles)}"
-        )
-    state = np.zeros((NUM_SLOTS, 4))
-    action = np.zeros((NUM_SLOTS, 2))
-    impact = np.zeros((NUM_SLOTS, 2))
-    flags = np.zeros((5, NUM_SLOTS), dtype=bool)  # present, idm, replay, crashed, impact
-    target_speed, timer = np.zeros(NUM_SLOTS), np.zeros(NUM_SLOTS)
-    lane, target_lane = np.zeros(NUM_SLOTS, dtype=np.int64), np.zeros(NUM_SLOTS, dtype=np.int64)
-    plan = np.zeros((PLAN_FRAMES, 4))
-    plan_frame = 0
-    for slot, vehicle in enumerate(vehicles):
-        state[slot] = (*vehicle.position, vehicle.heading, vehicle.speed)
-        action[slot] = (vehicle.action["acceleration"], vehicle.action["steering"])
-        is_idm = isinstance(vehicle, IDMVehicle)
-        flags[:, slot] = (
-            True,
-            is_idm,
-            isinstance(vehicle, ReplayVehicle),
-            vehicle.crashed,
-            vehicle.impact is not None,
-        )
-        if vehicle.impact is not None:
-            impact[slot] = vehicle.impact
-        lane[slot] = vehicle.lane_index[2]
-        target_lane[slot] = vehicle.target_lane_index[2] if is_idm else vehicle.lane_index[2]
-        if is_idm:
-            target_speed[slot], timer[slot] = vehicle.target_speed, vehicle.timer
-        if isinstance(vehicle, ReplayVehicle):
-            plan[: len(vehicle.plan)] = vehicle.plan[:PLAN_FRAMES]
-            plan_frame = vehicle.frame
-    as_t = lambda values, t=dtype: torch.as_tensor(values, dtype=t).unsqueeze(0)  # noqa: E731
-    return Traffic(
-        state=as_t(state),
-        action=as_t(action),
-        present=as_t(flags[0], torch.bool),
-        is_idm=as_t(flags[1], torch.bool),
-        is_replay=as_t(flags[2], torch.bool),
-        crashed=as_t(flags[3], torch.bool),
-        has_impact=as_t(flags[4], torch.bool),
-        impact=as_t(impact),
-        target_speed=as_t(target_speed),
-        lane=as_t(lane, torch.int64),
-        target_lane=as_t(target_lane, torch.int64),
-        timer=as_t(timer),
-        lanes=torch.tensor([len(env.road.network.graph["0"]["1"])]),
-        plan=as_t(plan),
-        plan_frame=torch.tensor([plan_frame]),
-    )

@@ -1,7 +1,7 @@
 """Behaviour under attack: each saved policy driven through CAT's protocol with attacked features.
 
-    python recipes/measure_attacks.py results/study/cat_seed0 results/study/critic_seed0 ...
-    python recipes/measure_attacks.py RUN --eps 0.05 --attacks action transfer --scenes 20
+    python recipes/study/measure_attacks.py results/study/cat_seed0 results/study/critic_seed0 ...
+    python recipes/study/measure_attacks.py RUN --eps 0.05 --attacks action transfer --scenes 20
 
 For every run, every attack of ``--attacks`` (``random``, ``action``: MAD, ``critic``: the policy's
 own critic, ``transfer``: the critic of a cat run of another seed, ``<study>/cat_seed<k+1 mod
@@ -21,21 +21,26 @@ from __future__ import annotations
 
 import json
 import platform
-import re
 import time
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.runs import (
+    CRITIC,
+    POLICY,
+    RECORD,
+    load_run,
+    missing_files,
+    parse_cell_name,
+    write_json,
+)
 from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.metrics import AttackedPolicy, PolicyProbe
 from torchrl_frm.pgd import PGDConfig
-
-from cli import ArgumentParser
-from measure import load_run
-from utils import write_json
 
 ATTACKS = ("random", "action", "critic", "transfer")
 EPS = (0.01, 0.02, 0.05, 0.1)
@@ -43,10 +48,10 @@ EPS = (0.01, 0.02, 0.05, 0.1)
 
 def transfer_source(run_dir: Path, seeds: int = 5) -> Path:
     """The cat run of the next seed (``cat_seed<k+1 mod seeds>``) beside ``run_dir``."""
-    match = re.fullmatch(r"\w+?_seed(\d+)", run_dir.name)
-    if match is None:
+    cell = parse_cell_name(run_dir.name)
+    if cell is None:
         raise ValueError(f"{run_dir.name} is not a <variant>_seed<k> folder; pass --transfer-from")
-    return run_dir.parent / f"cat_seed{(int(match.group(1)) + 1) % seeds}"
+    return run_dir.parent / f"cat_seed{(cell[1] + 1) % seeds}"
 
 
 def strongest(cells: dict[str, dict], eps: float) -> dict:
@@ -125,10 +130,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.pgd_steps < 1 or args.restarts < 0:
         parser.error("--pgd-steps must be >= 1 and --restarts >= 0")
     for run in args.run_dirs:
-        for name in ("record.json", "policy.pt", "critic.pt"):
-            if not (run / name).is_file():
-                parser.error(f"{run} has no {name}")
-    if args.transfer_from is not None and not (args.transfer_from / "critic.pt").is_file():
+        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
+            parser.error(f"{run} has no {name}")
+    if args.transfer_from is not None and missing_files(args.transfer_from, (CRITIC,)):
         parser.error(f"{args.transfer_from} has no critic.pt")
 
     def config_for_eps(eps: float) -> PGDConfig:

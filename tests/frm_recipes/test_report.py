@@ -1,12 +1,15 @@
-"""recipes/report.py: means, stds and verdicts from synthetic records; deterministic pages."""
+"""frm_recipes.report: means, stds and verdicts from synthetic records; deterministic pages."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from test_cat_frm import load
 
-CALIBRATION = load("report").CALIBRATION
+from frm_recipes.report import claims, figures, loading, page, statistics, tables
+from frm_recipes.report.tables import CALIBRATION
+
+from conftest import load
 
 CRASH = {"cat": 0.10, "actor": 0.12, "critic": 0.11, "joint": 0.09}
 RC = {"cat": 0.90, "actor": 0.65, "critic": 0.80, "joint": 0.84}
@@ -81,7 +84,16 @@ def write_study(
 
 @pytest.fixture(scope="module")
 def report():
-    return load("report")
+    """The report package's functions the tests call, and its command line (``main``)."""
+    return SimpleNamespace(
+        VARIANTS=loading.VARIANTS,
+        load_study=loading.load_study,
+        claims=claims.claims,
+        table1=tables.table1,
+        table2=tables.table2,
+        calibration_table=tables.calibration_table,
+        main=load("study/report").main,
+    )
 
 
 def verdicts(report, root):
@@ -195,13 +207,13 @@ def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
     assert "| figure | all runs (19) | critic-side runs (14) |" in first
 
 
-def test_rank_correlation_matches_spearmans_closed_form_with_ties(report):
+def test_rank_correlation_matches_spearmans_closed_form_with_ties():
     # no ties: 1 - 6 sum d^2 / (n (n^2 - 1)) = 1 - 12 / 60
-    assert report.rank_correlation(np.array([1.0, 2, 3, 4]), np.array([1.0, 3, 2, 4])) == (
+    assert statistics.rank_correlation(np.array([1.0, 2, 3, 4]), np.array([1.0, 3, 2, 4])) == (
         pytest.approx(0.8)
     )
     # x ties at its two lowest: ranks (0.5, 0.5, 2) against (0, 1, 2): 1.5 / sqrt(1.5 * 2)
-    batch = report.rank_correlation(
+    batch = statistics.rank_correlation(
         np.array([[1.0, 1, 2], [3.0, 2, 1]]), np.array([[1.0, 2, 3], [1.0, 2, 3]])
     )
     assert batch == pytest.approx([1.5 / np.sqrt(3.0), -1.0])
@@ -228,16 +240,17 @@ def crash_runs(crash_of_bias):
 
 
 @pytest.mark.parametrize(("sign", "rho"), [(1, "+1.00"), (-1, "-1.00")])
-def test_crash_section_correlates_crash_rate_with_each_figure(report, tmp_path, sign, rho):
-    lines = report.crash_section(
-        crash_runs(lambda bias: 0.5 + sign * bias / 100), tmp_path / "f.png", tmp_path / "p.md"
+def test_crash_section_correlates_crash_rate_with_each_figure(tmp_path, sign, rho):
+    values = page.crash_values(
+        crash_runs(lambda bias: 0.5 + sign * bias / 100), tmp_path, tmp_path / "p.md"
     )
-    assert "| figure | all runs (6) | critic-side runs (4) |" in lines
+    assert (values["crash_runs"], values["crash_side_runs"]) == ("6", "4")
+    lines = values["crash_rows"].splitlines()
     bias_row = next(line for line in lines if line.startswith("| value bias"))
     speed_row = next(line for line in lines if line.startswith("| mean speed"))
     assert bias_row.count(f"| {rho} [{rho}, {rho}]") == 2  # a perfect ranking in every resample
     assert speed_row.count(f"| {rho} [") == 2
-    assert (tmp_path / "f.png").exists()
+    assert (tmp_path / values["crash_figure"]).exists()
 
 
 def write_preset(
@@ -291,7 +304,7 @@ def write_preset(
             "table2_perception": {"blocks": ["lidar"], **table2},
             "gradient_profile": {
                 "per_feature": [0.5] * 101,
-                "blocks": {b: 0.5 for b in load("report").BLOCKS},
+                "blocks": {b: 0.5 for b in loading.BLOCKS},
                 "dead_features": 0,
             },
             "calibration": {
@@ -303,10 +316,17 @@ def write_preset(
         (folder / "robustness.json").write_text(json.dumps(robustness))
 
 
+def beyond_lines(root, presets):
+    """The page's lines from the robust presets' section on."""
+    runs = loading.load_study(root)
+    beyond = loading.load_study(root, presets)
+    text = page.render(runs, root / "figures", root / "page.md", root, beyond)
+    lines = text.splitlines()
+    return lines[lines.index("## Beyond the paper: robust critics") :]
+
+
 def beyond_rows(report, root):
-    runs = report.load_study(root)
-    beyond = report.load_study(root, ("critic_smooth_l2",))
-    lines = report.beyond_section(runs, beyond, root / "beyond.png", root / "page.md")
+    lines = beyond_lines(root, ("critic_smooth_l2",))
     return lines, {line.split(" | ")[0][2:]: line for line in lines if line.startswith("| ")}
 
 
@@ -348,20 +368,15 @@ def test_beyond_section_verdicts_follow_the_target_and_flip(report, tmp_path):
     )
 
 
-def test_gradient_section_averages_each_block_over_runs(report, tmp_path):
+def test_gradient_table_averages_each_block_over_runs(tmp_path):
     write_study(tmp_path / "s")
     write_preset(tmp_path / "s", "critic_smooth_l2", seeds=(0, 1))
-    groups = report.load_study(tmp_path / "s", ("critic_smooth_l2",))
-    lines = report.gradient_section(groups, tmp_path / "g.png", tmp_path / "page.md")
+    profiles = tables.profiles_of(loading.load_study(tmp_path / "s", ("critic_smooth_l2",)))
+    lines = tables.gradient_table(profiles)
     row = next(line for line in lines if line.startswith("| critic_smooth_l2 |"))
     assert row.startswith("| critic_smooth_l2 | 2 | 0.5 | 0.5 | 0.5 | 0 | 50.5 | 5 | 0.5 |")
-    assert (tmp_path / "g.png").is_file()
-    assert (
-        report.gradient_section(
-            {"cat": report.load_study(tmp_path / "s")["cat"]}, tmp_path / "x.png", tmp_path / "p.md"
-        )
-        == []
-    )
+    assert figures.gradient_figure(profiles, tmp_path / "g.png").is_file()
+    assert tables.profiles_of({"cat": loading.load_study(tmp_path / "s")["cat"]}) == {}
 
 
 def _profiled_run(value_deviation, per_feature):
@@ -375,7 +390,7 @@ def _profiled_run(value_deviation, per_feature):
     }
 
 
-def test_deviation_budget_caps_the_summed_gradient_the_target_allows(report):
+def test_deviation_budget_caps_the_summed_gradient_the_target_allows():
     # value deviation 0.1 x sum |dQ/df| in every run: the target cat / 3 = 2 allows a sum of 20;
     # cat spends 30 on the navigation block (entries 6-15 at 3 each), more than all of it
     cat = [0.0] * 101
@@ -386,38 +401,36 @@ def test_deviation_budget_caps_the_summed_gradient_the_target_allows(report):
         "cat": [_profiled_run(6.0, cat), _profiled_run(6.0, cat)],
         "lean": [_profiled_run(1.01, lean)],
     }
-    text = " ".join(report.deviation_budget(groups))
-    assert "value deviation is 0.100 times" in text and "range 0.100-0.100" in text
-    assert "at most 2.00) then allows a sum of about 20" in text
-    assert "more than the whole allowance, 30, on the navigation block" in text
-    assert report.deviation_budget({"cat": groups["cat"]}) == []  # fewer than 3 runs
+    budget = tables.deviation_budget(groups)
+    assert (budget["k"], budget["k_low"], budget["k_high"]) == ("0.100", "0.100", "0.100")
+    assert (budget["target"], budget["budget"]) == ("2.00", "20")
+    assert budget["spent"] == "more than the whole allowance, 30,"
+    assert tables.deviation_budget({"cat": groups["cat"]}) is None  # fewer than 3 runs
 
 
-def test_a_preset_without_frm_is_a_baseline_not_a_candidate(report, tmp_path):
+def test_a_preset_without_frm_is_a_baseline_not_a_candidate(tmp_path):
     write_study(tmp_path / "s")
     write_preset(tmp_path / "s", "cat_l2loss", variant="cat")
-    runs = report.load_study(tmp_path / "s")
-    beyond = report.load_study(tmp_path / "s", ("cat_l2loss",))
-    lines = report.beyond_section(runs, beyond, tmp_path / "b.png", tmp_path / "page.md")
+    lines = beyond_lines(tmp_path / "s", ("cat_l2loss",))
     assert any(line.startswith("| cat_l2loss | no FRM; TD loss smooth_l1 |") for line in lines)
     assert not any(line.startswith("Recommendation") for line in lines)
 
 
-def test_each_candidate_meets_the_cat_of_its_own_td_loss(report, tmp_path):
+def test_each_candidate_meets_the_cat_of_its_own_td_loss(tmp_path):
     # cat (Huber) has value deviation 13 and crash 0.10 (write_study); the l2 baseline 20 and
     # 0.05: an l2 candidate at 4 and 0.15 is 0.20x and +0.100 against it, not against cat
     write_study(tmp_path / "s")
     write_preset(tmp_path / "s", "cat_l2loss", variant="cat", td_loss="l2", value=20.0, crash=0.05)
     write_preset(tmp_path / "s", "critic_l2loss", td_loss="l2", value=4.0, crash=0.15)
     write_preset(tmp_path / "s", "critic_smooth_l2", value=6.5)
-    groups = {"cat": report.load_study(tmp_path / "s")["cat"]}
+    groups = {"cat": loading.load_study(tmp_path / "s")["cat"]}
     groups.update(
-        report.load_study(tmp_path / "s", ("cat_l2loss", "critic_l2loss", "critic_smooth_l2"))
+        loading.load_study(tmp_path / "s", ("cat_l2loss", "critic_l2loss", "critic_smooth_l2"))
     )
     candidates = {k: v for k, v in groups.items() if k not in ("cat", "cat_l2loss")}
     rows = {
         line.split(" | ")[0][2:]: line
-        for line in report.baseline_lines(groups, candidates)
+        for line in tables.baseline_table(groups, candidates)
         if line.startswith("| critic")
     }
     assert rows["critic_l2loss"].startswith("| critic_l2loss | cat_l2loss | 3 | 0.20x |")
@@ -425,7 +438,7 @@ def test_each_candidate_meets_the_cat_of_its_own_td_loss(report, tmp_path):
     assert rows["critic_smooth_l2"].startswith("| critic_smooth_l2 | cat | 3 | 0.50x |")
     # The target against the own-loss baseline: only the l2 candidate gets a row; value
     # deviation 0.20x of cat_l2loss's is held, crash +0.10 over its 0.05 is not.
-    same = report.same_loss_target_lines(groups, candidates, report.np.random.default_rng(0))
+    same = tables.same_loss_target_table(groups, candidates, np.random.default_rng(0))
     (row,) = [line for line in same if line.startswith("| critic")]
     cells = [cell.split(" (")[0] for cell in row.split(" | ")[2:7]]
     assert row.startswith("| critic_l2loss | cat_l2loss | held (0.200) |")

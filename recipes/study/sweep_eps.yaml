@@ -1,10 +1,10 @@
 # The study's eps sweep (docs/results.md): joint FRM at eps 0.02 and 0.1, seeds 0-2, on the
 # driver profile, the PGD step scaled with eps (eps 0.05 comes from the study grid,
-# recipes/study.py, whose step 0.01 is 0.05 / 5). Runs land in
-# results/study/sweep/ (checkpoints there are git-ignored); recipes/report.py plots them.
-#   python recipes/sweep_local.py --sweep recipes/sweep_study_eps.yaml --jobs 2 threads=1
-#   python recipes/measure.py results/study/sweep/*/   # value deviation and bias per run
-#   wandb sweep recipes/sweep_study_eps.yaml   # or with a W&B server, then `wandb agent ...`
+# recipes/study/train.py, whose step 0.01 is 0.05 / 5). Runs land in
+# results/study/sweep/ (checkpoints there are git-ignored); recipes/study/report.py plots them.
+#   python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --jobs 2 threads=1
+#   python recipes/study/measure.py results/study/sweep/*/   # value deviation and bias per run
+#   wandb sweep recipes/study/sweep_eps.yaml   # or with a W&B server, then `wandb agent ...`
 program: recipes/cat_frm.py
 name: study_eps
 method: grid

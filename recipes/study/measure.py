@@ -1,7 +1,7 @@
 """The paper's per-run measurements of a saved run: Table II and Fig. 3, on shared states.
 
-    python recipes/measure.py results/study/cat_seed0 results/study/joint_seed0 ...
-    python recipes/measure.py --make-states results/study/cat_seed0   # the shared states, once
+    python recipes/study/measure.py results/study/cat_seed0 results/study/joint_seed0 ...
+    python recipes/study/measure.py --make-states results/study/cat_seed0  # shared states, once
 
 Table II (value deviation mean and q95, policy KL, gradient norm) at ``--eps`` (0.05) with the
 evaluation attack (20-step PGD, 2 restarts), on one fixed set of states shared by every run
@@ -28,7 +28,18 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from torchrl_frm.envs import TEST_IDS, make_driving_env
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.config import PERCEPTION_BLOCKS, ROOT
+from frm_recipes.factories import feature_mask, make_scene_env
+from frm_recipes.runs import (
+    CRITIC,
+    POLICY,
+    RECORD,
+    load_record,
+    load_run,
+    missing_files,
+    write_json,
+)
 from torchrl_frm.envs.adversary import SAMPLE_PERIOD
 from torchrl_frm.envs.evaluation import MAX_EPISODE_STEPS
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT, ROUTE_SCALE
@@ -42,45 +53,10 @@ from torchrl_frm.metrics import (
     value_bias,
 )
 
-from cli import ArgumentParser
-from utils import PERCEPTION_BLOCKS, feature_mask, make_loss, make_networks, write_json
-
-DEFAULT_STATES = Path(__file__).resolve().parents[1] / "results" / "study" / "states.pt"
+DEFAULT_STATES = ROOT / "results" / "study" / "states.pt"
 CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
 ROUTE_LEFT = OBSERVATION_LAYOUT["navigation"].start + 2
 """The observation entry ``route left / ROUTE_SCALE`` (docs/driving.md)."""
-
-
-def test_scene_env(cfg: dict):
-    """One batched env per test scene, each reset to its own scene (normal traffic)."""
-    count = cfg["eval"]["num_scenarios"]
-    return make_driving_env(
-        "batched",
-        count,
-        scenario_ids=list(TEST_IDS)[:count],
-        scenario_order="cycle",
-        terminate_on_crash=True,
-        reward=cfg["env"]["reward"],
-        bank_seed=cfg["env"]["bank_seed"],
-    )
-
-
-def load_run(run_dir: Path) -> tuple[dict, torch.nn.Module, object, object]:
-    """``(config, actor, loss, env)`` of a saved run, on the CPU, with its trained parameters.
-
-    ``env`` is :func:`test_scene_env` of the run's config.
-    """
-    record = json.loads((run_dir / "record.json").read_text())
-    cfg = record["config"]
-    cfg["env"]["device"] = "cpu"
-    device = torch.device("cpu")
-    env = test_scene_env(cfg)
-    actor, qvalue = make_networks(cfg, env, device)
-    loss, _ = make_loss(cfg, actor, qvalue, env, device)
-    actor.load_state_dict(torch.load(run_dir / "policy.pt", map_location=device, weights_only=True))
-    critic = torch.load(run_dir / "critic.pt", map_location=device, weights_only=True)
-    loss.qvalue_network_params.load_state_dict(critic)
-    return cfg, actor, loss, env
 
 
 def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
@@ -96,9 +72,9 @@ def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
 
 
 def measure_value_bias(cfg: dict, loss) -> dict:
-    """A loaded run's value bias in a fresh :func:`test_scene_env` (normal traffic)."""
+    """A loaded run's value bias in a fresh ``make_scene_env`` (normal traffic)."""
     return value_bias(
-        test_scene_env(cfg),
+        make_scene_env(cfg),
         loss,
         gamma=cfg["optim"]["gamma"],
         max_steps=MAX_EPISODE_STEPS,
@@ -216,10 +192,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--force", action="store_true", help="measure runs measured before")
     args = parser.parse_args(argv)
     for run in args.run_dirs:
-        for name in ("record.json", "policy.pt", "critic.pt"):
-            if not (run / name).is_file():
-                parser.error(f"{run} has no {name}")
-        if not json.loads((run / "record.json").read_text()).get("finished"):
+        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
+            parser.error(f"{run} has no {name}")
+        if not load_record(run).get("finished"):
             parser.error(f"{run} has not finished training (its policy.pt is a mid-run one)")
     if args.eps <= 0 or any(e < 0 for e in args.curve_eps):
         parser.error("--eps must be > 0 and --curve-eps >= 0")
@@ -240,7 +215,7 @@ def main(argv: list[str] | None = None) -> None:
         out = run / "robustness.json"
         if out.exists() and not args.force:
             measured = json.loads(out.read_text())
-            cfg = json.loads((run / "record.json").read_text())["config"]
+            cfg = load_record(run)["config"]
             missing = wanted_sections(cfg) - set(measured)
             if "q_per_metre_left" not in measured.get("calibration", {"q_per_metre_left": 0}):
                 missing.add("calibration")  # measured before the slope existed

@@ -1,0 +1,6 @@
+"""The study's results page (``recipes/study/report.py``), one module per job.
+
+``loading`` (the records as runs per variant), ``statistics`` (bootstrap, verdicts, rank
+correlation), ``claims`` (the paper's claims and the robust-critic target), ``tables``,
+``figures`` and ``page`` (the prose template ``results.md.tmpl`` filled in).
+"""

@@ -1,0 +1,186 @@
+"""The page's figures, matplotlib PNGs from the loaded study (no timestamps: same bytes each run).
+
+Each function draws one figure to ``out`` and returns its path, or None when nothing is there
+to draw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from frm_recipes.report.loading import (
+    BLOCKS,
+    VARIANTS,
+    closed_loop,
+    run_factor,
+    sweep_values,
+)
+
+COLORS = {"actor": "C0", "cat": "C1", "critic": "C2", "joint": "C3"}  # as Fig. 2 (curves.py)
+EXTRA_COLORS = ("C4", "C5", "C6", "C7", "C8", "C9", "black", "sienna", "teal")  # the presets
+SWEEP_PANELS = (
+    ("crash rate", ("normal/crash_rate", "adversarial/crash_rate")),
+    ("route completion", ("normal/route_completion", "adversarial/route_completion")),
+    ("value deviation (attack eps 0.05)", ("value_deviation_mean",)),
+    ("value bias (Q - return earned)", ("value_bias_mean",)),
+)
+CRASH_FACTORS = (
+    ("normal/mean_speed", "mean speed, normal traffic (m/s)"),
+    ("value_bias_mean", "value bias (Q - return earned)"),
+    ("grad_norm_mean", "gradient norm of Q in the features (Table II)"),
+)
+SWEEP_MARKERS = {0.02: "v", 0.05: "o", 0.1: "^"}  # training eps of a run (the grid's: 0.05)
+
+
+def _save(fig, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
+def q_growth(runs: dict[str, list[dict]], out: Path) -> Path | None:
+    """The critic's Q at the actor's action over training (``-train/loss_actor``) per variant."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    drawn = False
+    for variant in VARIANTS:
+        group = [run["record"]["history"] for run in runs.get(variant, [])]
+        group = [[row for row in history if "train/loss_actor" in row] for history in group]
+        group = [history for history in group if history]
+        if not group:
+            continue
+        length = min(len(history) for history in group)
+        frames = [row["frames"] for row in group[0][:length]]
+        values = np.array([[-row["train/loss_actor"] for row in h[:length]] for h in group])
+        mean, std = values.mean(0), values.std(0)
+        (line,) = ax.plot(frames, mean, color=COLORS[variant], label=f"{variant} ({len(group)})")
+        ax.fill_between(frames, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set(xlabel="frames", ylabel="-(actor loss) = Q(f, pi(f))", title="Q in training batches")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
+
+def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
+    """Fig. 3a (action deviation vs eps) and 3b (closed-loop route completion drop vs eps)."""
+    import matplotlib.pyplot as plt
+
+    measured = {
+        v: [run["robustness"] for run in runs.get(v, []) if run["robustness"]] for v in VARIANTS
+    }
+    if not any(measured.values()):
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for variant, group in measured.items():
+        if not group:
+            continue
+        for ax, key, metric in (
+            (axes[0], "action_deviation", "action_deviation_mean"),
+            (axes[1], "closed_loop", "route_completion_drop"),
+        ):
+            eps = [row["eps"] for row in group[0][key]]
+            values = np.array([[row[metric] for row in run[key]] for run in group])
+            mean, std = values.mean(0), values.std(0)
+            (line,) = ax.plot(
+                eps, mean, marker="o", color=COLORS[variant], label=f"{variant} ({len(group)})"
+            )
+            ax.fill_between(eps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    axes[0].set(xlabel="eps", ylabel="mean |mu(f+delta) - mu(f)|", title="3a: action deviation")
+    axes[1].set(xlabel="eps", ylabel="route completion drop", title="3b: closed loop, normal")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("critic-targeted attack; band: mean +- std over seeds")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
+
+def sweep_figure(by_eps: dict[float, list[dict]], out: Path) -> Path:
+    """Joint FRM against its training eps: one panel per `SWEEP_PANELS` entry."""
+    import matplotlib.pyplot as plt
+
+    eps = list(by_eps)
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    for ax, (title, group) in zip(axes.flat, SWEEP_PANELS, strict=True):
+        for metric in group:
+            values = [sweep_values(by_eps[e], metric) for e in eps]
+            xs = [e for e, v in zip(eps, values, strict=True) if v]
+            kept = [v for v in values if v]
+            if not kept:
+                continue
+            mean = np.array([np.mean(v) for v in kept])
+            std = np.array([np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in kept])
+            label = metric.split("/")[0] if "/" in metric else None
+            (line,) = ax.plot(xs, mean, marker="o", label=label)
+            ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set(xlabel="training eps", title=title)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("joint FRM, PGD step eps / 5 (0.05: the grid); band: mean +- std over seeds")
+    return _save(fig, out)
+
+
+def crash_figure(runs: list[dict], out: Path) -> Path:
+    """Normal-traffic crash rate against each of `CRASH_FACTORS`, one point per run."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(CRASH_FACTORS), figsize=(13, 4), sharey=True)
+    for ax, (metric, title) in zip(axes, CRASH_FACTORS, strict=True):
+        for run in runs:
+            loss = run["record"]["config"]["loss"]
+            ax.scatter(
+                run_factor(run, metric),
+                closed_loop(run, "normal", "crash_rate"),
+                color=COLORS[loss["variant"]],
+                marker=SWEEP_MARKERS.get(float(loss["eps"]), "s"),
+                alpha=0.8,
+            )
+        ax.set(xlabel=title)
+        ax.grid(alpha=0.3)
+    axes[0].set(ylabel="crash rate, normal traffic")
+    handles = [
+        plt.Line2D([], [], color=COLORS[v], marker="o", linestyle="", label=v) for v in VARIANTS
+    ] + [
+        plt.Line2D([], [], color="gray", marker=m, linestyle="", label=f"train eps {e:g}")
+        for e, m in SWEEP_MARKERS.items()
+    ]
+    axes[-1].legend(handles=handles, fontsize=8)
+    fig.suptitle("one point per run (mean of its last 5 evaluations; its critic's figures)")
+    return _save(fig, out)
+
+
+def gradient_figure(profiles: dict[str, list[dict]], out: Path) -> Path:
+    """Mean |dQ/df| per observation block, one bar per group (mean +- std over its runs)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(11, 4))
+    width = 0.8 / len(profiles)
+    for i, (name, group) in enumerate(profiles.items()):
+        values = np.array([[p["blocks"][b] for b in BLOCKS] for p in group])
+        xs = np.arange(len(BLOCKS)) + (i - (len(profiles) - 1) / 2) * width
+        extra = sum(n not in COLORS for n in list(profiles)[:i])
+        color = COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)])
+        ax.bar(xs, values.mean(0), width, yerr=values.std(0), label=name, capsize=2, color=color)
+    ax.set_xticks(np.arange(len(BLOCKS)), BLOCKS, fontsize=8)
+    ax.set(yscale="log", ylabel="mean |dQ/df| (head 0)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7, ncol=2)
+    fig.suptitle("the critic's gradient profile on the shared states; bars: mean +- std over runs")
+    return _save(fig, out)

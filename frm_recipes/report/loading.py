@@ -1,0 +1,166 @@
+"""The study's records as the page reads them: runs per variant, and each run's figures.
+
+A run is ``{"record": record.json, "robustness": robustness.json or None}`` (the latter written by
+``recipes/study/measure.py``); a study is ``{variant: [run, ...]}`` over its ``<variant>_seed<k>``
+folders.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+from frm_recipes.config import VARIANTS as RECIPE_VARIANTS
+from frm_recipes.runs import RECORD, load_record, parse_cell_name
+
+VARIANTS = tuple(RECIPE_VARIANTS)
+"""The paper's four variants, in the page's order (``cat``: no FRM)."""
+FRM = VARIANTS[1:]
+
+MODES = ("normal", "adversarial")
+
+BLOCKS = (
+    "ego",
+    "navigation",
+    "side_detector",
+    "lane_detector",
+    "lidar",
+    "nearest_vehicles",
+    "road_position",
+)  # torchrl_frm.envs.observation.OBSERVATION_LAYOUT, in order
+
+COMPLETION, ROUTE_LEFT, SPEED_NEEDED = 6, 8, 14  # navigation entries 0, 2 and 8 (driving.md)
+
+NAVIGATION = slice(6, 16)  # OBSERVATION_LAYOUT["navigation"]
+
+EVAL_EPS = 0.05  # Table II's attack (measure.py --eps)
+
+
+def run_files(folder: Path, record: dict) -> dict:
+    """``{"record", "robustness"}`` of a run folder (``robustness`` None if not measured)."""
+    robustness = folder / "robustness.json"
+    return {
+        "record": record,
+        "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
+    }
+
+
+def value_bias_of(run: dict) -> dict | None:
+    """The run's ``value_bias`` section, or None (not measured, or measured before it existed)."""
+    return (run["robustness"] or {}).get("value_bias")
+
+
+def load_study(study: Path, variants: tuple[str, ...] = VARIANTS) -> dict[str, list[dict]]:
+    """``variant -> [run]`` with each run's ``record`` and (if measured) ``robustness``."""
+    runs: dict[str, list[dict]] = defaultdict(list)
+    for folder in sorted(study.glob("*_seed*")):
+        cell = parse_cell_name(folder.name)
+        if cell is None or cell[0] not in variants or not (folder / RECORD).is_file():
+            continue
+        record = load_record(folder)
+        if not record.get("finished"):
+            continue
+        runs[cell[0]].append({"seed": cell[1], **run_files(folder, record)})
+    for variant in runs:
+        runs[variant].sort(key=lambda run: run["seed"])
+    return dict(runs)
+
+
+def load_sweep(study: Path, runs: dict[str, list[dict]]) -> dict[float, list[dict]]:
+    """``eps -> [run]`` of joint runs, the sweep's (``<study>/sweep/``) and the grid's.
+
+    Each run is ``{"record", "robustness"}`` as in `load_study` (``robustness`` is None
+    for a run ``measure.py`` has not measured).
+    """
+    by_eps: dict[float, list[dict]] = defaultdict(list)
+    for path in sorted((study / "sweep").glob(f"*/{RECORD}")):
+        record = load_record(path.parent)
+        if record.get("finished") and record["config"]["loss"]["variant"] == "joint":
+            by_eps[float(record["config"]["loss"]["eps"])].append(run_files(path.parent, record))
+    for run in runs.get("joint", []):
+        by_eps[float(run["record"]["config"]["loss"]["eps"])].append(run)
+    return dict(sorted(by_eps.items()))
+
+
+def closed_loop(run: dict, mode: str, metric: str) -> float:
+    """A run's final figure (mean of its last evaluations)."""
+    return float(run["record"]["final"][f"{mode}/{metric}"])
+
+
+def table2_value(run: dict, metric: str) -> float | None:
+    """A run's Table II value, or None when it was not measured."""
+    robustness = run["robustness"]
+    return None if robustness is None else float(robustness["table2"][metric])
+
+
+def profile_of(run: dict) -> dict | None:
+    """The run's ``gradient_profile`` and ``calibration`` sections merged, or None."""
+    robustness = run["robustness"] or {}
+    if "gradient_profile" not in robustness or "calibration" not in robustness:
+        return None
+    return {**robustness["gradient_profile"], **robustness["calibration"]}
+
+
+def run_factor(run: dict, metric: str) -> float:
+    """A run's ``mode/metric`` (record), ``value_bias_mean`` (calibration) or Table II metric."""
+    if metric == "value_bias_mean":
+        return float(value_bias_of(run)[metric])
+    if "/" in metric:
+        return float(run["record"]["final"][metric])
+    return float(table2_value(run, metric))
+
+
+def sweep_values(runs: list[dict], metric: str) -> list[float]:
+    """One sweep metric (see `run_factor`) over runs, measured ones only for the critic's."""
+    if metric == "value_bias_mean":
+        runs = [run for run in runs if value_bias_of(run) is not None]
+    elif "/" not in metric:
+        runs = [run for run in runs if run["robustness"] is not None]
+    return [run_factor(run, metric) for run in runs]
+
+
+def pgd_step(config: dict) -> float:
+    """A run's PGD step: ``loss.step_size``, or ``eps / loss.step_ratio`` when that was set."""
+    loss = config["loss"]
+    ratio = loss.get("step_ratio")
+    return float(loss["step_size"]) if ratio is None else float(loss["eps"]) / ratio
+
+
+def describe(config: dict) -> str:
+    """A run's FRM settings in a few words, from its saved config."""
+    loss = config["loss"]
+    side = {"cat": "no FRM", "actor": "actor side", "critic": "critic side", "joint": "both sides"}
+    parts = [side[loss["variant"]]]
+    if loss["variant"] != "cat":
+        objectives = []
+        if loss["variant"] in ("critic", "joint"):
+            objective = loss.get("critic_objective", "worst")
+            beta = f" beta {loss.get('critic_beta', 1.0):g}" if objective == "smooth" else ""
+            objectives.append(f"critic {objective}{beta}")
+        if loss["variant"] in ("actor", "joint"):
+            objective = loss.get("actor_objective", "worst")
+            beta = f" beta {loss.get('actor_beta', 1.0):g}" if objective == "smooth" else ""
+            objectives.append(f"actor {objective}{beta}")
+        parts.append(", ".join(objectives))
+        parts.append(
+            f"{loss.get('ball', 'linf')} {float(loss['eps']):g}, step {pgd_step(config):g}"
+        )
+        blocks = loss.get("perturb_blocks")
+        parts.append("all features" if blocks is None else "perception blocks only")
+    parts.append(f"TD loss {loss.get('loss_function', 'smooth_l1')}")
+    return "; ".join(parts)
+
+
+def td_loss(group: list[dict]) -> str:
+    """The TD loss a group of runs trained with (``smooth_l1`` for records without the key)."""
+    return group[0]["record"]["config"]["loss"].get("loss_function", "smooth_l1")
+
+
+def cat_baselines(groups: dict[str, list[dict]]) -> dict[str, str]:
+    """``{TD loss: name}`` of the groups of cat runs (no FRM), one per TD loss."""
+    return {
+        td_loss(group): name
+        for name, group in groups.items()
+        if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
+    }

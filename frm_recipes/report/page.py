@@ -1,0 +1,154 @@
+"""The results page: the template's blocks filled with the study's tables, figures and verdicts.
+
+The prose lives in ``results.md.tmpl`` beside this module: blocks that start at a line
+``<!-- block NAME -->``, each with ``$placeholders``. `render` computes the values, keeps
+the blocks whose every placeholder has one (a section without data is left out) and joins their
+lines. Deterministic: the same records give the same page and figures byte for byte.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from string import Template
+
+import numpy as np
+
+from frm_recipes.curves import plot as plot_curves
+from frm_recipes.report import figures, tables
+from frm_recipes.report.claims import claims
+from frm_recipes.report.loading import VARIANTS, load_sweep, value_bias_of
+from frm_recipes.report.statistics import SEED
+
+TEMPLATE = Path(__file__).with_name("results.md.tmpl")
+BLOCK = re.compile(r"^<!-- block (\w+) -->$", re.MULTILINE)
+
+
+def template_blocks(text: str) -> list[tuple[str, Template]]:
+    """``(name, template)`` of each block, in order (the text before the first is a comment)."""
+    parts = BLOCK.split(text)
+    return [
+        (name, Template(body.removeprefix("\n").removesuffix("\n")))
+        for name, body in zip(parts[1::2], parts[2::2], strict=True)
+    ]
+
+
+def fill(blocks: list[tuple[str, Template]], values: dict[str, str]) -> str:
+    """The blocks whose placeholders all have values, substituted and joined line by line."""
+    kept = []
+    for _, template in blocks:
+        names = {m["named"] or m["braced"] for m in template.pattern.finditer(template.template)}
+        if names <= values.keys():
+            kept.append(template.substitute(values))
+    return "\n".join(kept)
+
+
+def _relative(path: Path, page: Path) -> str:
+    return str(path.resolve().relative_to(page.resolve().parent))
+
+
+def _lines(lines: list[str]) -> str | None:
+    return "\n".join(lines) if lines else None
+
+
+def paper_values(
+    runs: dict[str, list[dict]], figures_dir: Path, page: Path, study: Path
+) -> dict[str, str | None]:
+    """The values of the blocks about the paper's grid (Tables I and II, Figs 2 and 3, claims)."""
+    values: dict[str, str | None] = {
+        "table1": _lines(tables.table1(runs)),
+        "table2": _lines(tables.table2(runs)),
+        "calibration": _lines(tables.calibration_table(runs)),
+    }
+    profiles = tables.profiles_of({v: runs.get(v, []) for v in VARIANTS})
+    if profiles:
+        values["gradient_table"] = _lines(tables.gradient_table(profiles))
+        out = figures.gradient_figure(profiles, figures_dir / "study_gradient_profile.png")
+        values["gradient_figure"] = _relative(out, page)
+    growth = figures.q_growth(runs, figures_dir / "study_q_growth.png")
+    values["q_growth"] = None if growth is None else _relative(growth, page)
+    records = [run["record"] for group in runs.values() for run in group]
+    if records:
+        values["fig2"] = _relative(plot_curves(records, figures_dir / "study_fig2.png"), page)
+    fig3 = figures.fig3(runs, figures_dir / "study_fig3.png")
+    values["fig3"] = None if fig3 is None else _relative(fig3, page)
+    by_eps = load_sweep(study, runs)
+    if len(by_eps) >= 2:
+        metrics = [metric for _, group in figures.SWEEP_PANELS for metric in group]
+        values["sweep_rows"] = _lines(tables.sweep_table(by_eps, metrics))
+        out = figures.sweep_figure(by_eps, figures_dir / "study_eps_sweep.png")
+        values["sweep_figure"] = _relative(out, page)
+    grid_and_sweep = [run for v in VARIANTS if v != "joint" for run in runs.get(v, [])]
+    grid_and_sweep += [run for group in by_eps.values() for run in group]
+    values.update(crash_values(grid_and_sweep, figures_dir, page))
+    values["claims_rows"] = "\n".join(
+        f"| {c['claim']} | {c['paper']} | {c['ours']} | {c['test']} | **{c['verdict']}** |"
+        for c in claims(runs)
+    )
+    values["runs_per_variant"] = ", ".join(f"{v} {len(runs.get(v, []))}" for v in VARIANTS)
+    return values
+
+
+def crash_values(runs: list[dict], figures_dir: Path, page: Path) -> dict[str, str]:
+    """The crash block's values: rank correlations over the runs with a value bias (3 or more)."""
+    measured = [run for run in runs if value_bias_of(run) is not None]
+    if len(measured) < 3:
+        return {}
+    side = [r for r in measured if r["record"]["config"]["loss"]["variant"] in ("critic", "joint")]
+    rng = np.random.default_rng(SEED)
+    rows = tables.crash_table(figures.CRASH_FACTORS, (measured, side), rng)
+    out = figures.crash_figure(measured, figures_dir / "study_crash_factors.png")
+    return {
+        "crash_runs": str(len(measured)),
+        "crash_side_runs": str(len(side)),
+        "crash_rows": "\n".join(rows),
+        "crash_figure": _relative(out, page),
+    }
+
+
+def beyond_values(
+    runs: dict[str, list[dict]], beyond: dict[str, list[dict]], figures_dir: Path, page: Path
+) -> dict[str, str | None]:
+    """The values of the blocks about the robust presets, against the study's cat and critic."""
+    if not beyond:
+        return {}
+    rng = np.random.default_rng(SEED)
+    groups = {"cat": runs.get("cat", []), "critic": runs.get("critic", []), **beyond}
+    candidates = {  # a preset without FRM (cat_l2loss) is a baseline, not a candidate
+        name: group
+        for name, group in beyond.items()
+        if group[0]["record"]["config"]["loss"]["variant"] != "cat"
+    }
+    values: dict[str, str | None] = {
+        "settings_table": _lines(tables.settings_table(groups)),
+        "beyond_table": _lines(tables.beyond_table(groups)),
+        "perception_table": _lines(tables.perception_table(groups)),
+        "baseline_table": _lines(tables.baseline_table(groups, candidates)),
+    }
+    if candidates:
+        target, values["recommendation"] = tables.target_table(candidates, runs.get("cat", []), rng)
+        values["target_table"] = _lines(target)
+    values["same_loss_table"] = _lines(tables.same_loss_target_table(groups, candidates, rng))
+    profiles = tables.profiles_of(groups)
+    if profiles:
+        values["beyond_gradient_table"] = _lines(tables.gradient_table(profiles))
+        out = figures.gradient_figure(profiles, figures_dir / "study_beyond_profile.png")
+        values["beyond_gradient_figure"] = _relative(out, page)
+    values.update(tables.deviation_budget(groups) or {})
+    return values
+
+
+def render(
+    runs: dict[str, list[dict]],
+    figures_dir: Path,
+    page: Path,
+    study: Path,
+    beyond: dict[str, list[dict]] | None = None,
+) -> str:
+    """The Markdown page; writes the figures to ``figures_dir`` (``beyond``: the presets' runs)."""
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    values = paper_values(runs, figures_dir, page, study)
+    values.update(beyond_values(runs, beyond or {}, figures_dir, page))
+    present = {name: value for name, value in values.items() if value is not None}
+    return fill(template_blocks(TEMPLATE.read_text()), present)
+

@@ -1,0 +1,52 @@
+"""The study's results page from the committed records: Tables I and II, Figs 2 and 3, claims.
+
+    python recipes/study/report.py [--study results/study] [--out docs/results.md]
+
+Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (written by
+``recipes/study/measure.py``) and, when present, the eps sweep's ``<study>/sweep/*/record.json``
+(and ``robustness.json``, from ``python recipes/study/measure.py results/study/sweep/*/``);
+trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``).
+Deterministic: the same records give the same page byte for byte (fixed bootstrap seed, no
+timestamps).
+
+The work is done by ``frm_recipes.report`` (loading, statistics, claims, tables, figures, and
+the page with its prose template). Statistics: per run, the closed-loop figure is the mean of
+its last 5 evaluations (``record.json``'s ``final``); across seeds, mean +- sample std. A
+claim's verdict comes from scipy's percentile bootstrap (10,000 resamples of the seeds of each
+variant, independently) of the statistic the claim is about: *held* when the 95% interval lies
+on the claimed side of its threshold, *not held* when it lies on the other side, *inconclusive*
+otherwise or when fewer than 2 seeds of a variant exist. Beyond the paper: the critics'
+calibration (value bias), the eps sweep against its training eps, and Spearman's rank
+correlation of each run's crash rate with its speed, value bias and gradient norm (a bootstrap
+over runs).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.config import ROOT, robust_presets
+from frm_recipes.report.loading import load_study
+from frm_recipes.report.page import render
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """Parse the command line and write the page."""
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--study", type=Path, default=ROOT / "results" / "study")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
+    args = parser.parse_args(argv)
+    if not args.study.is_dir():
+        parser.error(f"no study folder at {args.study}")
+    runs = load_study(args.study)
+    beyond = load_study(args.study, tuple(robust_presets()))
+    page = args.out
+    page.parent.mkdir(parents=True, exist_ok=True)
+    page.write_text(render(runs, page.parent / "figures", page, args.study, beyond))
+    print(f"wrote {page}")
+    return page
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,166 @@
+"""frm_recipes.runs: a run folder's names, record, checkpoint and saved networks."""
+
+import json
+
+import pytest
+import torch
+
+from frm_recipes.config import load_config
+from frm_recipes.factories import (
+    make_env,
+    make_loss,
+    make_networks,
+    make_optimizers,
+    make_replay_buffer,
+)
+from frm_recipes.runs import (
+    RunRecord,
+    cell_name,
+    group_name,
+    load_record,
+    load_run,
+    load_training_state,
+    missing_files,
+    parse_cell_name,
+    restore_rng_state,
+    rng_state,
+    save_checkpoint,
+    save_training_state,
+    saved_config,
+)
+
+from conftest import TINY, load
+
+
+def test_cell_names_round_trip_and_other_names_are_refused():
+    assert parse_cell_name(cell_name("critic_smooth_l2_mask", 3)) == ("critic_smooth_l2_mask", 3)
+    assert parse_cell_name("cat_seed12") == ("cat", 12)
+    assert parse_cell_name("td3_joint_eps0.05_seed2_ab12cd34") is None  # a recipe run's name
+    assert parse_cell_name("cat_seed") is None
+    assert group_name("driver_seed4") == "driver" and group_name("sweep") == "sweep"
+
+
+def test_a_folder_without_a_record_is_named_in_the_error(tmp_path):
+    with pytest.raises(ValueError, match=f"{tmp_path} has no record.json"):
+        load_record(tmp_path)
+    (tmp_path / "record.json").write_text(json.dumps({"config": {"env": {"device": "cuda"}}}))
+    assert saved_config(tmp_path)["env"]["device"] == "cpu"  # read back on the CPU
+    assert missing_files(tmp_path) == ["policy.pt"]
+
+
+def test_rewind_drops_the_evaluations_after_the_resume_point(tmp_path):
+    record = RunRecord(tmp_path / "record.json", {})
+    for frames in (320, 640, 960):
+        record.log(frames, {"eval/normal/crash_rate": frames / 1000})
+    record.rewind(640)
+    on_disk = json.loads((tmp_path / "record.json").read_text())
+    assert [h["frames"] for h in on_disk["history"]] == [320, 640]
+    record.rewind(0)
+    assert record.data["history"] == []
+
+
+def test_rng_state_survives_a_checkpoint_mapped_to_another_device(tmp_path):
+    # torch.load(map_location=device) moves every tensor; the saved random state is bytes, so
+    # it comes back intact and the run continues the same draws (torch's and the env's)
+    from torchrl_frm.envs import make_driving_env
+
+    env = make_driving_env("batched", num_envs=4, adversarial_probability=0.5)
+    env.set_seed(1)
+    env.reset()
+    torch.manual_seed(7)
+    save_checkpoint(tmp_path / "c.pt", {"rng": rng_state(env)})
+    expected = (torch.rand(3), env.reset()["scenario_id"])
+    state = torch.load(tmp_path / "c.pt", map_location="meta", weights_only=False)
+    torch.manual_seed(0)
+    env.set_seed(1)
+    restore_rng_state(state["rng"], env)
+    assert torch.equal(torch.rand(3), expected[0])
+    assert torch.equal(env.reset()["scenario_id"], expected[1])
+    torch.manual_seed(5)  # a checkpoint from before: a plain CPU RNG tensor
+    older, draw = torch.get_rng_state(), torch.rand(2)
+    restore_rng_state(older, env)
+    assert torch.equal(torch.rand(2), draw)
+
+
+def test_rng_state_of_a_highway_batch_keeps_to_torch_generators():
+    # a SerialEnv / ParallelEnv forwards unknown attributes to its workers: the env's own draws
+    # are the batched backend's only, never asked of highway-env workers
+    from torchrl_frm.envs import make_driving_env
+
+    env = make_driving_env("highway", num_envs=2)  # a ParallelEnv: hasattr(env, any) is True
+    state = rng_state(env)
+    assert set(state) <= {"cpu", "cuda"}
+    restore_rng_state(state, env)
+    env.close()
+
+
+def _training_pieces(seed):
+    cfg = load_config(["network.hidden=[16,16]", "env.num_envs=4"])
+    torch.manual_seed(seed)
+    env = make_env(cfg, torch.device("cpu"))
+    actor, qvalue = make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    optimizers = make_optimizers(cfg, loss)
+    return cfg, env, loss, optimizers, make_replay_buffer(cfg, torch.device("cpu"))
+
+
+def _flat(state, prefix=""):
+    out = {}
+    for key, value in state.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        elif isinstance(value, torch.Tensor):
+            out[prefix + key] = value.detach().clone()
+    return out
+
+
+def _one_update(env, loss, optimizers, buffer):
+    batch = env.rollout(3, break_when_any_done=False)
+    buffer.extend(batch.reshape(-1))
+    sample = buffer.sample()
+    out = loss(sample)
+    for opt in optimizers.values():
+        opt.zero_grad()
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    for opt in optimizers.values():
+        opt.step()
+
+
+def test_a_training_state_round_trip_continues_exactly_as_the_run_would(tmp_path):
+    # one update, a checkpoint, one more update: a fresh set of pieces restored from the
+    # checkpoint (seeded differently) makes the same second update, bit for bit
+    cfg, env, loss, optimizers, buffer = _training_pieces(seed=0)
+    env.set_seed(0)
+    _one_update(env, loss, optimizers, buffer)
+    counters = {"frames": 12, "updates": 1, "wall_s": 3.5}
+    save_training_state(tmp_path / "c.pt", counters, loss, buffer, optimizers, env)
+    _one_update(env, loss, optimizers, buffer)
+    expected = _flat(loss.state_dict())
+    _, env2, loss2, optimizers2, buffer2 = _training_pieces(seed=1)
+    env2.set_seed(5)
+    restored = load_training_state(
+        tmp_path / "c.pt", torch.device("cpu"), loss2, buffer2, optimizers2, env2
+    )
+    assert restored == counters
+    assert len(buffer2) == len(buffer) - 12  # the second update's 12 frames came after
+    _one_update(env2, loss2, optimizers2, buffer2)
+    resumed = _flat(loss2.state_dict())
+    assert resumed.keys() == expected.keys() and len(resumed) > 10
+    for key, value in resumed.items():
+        torch.testing.assert_close(value, expected[key], rtol=0, atol=0, msg=key)
+    for name in optimizers:
+        step = optimizers[name].state_dict()["state"][0]["step"]
+        assert optimizers2[name].state_dict()["state"][0]["step"] == step
+
+
+@pytest.mark.slow
+def test_a_saved_run_loads_back_its_trained_networks(tmp_path):
+    run = load("cat_frm").main([*TINY, "loss.variant=critic", f"output.dir={tmp_path}"])
+    cfg, actor, loss, env = load_run(run)
+    assert cfg["loss"]["variant"] == "critic" and env.batch_size.numel() == 4
+    saved = torch.load(run / "policy.pt", weights_only=True)
+    for key, value in actor.state_dict().items():
+        assert torch.equal(value, saved[key]), key
+    critic = torch.load(run / "critic.pt", weights_only=True)
+    for key, value in loss.qvalue_network_params.state_dict().items():
+        assert torch.equal(value, critic[key]), key
