@@ -43,6 +43,8 @@ from frm_recipes.factories import (
 )
 from frm_recipes.runs import (
     CHECKPOINT,
+    CRITIC,
+    POLICY,
     RECORD,
     RunRecord,
     final_metrics,
@@ -248,15 +250,18 @@ def train(cfg: dict) -> Path:
         return f"{source[f'normal/{metric}']:.3f} / {source[f'adversarial/{metric}']:.3f}"
 
     print(
-        f"done: {frames} frames, {updates} updates. Test scenes, normal / adversarial traffic, "
-        f"{cfg['eval']['policy']} actor, mean of the last {final['window']} evaluations:"
+        f"done: {frames} frames, {updates} updates in {record.data['wall_s'] / 60:.1f} min. "
+        f"Test scenes, normal / adversarial traffic, {cfg['eval']['policy']} actor, mean of the "
+        f"last {final['window']} evaluations:"
     )
-    for metric in ("route_completion", "crash_rate"):
+    for metric in ("crash_rate", "route_completion"):
         print(
             f"  {metric:<17} {pair(final, metric)} (last evaluation: "
             f"{pair(final['last'], metric)}; random policy: {pair(random, metric)})"
         )
-    print(f"results: {run_dir / RECORD} (metrics), {run_dir / 'policy.pt'} (actor weights)")
+    print(f"results:     {run_dir} ({RECORD}: metrics; {POLICY}: actor; {CRITIC}: critic)")
+    print(f"re-evaluate: python recipes/evaluate.py {run_dir}")
+    print(f"plot curves: python recipes/plot.py {run_dir} --out {run_dir / 'curves.png'}")
     return run_dir
 
 

@@ -1,6 +1,7 @@
 # recipes/cat_frm.py defaults. Override any key on the command line: `loss.variant=critic seed=3`.
-# CAT's TD3 settings (shared/notes/cat-protocol.md), with the frame budget scaled from 1M frames
-# to a 10-minute run on 2 CPU cores; the `paper` comments give CAT's value where it differs.
+# CAT's TD3 settings (shared/notes/cat-protocol.md), with the budget scaled from 1M frames to a
+# run of about 10 minutes on 2 CPU cores that ends with a driver (README, "The default run");
+# the `paper` comments give CAT's value where it differs.
 
 defaults:
   - _self_
@@ -42,8 +43,8 @@ env:
   device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
   terminate_on_crash: true  # CAT: false; here a crashed car stops, the rest of its episode is dead
                             # time (docs/recipes.md, driver ablation)
-  timeout_terminal: false   # CAT: true. The TD target treats running out of the time budget as
-                            # the task's end (no bootstrap); the env still reports a truncation
+  timeout_terminal: true    # CAT's. The TD target treats running out of the time budget as the
+                            # task's end (no bootstrap); the env still reports a truncation
   bank_seed: 0
   reward:                   # per decision step (CAT: 1 per metre, +10 arrival, -10 off road, -1 crash)
     progress: 0.1           # per metre of route progress
@@ -52,8 +53,8 @@ env:
     crash: -5.0
 
 collector:
-  total_frames: 60000       # paper: 1000000
-  frames_per_batch: 160     # 2 steps of 80 envs, 40 updates: 4 frames per update
+  total_frames: 250000      # paper: 1000000
+  frames_per_batch: 160     # 2 steps of 80 envs, 20 updates: 8 frames per update
   init_random_frames: 10000 # CAT's
   adversary_slope: 1.8      # CAT's schedule p_adv = min(slope * t / T, cap)
   adversary_cap: 0.9
@@ -66,7 +67,7 @@ replay_buffer:
 optim:
   lr: 3.0e-4
   lr_end_factor: 1.0        # lr decays linearly to lr * this at the last frame (1.0: constant, CAT)
-  updates_per_batch: 40     # paper: one update per frame
+  updates_per_batch: 20     # paper: one update per frame; 31,000 updates in all
   gamma: 0.99
   tau: 0.005
   policy_delay: 2
@@ -78,7 +79,8 @@ network:
 
 loss:
   algorithm: td3            # td3 | sac
-  variant: joint            # cat (no FRM) | actor | critic | joint
+  variant: actor            # cat (no FRM) | actor | critic | joint (the study: actor-side FRM
+                            # drives within noise of cat; critic and joint crash, docs/results.md)
   eps: 0.05                 # l_inf radius of the feature perturbation (paper: 0.05)
   step_size: 0.01           # PGD alpha (paper: 0.01)
   step_ratio: null          # if set, alpha = eps / step_ratio (the paper's 0.05 / 0.01 = 5), also
@@ -106,7 +108,8 @@ eval:
   interval_frames: 10000    # paper: 25000
   policy: online            # online | target: the actor evaluated and saved (TD3's target actor
                             # is a Polyak average of the online one); TD3 logs both every time
-  final_window: 5           # record.json's final metrics: mean of the last n evaluations (CAT)
+  final_window: 3           # record.json's final metrics: mean of the last n evaluations (CAT: 5;
+                            # the driver profile and the study keep 5)
   num_scenarios: 100        # test ids 400..400+n-1
   robustness_eps: 0.05
   robustness_batch: 256
@@ -122,4 +125,4 @@ logger:
 output:
   dir: runs
   name: null                # default: <algorithm>_<variant>_eps<eps>_seed<seed>_<config hash>
-  checkpoint_interval_frames: 5000
+  checkpoint_interval_frames: 25000  # a checkpoint holds the replay buffer: not too often

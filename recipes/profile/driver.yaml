@@ -11,3 +11,7 @@ collector:
   total_frames: 250000      # CAT: 1M; 240k frames after the 10k random warm-up
 optim:
   updates_per_batch: 38     # 57,000 updates in all (the budget: <= 60,000)
+eval:
+  final_window: 5           # CAT's: the study's figures are the mean of the last 5 evaluations
+output:
+  checkpoint_interval_frames: 5000

@@ -84,6 +84,24 @@ def test_unwritable_output_folder(recipe, tmp_path):
         recipe.main([*TINY, f"output.dir={blocker}"])
 
 
+def test_the_study_cells_compose_the_config_they_trained_with():
+    # The defaults moved under the study (the default run of the README); the driver profile
+    # pins what it relied on, so a study cell composes today what it trained with then.
+    saved = json.loads((RECIPES.parent / "results/study/cat_seed1/record.json").read_text())
+    cfg = load_config(["profile=driver", "loss.variant=cat", "seed=1", "logger.backend=none"])
+    for section in ("env", "collector", "replay_buffer", "optim", "network", "eval"):
+        assert cfg[section] == saved["config"][section], section
+    assert cfg["output"]["checkpoint_interval_frames"] == 5000
+    loss = {k: v for k, v in cfg["loss"].items() if k in saved["config"]["loss"]}
+    assert loss == saved["config"]["loss"]
+
+
+def test_the_default_run_is_actor_side_frm_on_cats_time_out_rule():
+    cfg = load_config([])
+    assert cfg["loss"]["variant"] == "actor" and cfg["env"]["timeout_terminal"] is True
+    assert cfg["collector"]["total_frames"] == 250_000 and cfg["eval"]["final_window"] == 3
+
+
 def test_defaults_are_cat_td3_hyperparameters():
     cfg = load_config([])
     assert (
