@@ -207,6 +207,7 @@ def measure(
         "target": row.target,
         "met": bool(score >= row.target),
         "seconds": round(seconds, 1),
+        "survivors": sorted(n for n, c in codes.items() if c in SURVIVED and n not in known),
     }
     return summary, survivors
 

@@ -9,10 +9,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from frm_recipes.report.loading import FRM, MODES, VARIANTS, closed_loop, sweep_values, table2_value
+from frm_recipes.report.loading import (
+    FRM,
+    MODES,
+    VARIANTS,
+    closed_loop,
+    sweep_values,
+    table2_value,
+    under_attack,
+)
 from frm_recipes.report.statistics import (
     SEED,
     bootstrap,
+    correlation_interval,
     enough,
     interval,
     lowest_of_all,
@@ -303,3 +312,87 @@ def short_of(verdicts: list[tuple[str, float]]) -> str:
             by_mean = ", met by the mean" if met_by_mean(point, side, bound) else ""
             missed.append(f"{title} is {verdict} ({point:.3f}{by_mean})")
     return "; ".join(missed)
+
+
+ATTACK_EPS = 0.05
+"""The eps of the behaviour-under-attack verdicts (Table II's)."""
+
+
+def frm_lowers_failure_under_attack(
+    groups: Runs, rng: np.random.Generator, eps: float = ATTACK_EPS
+) -> dict:
+    """Claim A: some FRM variant fails less than cat under the strongest attack (both modes).
+
+    Held when some variant's 95% CI of (variant - cat) lies below 0, not held when every
+    variant's lies above 0, inconclusive otherwise.
+    """
+    cat = [
+        v for r in groups.get("cat", []) if (v := under_attack(r, eps, "failure_rate")) is not None
+    ]
+    rows, states = [], []
+    for name, group in groups.items():
+        if name == "cat" or not group or group[0]["record"]["config"]["loss"]["variant"] == "cat":
+            continue
+        mine = [v for r in group if (v := under_attack(r, eps, "failure_rate")) is not None]
+        samples = {"cat": cat, name: mine}
+        if not enough(samples):
+            states.append("unclear")
+            continue
+        low, high = interval(bootstrap(samples, lambda m, n=name: m[n] - m["cat"], rng))
+        rows.append(f"{name} [{low:+.3f}, {high:+.3f}]")
+        states.append("lower" if high < 0 else "higher" if low > 0 else "unclear")
+    if "lower" in states:
+        verdict = "held"
+    else:
+        verdict = "not held" if states and all(s == "higher" for s in states) else "inconclusive"
+    return claim(
+        "A. an FRM variant fails less than cat under the strongest attack",
+        "(not measured)",
+        "; ".join(rows) or "-",
+        f"at eps {eps:g}, failure rate as the mean of both modes: held when some variant's 95% CI "
+        "of (variant - cat) lies below 0, not held when every one lies above 0",
+        verdict,
+    )
+
+
+def value_deviation_ranks_failure(
+    groups: Runs, rng: np.random.Generator, eps: float = ATTACK_EPS
+) -> dict:
+    """Claim B: Table II's value deviation ranks the runs as their failure under attack does.
+
+    Spearman's rho over every run with both measurements, with a bootstrap over runs: held when
+    its 95% interval lies above 0, not held below 0, inconclusive otherwise (the paper's
+    decoupling of representation and behaviour predicts inconclusive or not held).
+    """
+    pairs = [
+        (table2_value(run, "value_deviation_mean"), under_attack(run, eps, "failure_rate"))
+        for group in groups.values()
+        for run in group
+    ]
+    pairs = [(vd, f) for vd, f in pairs if vd is not None and f is not None]
+    if len(pairs) < 3:
+        return claim(
+            "B. value deviation ranks the runs as their failure under attack does",
+            "decoupled",
+            "-",
+            "Spearman's rho over runs, 95% bootstrap interval above 0",
+            "inconclusive",
+        )
+    rho, low, high = correlation_interval([vd for vd, _ in pairs], [f for _, f in pairs], rng)
+    return claim(
+        "B. value deviation ranks the runs as their failure under attack does",
+        "decoupled",
+        f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(pairs)} runs",
+        f"Spearman's rho of Table II value deviation and failure rate under the strongest attack "
+        f"at eps {eps:g}, over runs: held when its 95% interval lies above 0, not held below 0",
+        verdict_above(low, high, 0.0),
+    )
+
+
+def attack_claims(groups: Runs) -> list[dict]:
+    """The two behaviour-under-attack verdicts, from one generator."""
+    rng = np.random.default_rng(SEED)
+    return [
+        frm_lowers_failure_under_attack(groups, rng),
+        value_deviation_ranks_failure(groups, rng),
+    ]

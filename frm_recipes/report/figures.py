@@ -13,9 +13,11 @@ import numpy as np
 from frm_recipes.report.loading import (
     BLOCKS,
     VARIANTS,
+    attack_eps,
     closed_loop,
     run_factor,
     sweep_values,
+    under_attack,
 )
 
 COLORS = {"actor": "C0", "cat": "C1", "critic": "C2", "joint": "C3"}  # as Fig. 2 (curves.py)
@@ -183,4 +185,48 @@ def gradient_figure(profiles: dict[str, list[dict]], out: Path) -> Path:
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7, ncol=2)
     fig.suptitle("the critic's gradient profile on the shared states; bars: mean +- std over runs")
+    return _save(fig, out)
+
+
+ATTACK_PANELS = (
+    ("failure rate", "failure_rate"),
+    ("crash rate", "crash_rate"),
+    ("route completion", "route_completion"),
+)
+
+
+def attack_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
+    """Failure, crash rate and route completion under the strongest attack against eps.
+
+    One row per traffic mode, one band (mean +- std over the group's measured runs) per group;
+    eps 0 is the clean run. None when no run has an attack record.
+    """
+    import matplotlib.pyplot as plt
+
+    measured = {
+        name: [run for run in group if attack_eps(run)] for name, group in groups.items()
+    }
+    measured = {name: group for name, group in measured.items() if group}
+    if not measured:
+        return None
+    fig, axes = plt.subplots(2, len(ATTACK_PANELS), figsize=(13, 7), sharex=True)
+    for i, (name, group) in enumerate(measured.items()):
+        eps = [e for e in attack_eps(group[0]) if all(e in attack_eps(r) for r in group)]
+        extra = sum(n not in COLORS for n in list(measured)[:i])
+        color = COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)])
+        for row, mode in enumerate(("normal", "adversarial")):
+            for ax, (_, metric) in zip(axes[row], ATTACK_PANELS, strict=True):
+                values = np.array(
+                    [[under_attack(r, e, f"{mode}/{metric}") for e in eps] for r in group]
+                )
+                mean, std = values.mean(0), values.std(0)
+                label = f"{name} ({len(group)})" if row == 0 else None
+                ax.plot(eps, mean, marker="o", color=color, label=label)
+                ax.fill_between(eps, mean - std, mean + std, color=color, alpha=0.15)
+    for row, mode in enumerate(("normal", "adversarial")):
+        for ax, (title, _) in zip(axes[row], ATTACK_PANELS, strict=True):
+            ax.set(title=f"{title}, {mode} traffic", xlabel="eps" if row else None)
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("the strongest of the attacks at each eps (per run); band: mean +- std over runs")
     return _save(fig, out)

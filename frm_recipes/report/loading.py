@@ -38,11 +38,15 @@ EVAL_EPS = 0.05  # Table II's attack (measure.py --eps)
 
 
 def run_files(folder: Path, record: dict) -> dict:
-    """``{"record", "robustness"}`` of a run folder (``robustness`` None if not measured)."""
-    robustness = folder / "robustness.json"
+    """``{"record", "robustness", "attacks"}`` of a run folder (None for what is not measured).
+
+    ``attacks``: ``attacks.json`` of ``recipes/study/measure_attacks.py``.
+    """
+    robustness, attacks = folder / "robustness.json", folder / "attacks.json"
     return {
         "record": record,
         "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
+        "attacks": json.loads(attacks.read_text()) if attacks.exists() else None,
     }
 
 
@@ -164,3 +168,30 @@ def cat_baselines(groups: dict[str, list[dict]]) -> dict[str, str]:
         for name, group in groups.items()
         if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
     }
+
+
+def attack_eps(run: dict) -> list[float]:
+    """The eps a run's attack record has a strongest attack at, ascending (0: the clean run)."""
+    record = run.get("attacks") or {}
+    measured = sorted(float(e) for e, cell in record.get("strongest", {}).items() if cell)
+    return [0.0, *measured] if measured and "clean" in record else []
+
+
+def under_attack(run: dict, eps: float, metric: str) -> float | None:
+    """``metric`` (``normal/failure_rate``, ...) under the strongest attack at ``eps`` (0: clean).
+
+    ``failure_rate`` alone: the mean of the two traffic modes, the quantity the strongest attack
+    is chosen by. None where the run has no such measurement.
+    """
+    record = run.get("attacks") or {}
+    cell = record.get("clean") if eps == 0 else record.get("strongest", {}).get(f"{eps:g}")
+    if not cell:
+        return None
+    if metric == "failure_rate":
+        return (cell["normal/failure_rate"] + cell["adversarial/failure_rate"]) / 2
+    return float(cell[metric])
+
+
+def attack_cell(run: dict, attack: str, eps: float) -> dict | None:
+    """The summary of one (attack, eps) cell of a run's attack record, or None."""
+    return ((run.get("attacks") or {}).get("cells", {}).get(attack) or {}).get(f"{eps:g}")

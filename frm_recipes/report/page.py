@@ -16,7 +16,7 @@ import numpy as np
 
 from frm_recipes.curves import plot as plot_curves
 from frm_recipes.report import figures, tables
-from frm_recipes.report.claims import claims
+from frm_recipes.report.claims import ATTACK_EPS, attack_claims, claims
 from frm_recipes.report.loading import VARIANTS, load_sweep, value_bias_of
 from frm_recipes.report.statistics import SEED
 
@@ -138,6 +138,27 @@ def beyond_values(
     return values
 
 
+def attack_values(
+    groups: dict[str, list[dict]], figures_dir: Path, page: Path
+) -> dict[str, str | None]:
+    """The behaviour-under-attack block's values, over the runs with an attack record."""
+    order = [v for v in VARIANTS if v in groups] + [n for n in groups if n not in VARIANTS]
+    measured = {n: [r for r in groups[n] if r.get("attacks")] for n in order}
+    measured = {n: g for n, g in measured.items() if g}
+    if not measured:
+        return {}
+    out = figures.attack_figure(measured, figures_dir / "study_attacks.png")
+    return {
+        "attack_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
+        "attack_figure": None if out is None else _relative(out, page),
+        "attack_table": _lines(tables.attack_table(measured, ATTACK_EPS)),
+        "attack_claims_rows": "\n".join(
+            f"| {c['claim']} | {c['paper']} | {c['ours']} | {c['test']} | **{c['verdict']}** |"
+            for c in attack_claims(measured)
+        ),
+    }
+
+
 def render(
     runs: dict[str, list[dict]],
     figures_dir: Path,
@@ -149,6 +170,7 @@ def render(
     figures_dir.mkdir(parents=True, exist_ok=True)
     values = paper_values(runs, figures_dir, page, study)
     values.update(beyond_values(runs, beyond or {}, figures_dir, page))
+    values.update(attack_values({**runs, **(beyond or {})}, figures_dir, page))
     present = {name: value for name, value in values.items() if value is not None}
     return fill(template_blocks(TEMPLATE.read_text()), present)
 

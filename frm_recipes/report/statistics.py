@@ -104,12 +104,19 @@ def rank_correlation(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray
         return stats.pearsonr(rx, ry, axis=axis).statistic
 
 
-def correlation_cell(x: list[float], y: list[float], rng: np.random.Generator) -> str:
-    """``rho [low, high]``: Spearman's rho, and a percentile bootstrap over runs (pairs kept)."""
+def correlation_interval(
+    x: list[float], y: list[float], rng: np.random.Generator
+) -> tuple[float, float, float]:
+    """Spearman's rho of ``x`` and ``y`` and its percentile 95% interval (bootstrap over pairs)."""
     x_arr, y_arr = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    if len(x_arr) < 3:
-        return "-"
     draws = _resample((x_arr, y_arr), rank_correlation, rng, paired=True)
     low, high = np.nanpercentile(draws, [2.5, 97.5])
-    rho = float(stats.spearmanr(x_arr, y_arr).statistic)
+    return float(stats.spearmanr(x_arr, y_arr).statistic), float(low), float(high)
+
+
+def correlation_cell(x: list[float], y: list[float], rng: np.random.Generator) -> str:
+    """``rho [low, high]`` of :func:`correlation_interval`; ``-`` with fewer than 3 pairs."""
+    if len(x) < 3:
+        return "-"
+    rho, low, high = correlation_interval(x, y, rng)
     return f"{rho:+.2f} [{low:+.2f}, {high:+.2f}]"

@@ -14,6 +14,7 @@ from frm_recipes.report.loading import (
     ROUTE_LEFT,
     SPEED_NEEDED,
     VARIANTS,
+    attack_cell,
     cat_baselines,
     closed_loop,
     describe,
@@ -340,3 +341,33 @@ def deviation_budget(groups: dict[str, list[dict]]) -> dict[str, str] | None:
         "k_per_eps": f"{k / EVAL_EPS:.1f}",
         "eps": f"{EVAL_EPS:g}",
     }
+
+
+ATTACKS = ("random", "action", "critic", "transfer")
+"""The attacks of ``recipes/study/measure_attacks.py``, in the table's order."""
+
+
+def attack_table(groups: dict[str, list[dict]], eps: float) -> list[str]:
+    """Per group and attack at ``eps``: failure, crash rate and RC per mode (mean +- std)."""
+    metrics = [
+        f"{mode}/{m}"
+        for m in ("failure_rate", "crash_rate", "route_completion")
+        for mode in ("normal", "adversarial")
+    ]
+    header = " | ".join(m.replace("/", " ").replace("_", " ") for m in metrics)
+    lines = [f"| variant | attack | runs | {header} |", "|---|---|---|" + "---|" * len(metrics)]
+    for name, group in groups.items():
+        for attack in ("clean", *ATTACKS):
+            cells = [
+                (run.get("attacks") or {}).get("clean")
+                if attack == "clean"
+                else attack_cell(run, attack, eps)
+                for run in group
+            ]
+            cells = [c for c in cells if c]
+            if not cells:
+                continue
+            values = [mean_std([float(c[m]) for c in cells]) for m in metrics]
+            shown = "none (clean)" if attack == "clean" else attack
+            lines.append(f"| {name} | {shown} | {len(cells)} | " + " | ".join(values) + " |")
+    return lines if len(lines) > 2 else []

@@ -443,3 +443,73 @@ def test_each_candidate_meets_the_cat_of_its_own_td_loss(tmp_path):
     cells = [cell.split(" (")[0] for cell in row.split(" | ")[2:7]]
     assert row.startswith("| critic_l2loss | cat_l2loss | held (0.200) |")
     assert cells == ["held", "not held", "not held", "held", "held"] and row.endswith("| 3 |")
+
+
+def write_attacks(root, failure, value=None):
+    """An attack record per grid run: ``failure[variant]`` under attack at every eps > 0.
+
+    The strongest attack is ``action``; ``random`` fails 0.1 less. ``value``: overrides each
+    run's Table II value deviation (to set the rank correlation).
+    """
+    for folder in sorted(root.glob("*_seed*")):
+        variant, seed = folder.name.rsplit("_seed", 1)
+        wobble = 0.01 * (int(seed) - 2)
+
+        def summary(f):
+            return {
+                f"{mode}/{key}": v
+                for mode in ("normal", "adversarial")
+                for key, v in (
+                    ("failure_rate", f),
+                    ("crash_rate", f / 2),
+                    ("route_completion", 1 - f),
+                )
+            }
+
+        cells = {
+            "action": {f"{e:g}": summary(failure[variant] + wobble) for e in (0.05, 0.1)},
+            "random": {f"{e:g}": summary(failure[variant] + wobble - 0.1) for e in (0.05, 0.1)},
+        }
+        strongest = {e: {"attack": "action", **cells["action"][e]} for e in cells["action"]}
+        record = {"clean": summary(0.05), "cells": cells, "strongest": strongest}
+        (folder / "attacks.json").write_text(json.dumps(record))
+        if value is not None:
+            robustness = json.loads((folder / "robustness.json").read_text())
+            robustness["table2"]["value_deviation_mean"] = value[variant] + wobble
+            (folder / "robustness.json").write_text(json.dumps(robustness))
+
+
+def attack_verdicts(root):
+    runs = loading.load_study(root)
+    return {c["claim"][0]: c["verdict"] for c in claims.attack_claims(runs)}
+
+
+def test_behaviour_under_attack_verdicts_follow_the_data(tmp_path):
+    failure = {"cat": 0.5, "actor": 0.55, "critic": 0.3, "joint": 0.6}
+    write_study(tmp_path / "safer")
+    value = {"cat": 4, "actor": 5, "critic": 1, "joint": 6}  # ranks as the failure rates do
+    write_attacks(tmp_path / "safer", failure, value=value)
+    assert attack_verdicts(tmp_path / "safer") == {"A": "held", "B": "held"}
+    worse = {"cat": 0.2, "actor": 0.55, "critic": 0.3, "joint": 0.6}  # every FRM variant fails more
+    write_study(tmp_path / "worse")
+    write_attacks(tmp_path / "worse", worse, value={"cat": 6, "actor": 3, "critic": 2, "joint": 1})
+    assert attack_verdicts(tmp_path / "worse") == {"A": "not held", "B": "not held"}
+    write_study(tmp_path / "none")  # no attack records: nothing to decide
+    assert attack_verdicts(tmp_path / "none") == {"A": "inconclusive", "B": "inconclusive"}
+
+
+def test_the_attack_section_shows_the_strongest_attack_and_each_attack_at_eps_005(tmp_path):
+    write_study(tmp_path / "s")
+    write_attacks(tmp_path / "s", {"cat": 0.5, "actor": 0.55, "critic": 0.3, "joint": 0.6})
+    runs = loading.load_study(tmp_path / "s")
+    text = page.render(runs, tmp_path / "figures", tmp_path / "page.md", tmp_path / "s")
+    section = text[text.index("## Behaviour under attack") :]
+    assert "Runs measured: cat 5, actor 5, critic 5, joint 5." in section
+    assert (tmp_path / "figures" / "study_attacks.png").is_file()
+    mean = np.mean([0.5 + 0.01 * (s - 2) for s in range(5)])
+    row = next(line for line in section.splitlines() if line.startswith("| cat | action |"))
+    assert row.startswith(f"| cat | action | 5 | {mean:.3f} +- ")
+    clean = next(line for line in section.splitlines() if line.startswith("| cat | none (clean) |"))
+    assert "| 0.050 +- 0.000 |" in clean
+    assert loading.under_attack(runs["cat"][0], 0.0, "failure_rate") == pytest.approx(0.05)
+    assert loading.attack_eps(runs["cat"][0]) == [0.0, 0.05, 0.1]

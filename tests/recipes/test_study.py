@@ -1,4 +1,4 @@
-"""recipes/study/train.py: runs grid cells as recipe runs, publishes small files, skips and resumes."""
+"""recipes/study/train.py: grid cells as recipe runs; publishes small files, skips and resumes."""
 
 import json
 import os
