@@ -304,6 +304,21 @@ def met_by_mean(point: float, side: str, bound: float) -> bool:
     return point <= bound if side == "<=" else point >= bound
 
 
+def shortfall(verdicts: list[tuple[str, float]]) -> float:
+    """How far the statistics at the means miss their bounds: the sum of relative misses.
+
+    ``(point - bound) / |bound|`` for a missed ``<=`` criterion, ``(bound - point) / |bound|``
+    for a missed ``>=`` one, 0 for a met one; a criterion without runs (nan) counts 1.
+    """
+    total = 0.0
+    for (_, point), (*_, side, bound) in zip(verdicts, TARGETS, strict=True):
+        if np.isnan(point):
+            total += 1.0
+        elif not met_by_mean(point, side, bound):
+            total += abs(point - bound) / abs(bound)
+    return total
+
+
 def short_of(verdicts: list[tuple[str, float]]) -> str:
     """The criteria a variant does not hold, each with its verdict and statistic at the means."""
     missed = []

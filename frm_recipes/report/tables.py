@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from frm_recipes.report.claims import TARGETS, met_by_mean, short_of, target_verdicts
+from frm_recipes.report.claims import TARGETS, met_by_mean, short_of, shortfall, target_verdicts
 from frm_recipes.report.loading import (
     BLOCKS,
     COMPLETION,
@@ -260,7 +260,10 @@ def target_table(
             f"| {name} | " + " | ".join(cells) + f" | {held[name]} ({by_mean[name]} by the mean) |"
         )
     winners = [name for name, count in held.items() if count == len(TARGETS)]
-    best = max(candidates, key=lambda n: (held[n], by_mean[n], len(candidates[n]), n))
+    best = min(  # the most criteria held, then met by the mean, then the smallest shortfall
+        candidates,
+        key=lambda n: (-held[n], -by_mean[n], shortfall(verdicts_of[n]), -len(candidates[n]), n),
+    )
     seeds = len(candidates[best])
     if winners:
         recommendation = f"{', '.join(winners)} meets every criterion."
@@ -268,7 +271,8 @@ def target_table(
         recommendation = (
             f"no variant meets the target yet; closest: {best} ({held[best]} of "
             f"{len(TARGETS)} criteria held, {by_mean[best]} met by the mean, "
-            f"{seeds} seed{'s' if seeds != 1 else ''}). What stops it: "
+            f"{seeds} seed{'s' if seeds != 1 else ''}, relative shortfall of the means "
+            f"{shortfall(verdicts_of[best]):.2f}). What stops it: "
             + short_of(verdicts_of[best])
             + "."
         )

@@ -513,3 +513,13 @@ def test_the_attack_section_shows_the_strongest_attack_and_each_attack_at_eps_00
     assert "| 0.050 +- 0.000 |" in clean
     assert loading.under_attack(runs["cat"][0], 0.0, "failure_rate") == pytest.approx(0.05)
     assert loading.attack_eps(runs["cat"][0]) == [0.0, 0.05, 0.1]
+
+
+def test_shortfall_sums_the_relative_misses_of_the_means():
+    met = [("held", 0.2), ("held", 0.0), ("held", 0.0), ("held", 0.0), ("held", 1.0)]
+    assert claims.shortfall(met) == 0.0
+    # value deviation 0.5 against 1/3 (+50%), adversarial crash +0.06 against +0.04 (+50%),
+    # RC -0.04 against -0.02 (+100%)
+    missed = [("x", 0.5), ("x", 0.0), ("x", 0.06), ("x", -0.04), ("x", 1.0)]
+    assert claims.shortfall(missed) == pytest.approx(0.5 + 0.5 + 1.0)
+    assert claims.shortfall([("x", float("nan"))] + met[1:]) == 1.0
