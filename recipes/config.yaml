@@ -53,7 +53,7 @@ env:
     crash: -5.0
 
 collector:
-  total_frames: 250000      # paper: 1000000
+  total_frames: 200000      # paper: 1000000
   frames_per_batch: 160     # 2 steps of 80 envs, 20 updates: 8 frames per update
   init_random_frames: 10000 # CAT's
   adversary_slope: 1.8      # CAT's schedule p_adv = min(slope * t / T, cap)
@@ -67,7 +67,7 @@ replay_buffer:
 optim:
   lr: 3.0e-4
   lr_end_factor: 1.0        # lr decays linearly to lr * this at the last frame (1.0: constant, CAT)
-  updates_per_batch: 20     # paper: one update per frame; 31,000 updates in all
+  updates_per_batch: 20     # paper: one update per frame; 23,760 updates in all
   gamma: 0.99
   tau: 0.005
   policy_delay: 2

@@ -99,7 +99,7 @@ def test_the_study_cells_compose_the_config_they_trained_with():
 def test_the_default_run_is_actor_side_frm_on_cats_time_out_rule():
     cfg = load_config([])
     assert cfg["loss"]["variant"] == "actor" and cfg["env"]["timeout_terminal"] is True
-    assert cfg["collector"]["total_frames"] == 250_000 and cfg["eval"]["final_window"] == 3
+    assert cfg["collector"]["total_frames"] == 200_000 and cfg["eval"]["final_window"] == 3
 
 
 def test_defaults_are_cat_td3_hyperparameters():
