@@ -37,6 +37,10 @@ EQUIVALENTS = ROOT / "benchmarks" / "mutation_equivalents.toml"
 MARKER = "<!-- mutation table -->"
 KILLED = {1, 3}  # pytest failed (3: an internal error, which is a kill too)
 SURVIVED = {0}
+ALSO_COPY = ["recipes/", "torchrl_frm/", "frm_recipes/", "results/study/cat_seed1/"]
+"""Copied beside the mutated sources (mutmut copies those and tests/ only): the recipes' configs
+and scripts (``frm_recipes.config`` reads ``recipes/``), the packages a row does not mutate, and
+the record a recipe test compares with."""
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,7 @@ def configure(tree: Path, row: Row) -> None:
         "[tool.mutmut]",
         f"source_paths = {json.dumps(sources)}",
         f"only_mutate = {json.dumps(list(row.files))}",
+        f"also_copy = {json.dumps([path for path in ALSO_COPY if path not in sources])}",
         f"pytest_add_cli_args_test_selection = {json.dumps(list(row.tests))}",
         'pytest_add_cli_args = ["-p", "no:cacheprovider"]',
         "",

@@ -164,3 +164,53 @@ def test_a_saved_run_loads_back_its_trained_networks(tmp_path):
     critic = torch.load(run / "critic.pt", weights_only=True)
     for key, value in loss.qvalue_network_params.state_dict().items():
         assert torch.equal(value, critic[key]), key
+
+
+def test_the_checkpoint_carries_the_ego_memory_and_older_ones_load(tmp_path):
+    cfg, env, loss, optimizers, buffer = _training_pieces(seed=0)
+    env.set_seed(0)
+    env.rollout(12, break_when_any_done=False)  # episodes end: the memory takes their poses
+    saved = {k: v.clone() for k, v in env.memory.state_dict().items()}
+    counters = {"frames": 0, "updates": 0, "wall_s": 1.0}
+    save_training_state(tmp_path / "c.pt", counters, loss, buffer, optimizers, env)
+    _, env2, loss2, optimizers2, buffer2 = _training_pieces(seed=1)
+    assert any(not torch.equal(v, env2.memory.state_dict()[k]) for k, v in saved.items())
+    load_training_state(tmp_path / "c.pt", torch.device("cpu"), loss2, buffer2, optimizers2, env2)
+    for key, value in env2.memory.state_dict().items():
+        assert torch.equal(value, saved[key]), key
+    state = torch.load(tmp_path / "c.pt", weights_only=False)
+    del state["wall_s"]  # a checkpoint from before wall_s was kept
+    torch.save(state, tmp_path / "old.pt")
+    old = load_training_state(
+        tmp_path / "old.pt", torch.device("cpu"), loss2, buffer2, optimizers2, env2
+    )
+    assert old == {"frames": 0, "updates": 0, "wall_s": 0.0}
+
+
+def test_restoring_a_state_without_the_envs_or_a_gpus_draws_leaves_them_alone():
+    from torchrl_frm.envs import make_driving_env
+
+    env = make_driving_env("batched", num_envs=2)
+    env.set_seed(3)
+    before = env.draw_state()
+    restore_rng_state({"cpu": torch.get_rng_state().numpy().tobytes()}, env)  # no "env" entry
+    assert env.draw_state().keys() == before.keys()
+    if not torch.cuda.is_available():  # a record written on a GPU machine, read on a CPU one
+        restore_rng_state({"cpu": torch.get_rng_state().numpy().tobytes(), "cuda": [b"x"]}, env)
+
+
+def test_a_new_record_starts_empty_and_an_existing_one_is_read_back(tmp_path):
+    record = RunRecord(tmp_path / "record.json", {"seed": 3})
+    assert record.data == {
+        "config": {"seed": 3},
+        "history": [],
+        "final": None,
+        "finished": False,
+        "baselines": {},
+        "segments": [],
+    }
+    assert not record.finished
+    record.data["finished"] = True
+    record.save()
+    again = RunRecord(tmp_path / "record.json", {"seed": 4})
+    assert again.finished and again.data["config"] == {"seed": 3}
