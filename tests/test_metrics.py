@@ -384,3 +384,102 @@ def test_attacks_on_a_linear_policy_closed_forms():
         torch.testing.assert_close(policy(batch.clone())["action"], clean, msg=attack)
     with pytest.raises(ValueError, match="transfer attack needs critic"):
         attack_delta(probe, batch, config, "transfer")
+
+
+def test_action_deviation_passes_its_mask_generator_and_critic_to_the_attack():
+    # A linear actor mu = w.f: with only feature 2 free, MAD moves it alone, so the deviation is
+    # eps |w_2|; the transfer attack needs the other critic; random draws follow the generator
+    # and stay inside the ball, masked features untouched.
+    dim = 4
+    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
+    W = torch.stack([w, torch.zeros(dim)])
+    own = td3_linear(W, torch.ones(dim), torch.tensor([0.5, 0.0]))
+    other = td3_linear(W, -torch.ones(dim), torch.tensor([-0.3, 0.0]))  # Q slopes all < 0
+    probe, judge = PolicyProbe(own), PolicyProbe(other)
+    batch = make_batch(batch=8, obs_dim=dim)
+    config = PGDConfig(eps=EPS, step_size=EPS / 2, num_steps=4, start="random")
+    only_two = torch.tensor([False, False, True, False])
+    deviation = action_deviation(probe, batch, config, "action", mask=only_two)
+    torch.testing.assert_close(deviation, torch.full((8,), EPS * 2.0))
+    transfer = action_deviation(probe, batch, config, "transfer", critic=judge)
+    # the other critic's Q = (-1 - 0.3 w).f falls along +f everywhere: delta = +eps, |w.delta|
+    torch.testing.assert_close(transfer, torch.full((8,), EPS * w.sum().item()))
+
+    def draw(seed, mask=None):
+        return attack_delta(
+            probe, batch, config, "random", torch.Generator().manual_seed(seed), mask
+        )
+
+    first, again, other_seed = draw(0), draw(0), draw(1)
+    assert torch.equal(first, again) and not torch.equal(first, other_seed)
+    assert first.abs().max() <= EPS and first.min() < -EPS / 2 and first.max() > EPS / 2
+    masked = draw(0, only_two)
+    assert torch.equal(masked[:, [0, 1, 3]], torch.zeros(8, 3))
+    assert torch.equal(masked[:, 2], first[:, 2])
+
+
+def test_action_deviation_curve_reports_the_mean_square_too():
+    dim = 4
+    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
+    own = td3_linear(torch.stack([w, torch.zeros(dim)]), torch.ones(dim), torch.tensor([0.5, 0.0]))
+    batch = make_batch(batch=8, obs_dim=dim)
+    rows = action_deviation_curve(own, batch, [0.0, EPS], attack="action")
+    assert [row["eps"] for row in rows] == [0.0, EPS]
+    last = rows[-1]
+    assert last["action_deviation_mean"] == pytest.approx(EPS * w.abs().sum().item(), rel=1e-5)
+    mean = last["action_deviation_mean"]
+    assert last["action_deviation_sq_mean"] == pytest.approx(mean**2, rel=1e-5)
+    assert rows[0]["action_deviation_mean"] == 0.0
+    # the default attack is the critic's: Q = (1 + 0.5 w).f falls along -f, |w.delta| = eps |sum w|
+    (critic_row,) = action_deviation_curve(own, batch, [EPS])
+    assert critic_row["action_deviation_mean"] == pytest.approx(EPS * w.sum().item(), rel=1e-5)
+
+
+def test_closed_loop_transfer_attack_reads_the_other_critic_and_eps_0_comes_first():
+    # a = -x on the toy road; any |delta| = 2 puts the car off the road (as above). The transfer
+    # attack must take its direction from critic_loss (without it the attack cannot run).
+    lin = nn.Linear(1, 1, bias=False)
+    lin.weight.data.fill_(-1.0)
+    spec = Bounded(-torch.ones(1), torch.ones(1), (1,))
+    actor = Actor(lin, in_keys=["observation"], spec=spec)
+
+    def critic(slope_obs: float):
+        q = nn.Linear(2, 1)
+        q.weight.data = torch.tensor([[slope_obs, 0.0]])
+
+        class Q(nn.Module):
+            def forward(self, observation, action):
+                return q(torch.cat([observation, action], -1))
+
+        return ValueOperator(Q(), in_keys=["observation", "action"])
+
+    loss = TD3Loss(actor, critic(0.0), action_spec=spec)  # its own Q is flat in the features
+    judge = TD3Loss(actor, critic(1.0), action_spec=spec)
+    env = ToyRoadEnv(num_envs=8, horizon=10)
+    curve = closed_loop_attack_curve(
+        env, loss, [2.0, 0.0], attack="transfer", max_steps=20, critic_loss=judge
+    )
+    assert [row["eps"] for row in curve] == [0.0, 2.0]
+    assert curve[0]["crash_rate"] == 0 and curve[1]["crash_rate"] == 1
+    with pytest.raises(ValueError, match="transfer attack needs critic"):
+        closed_loop_attack_curve(env, loss, [2.0], attack="transfer", max_steps=20)
+
+
+def test_the_attacks_refuse_bad_settings_with_messages_that_say_what_to_do():
+    dim = 4
+    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
+    own = td3_linear(torch.stack([w, torch.zeros(dim)]), torch.ones(dim), torch.tensor([0.5, 0.0]))
+    probe, batch = PolicyProbe(own), make_batch(batch=4, obs_dim=dim)
+    zero_start = PGDConfig(eps=EPS, step_size=EPS / 2, num_steps=2, start="zero")
+    message = (
+        "the action deviation is minimal at delta = 0, where its gradient vanishes: a zero-start "
+        "PGD never moves. Use a random start (PGDConfig.evaluation does)."
+    )
+    with pytest.raises(ValueError) as error:
+        attack_delta(probe, batch, zero_start, "action")
+    assert str(error.value) == message
+    with pytest.raises(ValueError) as error:
+        attack_delta(probe, batch, PGDConfig.evaluation(EPS), "transfer")
+    assert str(error.value) == "the transfer attack needs critic=PolicyProbe(another_loss)."
+    with pytest.raises(ValueError, match="max_steps must be >= 1, got 0"):
+        closed_loop_attack_curve(ToyRoadEnv(num_envs=2, horizon=3), own, [EPS], max_steps=0)
