@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from frm_recipes.report.loading import (
+    EVAL_EPS,
     FRM,
     MODES,
     VARIANTS,
@@ -39,6 +40,14 @@ Better = list[tuple[str, str]]
 def claim(claim: str, paper: str, ours: str, test: str, verdict: str) -> dict:
     """One row of the claims table."""
     return {"claim": claim, "paper": paper, "ours": ours, "test": test, "verdict": verdict}
+
+
+def claim_rows(rows: list[dict]) -> str:
+    """The Markdown rows of a claims table, the verdict in bold."""
+    return "\n".join(
+        f"| {c['claim']} | {c['paper']} | {c['ours']} | {c['test']} | **{c['verdict']}** |"
+        for c in rows
+    )
 
 
 def combined(verdicts: list[str]) -> str:
@@ -329,7 +338,7 @@ def short_of(verdicts: list[tuple[str, float]]) -> str:
     return "; ".join(missed)
 
 
-ATTACK_EPS = 0.05
+ATTACK_EPS = EVAL_EPS
 """The eps of the behaviour-under-attack verdicts (Table II's)."""
 
 
@@ -385,22 +394,18 @@ def value_deviation_ranks_failure(
         for run in group
     ]
     pairs = [(vd, f) for vd, f in pairs if vd is not None and f is not None]
-    if len(pairs) < 3:
-        return claim(
-            "B. value deviation ranks the runs as their failure under attack does",
-            "decoupled",
-            "-",
-            "Spearman's rho over runs, 95% bootstrap interval above 0",
-            "inconclusive",
-        )
-    rho, low, high = correlation_interval([vd for vd, _ in pairs], [f for _, f in pairs], rng)
+    ours, verdict = "-", "inconclusive"
+    if len(pairs) >= 3:
+        rho, low, high = correlation_interval([vd for vd, _ in pairs], [f for _, f in pairs], rng)
+        ours = f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(pairs)} runs"
+        verdict = verdict_above(low, high, 0.0)
     return claim(
         "B. value deviation ranks the runs as their failure under attack does",
         "decoupled",
-        f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(pairs)} runs",
+        ours,
         f"Spearman's rho of Table II value deviation and failure rate under the strongest attack "
         f"at eps {eps:g}, over runs: held when its 95% interval lies above 0, not held below 0",
-        verdict_above(low, high, 0.0),
+        verdict,
     )
 
 

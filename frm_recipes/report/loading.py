@@ -13,6 +13,7 @@ from pathlib import Path
 
 from frm_recipes.config import VARIANTS as RECIPE_VARIANTS
 from frm_recipes.runs import RECORD, load_record, parse_cell_name
+from torchrl_frm.envs.observation import NAVIGATION_ENTRIES, OBSERVATION_LAYOUT
 
 VARIANTS = tuple(RECIPE_VARIANTS)
 """The paper's four variants, in the page's order (``cat``: no FRM)."""
@@ -20,20 +21,11 @@ FRM = VARIANTS[1:]
 
 MODES = ("normal", "adversarial")
 
-BLOCKS = (
-    "ego",
-    "navigation",
-    "side_detector",
-    "lane_detector",
-    "lidar",
-    "nearest_vehicles",
-    "road_position",
-)  # torchrl_frm.envs.observation.OBSERVATION_LAYOUT, in order
-
-COMPLETION, ROUTE_LEFT, SPEED_NEEDED = 6, 8, 14  # navigation entries 0, 2 and 8 (driving.md)
-
-NAVIGATION = slice(6, 16)  # OBSERVATION_LAYOUT["navigation"]
-
+BLOCKS = tuple(OBSERVATION_LAYOUT)
+NAVIGATION = OBSERVATION_LAYOUT["navigation"]
+COMPLETION, ROUTE_LEFT, SPEED_NEEDED = (
+    NAVIGATION_ENTRIES[name] for name in ("completion", "route_left", "speed_needed")
+)
 EVAL_EPS = 0.05  # Table II's attack (measure.py --eps)
 
 
@@ -183,8 +175,8 @@ def under_attack(run: dict, eps: float, metric: str) -> float | None:
     ``failure_rate`` alone: the mean of the two traffic modes, the quantity the strongest attack
     is chosen by. None where the run has no such measurement.
     """
-    record = run.get("attacks") or {}
-    cell = record.get("clean") if eps == 0 else record.get("strongest", {}).get(f"{eps:g}")
+    strongest = (run.get("attacks") or {}).get("strongest", {})
+    cell = attack_cell(run, "clean", eps) if eps == 0 else strongest.get(f"{eps:g}")
     if not cell:
         return None
     if metric == "failure_rate":
@@ -193,5 +185,11 @@ def under_attack(run: dict, eps: float, metric: str) -> float | None:
 
 
 def attack_cell(run: dict, attack: str, eps: float) -> dict | None:
-    """The summary of one (attack, eps) cell of a run's attack record, or None."""
-    return ((run.get("attacks") or {}).get("cells", {}).get(attack) or {}).get(f"{eps:g}")
+    """The summary of one (attack, eps) cell of a run's attack record, or None.
+
+    ``attack="clean"``: the clean run, whatever ``eps``.
+    """
+    record = run.get("attacks") or {}
+    if attack == "clean":
+        return record.get("clean")
+    return (record.get("cells", {}).get(attack) or {}).get(f"{eps:g}")

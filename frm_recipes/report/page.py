@@ -16,7 +16,7 @@ import numpy as np
 
 from frm_recipes.curves import plot as plot_curves
 from frm_recipes.report import figures, tables
-from frm_recipes.report.claims import ATTACK_EPS, attack_claims, claims
+from frm_recipes.report.claims import ATTACK_EPS, attack_claims, claim_rows, claims
 from frm_recipes.report.loading import VARIANTS, load_sweep, value_bias_of
 from frm_recipes.report.statistics import SEED
 
@@ -81,10 +81,7 @@ def paper_values(
     grid_and_sweep = [run for v in VARIANTS if v != "joint" for run in runs.get(v, [])]
     grid_and_sweep += [run for group in by_eps.values() for run in group]
     values.update(crash_values(grid_and_sweep, figures_dir, page))
-    values["claims_rows"] = "\n".join(
-        f"| {c['claim']} | {c['paper']} | {c['ours']} | {c['test']} | **{c['verdict']}** |"
-        for c in claims(runs)
-    )
+    values["claims_rows"] = claim_rows(claims(runs))
     values["runs_per_variant"] = ", ".join(f"{v} {len(runs.get(v, []))}" for v in VARIANTS)
     return values
 
@@ -152,10 +149,7 @@ def attack_values(
         "attack_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
         "attack_figure": None if out is None else _relative(out, page),
         "attack_table": _lines(tables.attack_table(measured, ATTACK_EPS)),
-        "attack_claims_rows": "\n".join(
-            f"| {c['claim']} | {c['paper']} | {c['ours']} | {c['test']} | **{c['verdict']}** |"
-            for c in attack_claims(measured)
-        ),
+        "attack_claims_rows": claim_rows(attack_claims(measured)),
     }
 
 

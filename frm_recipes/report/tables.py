@@ -362,13 +362,7 @@ def attack_table(groups: dict[str, list[dict]], eps: float) -> list[str]:
     lines = [f"| variant | attack | runs | {header} |", "|---|---|---|" + "---|" * len(metrics)]
     for name, group in groups.items():
         for attack in ("clean", *ATTACKS):
-            cells = [
-                (run.get("attacks") or {}).get("clean")
-                if attack == "clean"
-                else attack_cell(run, attack, eps)
-                for run in group
-            ]
-            cells = [c for c in cells if c]
+            cells = [c for run in group if (c := attack_cell(run, attack, eps))]
             if not cells:
                 continue
             values = [mean_std([float(c[m]) for c in cells]) for m in metrics]

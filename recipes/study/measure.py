@@ -42,7 +42,7 @@ from frm_recipes.runs import (
 )
 from torchrl_frm.envs.adversary import SAMPLE_PERIOD
 from torchrl_frm.envs.evaluation import MAX_EPISODE_STEPS
-from torchrl_frm.envs.observation import OBSERVATION_LAYOUT, ROUTE_SCALE
+from torchrl_frm.envs.observation import NAVIGATION_ENTRIES, OBSERVATION_LAYOUT, ROUTE_SCALE
 from torchrl_frm.envs.traffic import MAX_SPEED
 from torchrl_frm.metrics import (
     PolicyProbe,
@@ -55,7 +55,7 @@ from torchrl_frm.metrics import (
 
 DEFAULT_STATES = ROOT / "results" / "study" / "states.pt"
 CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
-ROUTE_LEFT = OBSERVATION_LAYOUT["navigation"].start + 2
+ROUTE_LEFT = NAVIGATION_ENTRIES["route_left"]
 """The observation entry ``route left / ROUTE_SCALE`` (docs/driving.md)."""
 
 

@@ -34,6 +34,10 @@ OBSERVATION_LAYOUT = {
     "road_position": slice(100, 101),
 }
 """Name -> slice of each block of the observation vector."""
+NAVIGATION_ENTRIES = {"completion": 6, "route_left": 8, "speed_needed": 14}
+"""Indices of three navigation entries (block entries 0, 2 and 8): the fraction of the route
+completed, the metres of route left / ``ROUTE_SCALE``, and the speed still needed to arrive in
+time / ``SPEED_SCALE``."""
 
 
 def _ray_angles(heading: torch.Tensor, count: int) -> torch.Tensor:
