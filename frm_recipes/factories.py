@@ -66,21 +66,23 @@ def eval_scenarios(cfg: dict) -> list[int]:
     return list(TEST_IDS)[: cfg["eval"]["num_scenarios"]]
 
 
-
-def make_scene_env(cfg: dict) -> EnvBase:
+def make_scene_env(cfg: dict, num_envs: int | None = None) -> EnvBase:
     """One batched env per test scene, each reset to its own scene (normal traffic), on the CPU.
 
     Where a saved run's policy is measured state by state (``recipes/study/measure.py``).
+    ``num_envs``: the batch size (default: one per test scene); CAT's protocol resets each env
+    to the scene it is given, so a wider env runs several copies of the scenes at once.
     """
     return make_driving_env(
         "batched",
-        cfg["eval"]["num_scenarios"],
+        num_envs or cfg["eval"]["num_scenarios"],
         scenario_ids=eval_scenarios(cfg),
         scenario_order="cycle",
         terminate_on_crash=True,
         reward=cfg["env"]["reward"],
         bank_seed=cfg["env"]["bank_seed"],
     )
+
 
 def make_networks(
     cfg: dict, env: EnvBase, device: torch.device
@@ -251,5 +253,3 @@ def _wandb_configured() -> bool:
         return True
     netrc = Path.home() / ".netrc"
     return netrc.exists() and "api.wandb.ai" in netrc.read_text()
-
-

@@ -386,6 +386,76 @@ def test_attacks_on_a_linear_policy_closed_forms():
         attack_delta(probe, batch, config, "transfer")
 
 
+def test_per_row_radii_attack_each_row_in_its_own_ball_linear_closed_forms():
+    # The linear policy of the test above, rows at radii 0, eps / 2, eps and 2 eps in one batch:
+    # MAD moves every feature by the row's radius r (deviation r |w|_1), the critic attack is
+    # -r sign(v + u w), random noise stays inside each row's ball; radius 0 is exactly clean.
+    dim = 4
+    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
+    W = torch.stack([w, torch.zeros(dim)])
+    v, u = torch.tensor([1.0, 1.0, -1.5, 3.0]), torch.tensor([0.5, 0.0])
+    probe = PolicyProbe(td3_linear(W, v, u))
+    batch = make_batch(batch=8, obs_dim=dim)
+    radii = torch.tensor([0.0, EPS / 2, EPS, 2 * EPS]).repeat(2)
+    config = PGDConfig(eps=EPS, step_size=EPS / 2, num_steps=4, start="random")
+    column = radii.unsqueeze(-1)
+    mad = attack_delta(
+        probe, batch, config, "action", torch.Generator().manual_seed(0), radii=radii
+    )
+    torch.testing.assert_close(mad.abs(), column.expand(8, dim))
+    critic = attack_delta(probe, batch, config, "critic", radii=radii)
+    torch.testing.assert_close(critic, -column * (v + u[0] * w).sign())
+    noise = attack_delta(probe, batch, config, "random", radii=radii)
+    assert (noise.abs() <= column).all() and torch.equal(noise[radii == 0], torch.zeros(2, dim))
+    policy = AttackedPolicy(probe, config, "action", radii=radii)
+    features = probe.features(batch)
+    actions = policy(batch.clone())["action"]
+    clean = probe.action(batch, features)
+    torch.testing.assert_close(actions[radii == 0], clean[radii == 0])
+    torch.testing.assert_close(
+        (actions - clean)[:, 0].abs(), radii * w.abs().sum(), msg="deviation r |w|_1"
+    )
+
+
+def test_per_row_radii_give_the_attack_at_that_eps_bit_for_bit():
+    # Sign steps are scale-free: the evaluation PGD at eps, scaled to radius 2 eps (a power of
+    # two, so every product is exact in float), is the evaluation PGD at 2 eps, same draws.
+    actor, critic = make_td3_nets()
+    probe = PolicyProbe(TD3Loss(actor, critic, action_spec=action_spec()))
+    batch = make_batch(batch=32)
+    radii = torch.full((32,), 2 * EPS)
+    for attack in ("action", "critic", "random"):
+        scaled = attack_delta(
+            probe,
+            batch,
+            PGDConfig.evaluation(EPS),
+            attack,
+            torch.Generator().manual_seed(3),
+            radii=radii,
+        )
+        direct = attack_delta(
+            probe, batch, PGDConfig.evaluation(2 * EPS), attack, torch.Generator().manual_seed(3)
+        )
+        assert torch.equal(scaled, direct), attack
+        assert EPS < scaled.abs().amax() <= 2 * EPS  # the 2 eps ball, not eps's
+
+
+def test_per_row_radii_are_checked():
+    actor, critic = make_td3_nets()
+    probe = PolicyProbe(TD3Loss(actor, critic, action_spec=action_spec()))
+    batch = make_batch(batch=8)
+    config = PGDConfig.evaluation(EPS)
+    with pytest.raises(ValueError, match="batch shape"):
+        attack_delta(probe, batch, config, "action", radii=torch.full((4,), EPS))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        AttackedPolicy(probe, config, "action", radii=torch.tensor([EPS, -EPS]))
+    with pytest.raises(ValueError, match="sign steps"):
+        gradient = PGDConfig(eps=EPS, step_size=0.01, num_steps=3, step_rule="gradient")
+        attack_delta(probe, batch, gradient, "critic", radii=torch.full((8,), EPS))
+    with pytest.raises(ValueError, match="eps > 0"):
+        AttackedPolicy(probe, PGDConfig(eps=0.0), "action", radii=torch.zeros(8))
+
+
 def test_action_deviation_passes_its_mask_generator_and_critic_to_the_attack():
     # A linear actor mu = w.f: with only feature 2 free, MAD moves it alone, so the deviation is
     # eps |w_2|; the transfer attack needs the other critic; random draws follow the generator

@@ -278,6 +278,7 @@ def attack_delta(
     generator: torch.Generator | None = None,
     mask: Tensor | None = None,
     critic: PolicyProbe | None = None,
+    radii: Tensor | None = None,
 ) -> Tensor:
     """The perturbation of ``attack`` (see the module docstring) on ``batch``.
 
@@ -287,16 +288,25 @@ def attack_delta(
     ``"random"`` is uniform in the l_inf ball (``config.norm`` is not read); ``mask``: optional
     boolean ``[feature_dim]``, the features the attack may perturb. ``generator``, if given,
     lives on the features' device, for every attack (PGD's random starts draw there too).
+
+    ``radii``: optional per-sample radii, shape ``batch.shape``: sample ``i`` is attacked in the
+    ball of radius ``radii[i]``, with ``config``'s steps and start scaled by ``radii[i] /
+    config.eps`` (so every eps of an attack runs in one batch: ``config`` at ``radii[i]`` and
+    this agree in distribution). Sign steps are scale-free, which makes this exact for them;
+    ``config.step_rule`` must be ``"sign"`` and ``config.eps > 0``. A radius 0 gives
+    ``delta = 0``.
     """
     if attack not in _ACTION_ATTACKS:
         raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
     features = probe.features(batch)
+    scale = None if radii is None else _radius_scale(radii, config, features)
     if attack == "random":
         noise = torch.rand(
             features.shape, generator=generator, dtype=features.dtype, device=features.device
         )
         delta = (2 * noise - 1) * config.eps
-        return delta if mask is None else delta * mask.to(delta.device)
+        delta = delta if mask is None else delta * mask.to(delta.device)
+        return delta if scale is None else delta * scale
     if attack == "action":
         _require_moving_start(config, "the action deviation")
         with torch.no_grad():
@@ -313,7 +323,39 @@ def attack_delta(
         def objective(feature: Tensor) -> Tensor:
             return -judge.qvalue(batch, feature, probe.action(batch, feature))
 
-    return config.run(objective, features, generator=generator, mask=mask).delta
+    if scale is None:
+        return config.run(objective, features, generator=generator, mask=mask).delta
+    # PGD on u in config's ball, the attacked features f + scale * u: sign(grad_u) is
+    # sign(grad_delta), so each row takes the steps of its own ball
+    unit = config.run(
+        lambda u: objective(features + scale * u),
+        torch.zeros_like(features),
+        generator=generator,
+        mask=mask,
+    ).delta
+    return unit * scale
+
+
+def _check_radii(radii: Tensor, config: PGDConfig) -> None:
+    if config.eps <= 0 or config.step_rule != "sign":
+        raise ValueError(
+            "per-sample radii scale config's attack: it needs config.eps > 0 and sign steps, "
+            f"got eps {config.eps} and step_rule {config.step_rule!r}."
+        )
+    if not torch.isfinite(radii).all() or (radii < 0).any():
+        raise ValueError("radii must be finite and >= 0.")
+
+
+def _radius_scale(radii: Tensor, config: PGDConfig, features: Tensor) -> Tensor:
+    """``radii / config.eps`` as a ``[*batch, 1]`` column on the features' device; validated."""
+    radii = torch.as_tensor(radii, dtype=features.dtype, device=features.device)
+    _check_radii(radii, config)
+    if radii.shape != features.shape[:-1]:
+        raise ValueError(
+            f"radii must have the batch shape {tuple(features.shape[:-1])}, "
+            f"got {tuple(radii.shape)}."
+        )
+    return (radii / config.eps).unsqueeze(-1)
 
 
 def robustness_metrics(
@@ -396,7 +438,9 @@ class AttackedPolicy(TensorDictModuleBase):
     Reads the feature entry, perturbs it with ``attack`` under ``config`` (nothing when
     ``config.eps == 0``) and writes ``mu(f + delta)`` to the action entry: the clean
     observation stays in the TensorDict, only what the policy acts on is attacked. ``critic``:
-    the other critic of the ``"transfer"`` attack. Usable as the policy of
+    the other critic of the ``"transfer"`` attack. ``radii``: optional per-row radii ``[N]`` for
+    an env of batch size ``[N]`` (every eps of an attack in one rollout; see `attack_delta`).
+    Usable as the policy of
     [`cat_evaluation`][torchrl_frm.envs.evaluation.cat_evaluation] (CAT's protocol under attack).
     """
 
@@ -406,13 +450,18 @@ class AttackedPolicy(TensorDictModuleBase):
         config: PGDConfig,
         attack: ActionAttack,
         critic: PolicyProbe | None = None,
+        radii: Tensor | None = None,
     ) -> None:
         super().__init__()
         if attack not in _ACTION_ATTACKS:
             raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
         if attack == "transfer" and critic is None:
             raise ValueError("the transfer attack needs critic=PolicyProbe(another_loss).")
+        if radii is not None:
+            radii = torch.as_tensor(radii, dtype=torch.float32)
+            _check_radii(radii, config)
         self.probe, self.config, self.attack, self.critic = probe, config, attack, critic
+        self.radii = radii
         self.in_keys = [probe.feature_key]
         self.out_keys = [probe.action_key]
 
@@ -421,7 +470,12 @@ class AttackedPolicy(TensorDictModuleBase):
         features = self.probe.features(tensordict)
         if self.config.eps > 0:
             features = features + attack_delta(
-                self.probe, tensordict, self.config, self.attack, critic=self.critic
+                self.probe,
+                tensordict,
+                self.config,
+                self.attack,
+                critic=self.critic,
+                radii=self.radii,
             )
         with torch.no_grad():
             tensordict.set(self.probe.action_key, self.probe.action(tensordict, features))

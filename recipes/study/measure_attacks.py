@@ -13,8 +13,13 @@ mode: crash rate, route completion, failure rate (the episodes that do not arriv
 road or time-out) and the rest of the episode summary; eps 0 once, as the clean reference; and
 per eps the strongest attack (the highest failure rate, the mean of both modes).
 
-Writes ``<run>/attacks.json`` after every cell, so a stopped measurement resumes where it was;
-cells already there are skipped. It records the wall seconds of each cell and the machine.
+All the eps of an attack (and eps 0 with the first attack) drive in one batched rollout, one
+row group of envs per eps (per-row radii: the evaluation PGD at the largest eps, its sign steps
+scaled to each row's ball, which is the evaluation PGD at that row's eps).
+
+Writes ``<run>/attacks.json`` after every attack, so a stopped measurement resumes where it
+was; cells already there are skipped. It records the wall seconds of each attack's rollout and
+the machine.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import torch
 from tqdm.auto import tqdm
 
 from frm_recipes.cli import ArgumentParser
+from frm_recipes.factories import make_scene_env
 from frm_recipes.runs import (
     CRITIC,
     POLICY,
@@ -35,6 +41,7 @@ from frm_recipes.runs import (
     load_run,
     missing_files,
     parse_cell_name,
+    saved_config,
     write_json,
 )
 from torchrl_frm.envs import TEST_IDS
@@ -67,6 +74,32 @@ def strongest(cells: dict[str, dict], eps: float) -> dict:
     return {"attack": name, "failure_rate": failure(at_eps[name]), **at_eps[name]}
 
 
+def attack_rollout(
+    run_dir: Path,
+    probe: PolicyProbe,
+    judge: PolicyProbe | None,
+    attack: str,
+    eps_values: list[float],
+    scenario_ids: list[int],
+    config: PGDConfig,
+) -> dict[float, dict]:
+    """CAT's protocol under ``attack`` at every eps of ``eps_values`` in one batched rollout.
+
+    Row group ``k`` of the ``len(eps_values) * len(scenario_ids)`` envs drives every scene with
+    the attack at ``eps_values[k]`` (per-row radii, `torchrl_frm.metrics.attack_delta`; eps 0:
+    the clean policy). Returns the summary per eps.
+    """
+    scenes = len(scenario_ids)
+    env = make_scene_env(saved_config(run_dir), num_envs=scenes * len(eps_values))
+    radii = torch.tensor(eps_values, dtype=torch.float32).repeat_interleave(scenes)
+    policy = AttackedPolicy(probe, config, attack, judge, radii=radii)
+    evaluation = cat_evaluation(env, policy, scenario_ids * len(eps_values))
+    return {
+        eps: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
+        for k, eps in enumerate(eps_values)
+    }
+
+
 def measure_attacks(
     run_dir: Path,
     attacks: list[str],
@@ -75,11 +108,16 @@ def measure_attacks(
     config_for_eps,
     transfer_from: Path | None,
 ) -> dict:
-    """Fill ``<run>/attacks.json`` with every missing (attack, eps) cell; returns its content."""
+    """Fill ``<run>/attacks.json`` with every missing (attack, eps) cell; returns its content.
+
+    One rollout per attack covers its missing eps (and eps 0, the clean reference, with the
+    first); ``seconds`` records each rollout's wall time, ``machine`` where it ran.
+    """
     out_path = run_dir / "attacks.json"
     data = json.loads(out_path.read_text()) if out_path.exists() else {}
     data.setdefault("cells", {})
-    _, _, loss, env = load_run(run_dir)
+    data.setdefault("seconds", {})
+    _, _, loss, _ = load_run(run_dir)
     scenario_ids = data.setdefault("scenario_ids", list(TEST_IDS)[:scenes])
     if len(scenario_ids) != scenes:
         raise ValueError(f"{out_path} was measured on {len(scenario_ids)} scenes, not {scenes}")
@@ -89,20 +127,20 @@ def measure_attacks(
         source = transfer_from or transfer_source(run_dir)
         data["transfer_from"] = str(source)
         judge = PolicyProbe(load_run(source)[2])
-    todo = [("clean", 0.0)] if "clean" not in data else []
-    todo += [
-        (a, e) for a in attacks for e in eps_values if f"{e:g}" not in data["cells"].get(a, {})
-    ]
-    for attack, eps in tqdm(todo, desc=run_dir.name, unit="cell"):
+    unit = config_for_eps(max(eps_values))
+    for attack in tqdm(attacks, desc=run_dir.name, unit="attack"):
+        todo = [e for e in eps_values if f"{e:g}" not in data["cells"].get(attack, {})]
+        clean = "clean" not in data
+        if not todo and not clean:
+            continue
         torch.manual_seed(0)
-        name = "random" if attack == "clean" else attack
-        policy = AttackedPolicy(probe, config_for_eps(eps), name, judge)
         start = time.perf_counter()
-        summary = cat_evaluation(env, policy, scenario_ids).summary()
-        summary["seconds"] = time.perf_counter() - start
-        if attack == "clean":
-            data["clean"] = summary
-        else:
+        group = [0.0] * clean + todo
+        summaries = attack_rollout(run_dir, probe, judge, attack, group, scenario_ids, unit)
+        data["seconds"][attack] = data["seconds"].get(attack, 0.0) + time.perf_counter() - start
+        if clean:
+            data["clean"] = summaries.pop(0.0)
+        for eps, summary in summaries.items():
             data["cells"].setdefault(attack, {})[f"{eps:g}"] = summary
         data["strongest"] = {f"{e:g}": strongest(data["cells"], e) for e in eps_values}
         data["machine"] = f"{platform.machine()}, {torch.get_num_threads()} threads"

@@ -129,3 +129,22 @@ def test_each_adversarial_episode_replays_the_plan_made_against_its_own_normal_p
         ).states[0]
         torch.testing.assert_close(replayed[scene], expected, msg=f"scene {scene}")
     assert not torch.equal(replayed[ids[0]], replayed[ids[1]])  # plans differ between scenes
+
+
+def test_repeated_scenes_in_one_batch_drive_alike_and_select_splits_them(keeper):
+    # CAT's protocol resets every env to its own scene: two copies of the same scenes in one
+    # batch of 6 give the same episodes as 3 envs alone, and select() takes either copy.
+    ids = [400, 403, 407]
+    alone = cat_evaluation(make_driving_env("batched", 3, terminate_on_crash=True), keeper, ids)
+    twice = cat_evaluation(
+        make_driving_env("batched", 6, terminate_on_crash=True), keeper, ids + ids
+    )
+    for rows in (slice(0, 3), slice(3, 6)):
+        part = twice.select(rows)
+        assert part.normal.scenario_ids.tolist() == ids
+        assert part.summary() == alone.summary()
+        for mode in ("normal", "adversarial"):
+            mine, theirs = getattr(part, mode), getattr(alone, mode)
+            assert torch.equal(mine.crashed, theirs.crashed)
+            torch.testing.assert_close(mine.ego_poses, theirs.ego_poses)
+    assert twice.select(torch.tensor([1])).normal.scenario_ids.tolist() == [403]

@@ -46,7 +46,11 @@ def test_matches_td3loss_exactly_when_perturbation_vanishes(batch, frm):
         assert torch.equal(out_plain[key], out_frm[key]), key
     if frm.get("eps") == 1e-30:
         assert "frm_gap_actor" in out_frm.keys() and "frm_gap_qvalue" in out_frm.keys()
-        assert out_frm["frm_gap_qvalue"] == 0 and out_frm["frm_gap_actor"] == 0
+        # f + delta == f, but in a fresh tensor: MKL may round a matmul on it differently
+        # (alignment-dependent kernels, seen on AVX-512), so the gaps are 0 up to float32 ulps.
+        for side in ("qvalue", "actor"):
+            scale = out_frm[f"loss_{side}"].abs().clamp_min(1.0)
+            assert out_frm[f"frm_gap_{side}"].abs() <= 1e-6 * scale, side
     else:
         assert not any(k.startswith("frm_") for k in out_frm.keys())
 

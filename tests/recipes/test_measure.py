@@ -5,7 +5,11 @@ import json
 import pytest
 
 from frm_recipes.config import load_config
-from frm_recipes.factories import make_env, make_loss, make_networks
+from frm_recipes.factories import make_env, make_loss, make_networks, make_scene_env
+from frm_recipes.runs import load_run
+from torchrl_frm.envs.evaluation import cat_evaluation
+from torchrl_frm.metrics import AttackedPolicy, PolicyProbe
+from torchrl_frm.pgd import PGDConfig
 
 from conftest import TINY, load
 
@@ -109,21 +113,29 @@ def test_attack_suite_fills_its_cells_resumes_and_names_the_strongest(tmp_path):
         for k in (0, 1)
     ]
     attacks = load("study/measure_attacks")
-    args = [str(runs[0]), "--scenes", "4", "--eps", "0.05", "--pgd-steps", "3", "--restarts", "0"]
-    attacks.main([*args, "--attacks", "random", "critic"])
+    args = [str(runs[0]), "--scenes", "4", "--eps", "0.05", "0.1", "--pgd-steps", "3"]
+    attacks.main([*args, "--restarts", "0", "--attacks", "random", "critic"])
     first = json.loads((runs[0] / "attacks.json").read_text())
     assert first["scenario_ids"] == [400, 401, 402, 403]
     assert set(first["cells"]) == {"random", "critic"} and "transfer_from" not in first
+    assert set(first["seconds"]) == {"random", "critic"}
+    assert set(first["cells"]["critic"]) == {"0.05", "0.1"}
+    # eps 0 drove in the first attack's batch, beside its eps rows: the clean policy alone
+    cfg, _, loss, _ = load_run(runs[0])
+    clean = AttackedPolicy(PolicyProbe(loss), PGDConfig(eps=0.0), "random")
+    alone = cat_evaluation(make_scene_env(cfg, num_envs=4), clean, first["scenario_ids"])
+    assert first["clean"] == alone.summary()
     for summary in (first["clean"], first["cells"]["critic"]["0.05"]):
         for mode in ("normal", "adversarial"):
             failure = summary[f"{mode}/failure_rate"]
             assert failure == pytest.approx(1 - summary[f"{mode}/arrival_rate"])
             assert failure >= summary[f"{mode}/crash_rate"]  # a crash never arrives
-    attacks.main([*args])  # resumes: adds action and transfer, keeps the two measured cells
+    attacks.main([*args, "--restarts", "0"])  # resumes: adds action and transfer, keeps the rest
     second = json.loads((runs[0] / "attacks.json").read_text())
     assert second["cells"]["critic"] == first["cells"]["critic"]
     assert set(second["cells"]) == set(attacks.ATTACKS)
     assert second["transfer_from"].endswith("cat_seed1")  # the cat run of the next seed
+    assert second["seconds"]["critic"] == first["seconds"]["critic"]
     best = second["strongest"]["0.05"]
     rates = {
         a: (c["0.05"]["normal/failure_rate"] + c["0.05"]["adversarial/failure_rate"]) / 2

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -48,6 +48,10 @@ class EpisodeOutcomes:
         distance = x.gather(1, last.unsqueeze(-1)).squeeze(-1) - x[:, 0]
         return torch.where(steps > 1, distance / ((steps - 1).clamp(min=1) * SAMPLE_PERIOD), 0.0)
 
+    def select(self, rows: slice | torch.Tensor) -> EpisodeOutcomes:
+        """The outcomes of some episodes only (``rows``: a slice or an index of ``[S]``)."""
+        return EpisodeOutcomes(*(getattr(self, f.name)[rows] for f in fields(self)))
+
     def summary(self) -> dict[str, float]:
         """Crash rate, route completion, off-road, arrival and failure rates, mean speed.
 
@@ -71,6 +75,10 @@ class CATEvaluation:
 
     normal: EpisodeOutcomes
     adversarial: EpisodeOutcomes
+
+    def select(self, rows: slice | torch.Tensor) -> CATEvaluation:
+        """Both passes of some scenarios only (``rows`` index the scenario list)."""
+        return CATEvaluation(self.normal.select(rows), self.adversarial.select(rows))
 
     def summary(self) -> dict[str, float]:
         """``normal/<metric>`` and ``adversarial/<metric>`` of `EpisodeOutcomes.summary`."""
