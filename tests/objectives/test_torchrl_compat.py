@@ -40,6 +40,18 @@ def build(kind, frm_side="none", nets=None, **kwargs):
     return parent, frm
 
 
+def build_frm(kind, nets=None, **kwargs):
+    """The FRM loss of `build` alone (for options the parent does not take)."""
+    actor, critic = (
+        nets if nets is not None else (make_td3_nets() if kind == "td3" else make_sac_nets())
+    )
+    if kind == "td3":
+        kwargs.setdefault("action_spec", action_spec())
+    torch.manual_seed(0)
+    cls = FRMTD3Loss if kind == "td3" else FRMSACLoss
+    return cls(copy.deepcopy(actor), copy.deepcopy(critic), **kwargs)
+
+
 def outputs(loss, td, seed=0):
     torch.manual_seed(seed)
     return loss(td.clone())
@@ -190,6 +202,50 @@ def test_prioritized_replay_weights(kind):
     # TorchRL's weighted mean: (loss * w).sum() / w.sum(), here the mean of the first 8 samples
     expected = (per_sample.reshape(-1, 64).sum(0) * weights).sum() / weights.sum()
     torch.testing.assert_close(weighted_mean, expected, rtol=1e-5, atol=1e-6)
+
+
+SIDES = {  # smooth betas that make the penalty as large as the TD / actor loss on these nets
+    "critic worst": dict(frm_side="critic"),
+    "critic worst, kappa 0.5": dict(frm_side="critic", kappa=0.5),
+    "critic smooth": dict(frm_side="critic", critic_objective="smooth", critic_beta=1e3),
+    "actor worst": dict(frm_side="actor"),
+    "actor worst, kappa 0.5": dict(frm_side="actor", kappa=0.5),
+    "actor smooth": dict(frm_side="actor", actor_objective="smooth", actor_beta=1e3),
+}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("side", SIDES)
+def test_every_objective_weights_and_masks_samples_as_torchrl_does(kind, side):
+    # Every FRM term is per sample like the TD loss: prioritized-replay weights give TorchRL's
+    # weighted mean of the per-sample losses (reduction "none"), and a validity mask
+    # (("collector", "mask")) the plain mean of the samples it keeps, for the adversarial, the
+    # clean (kappa < 1) and the smooth terms alike.
+    batch = make_batch()
+    key = "loss_qvalue" if side.startswith("critic") else "loss_actor"
+    kwargs = dict(start="random", step_size=0.04, **SIDES[side])
+    keep = torch.zeros(64, dtype=torch.bool)
+    keep[:8] = True
+    per_sample = outputs(build_frm(kind, reduction="none", **kwargs), batch)[key]
+    expected = per_sample.reshape(-1, 64).sum(0)[:8].mean()
+    weighted = batch.clone()
+    weighted["priority_weight"] = keep * 8.0
+    masked = batch.clone()
+    masked["collector", "mask"] = keep
+    for inputs in (weighted, masked):
+        out = outputs(build_frm(kind, **kwargs), inputs)[key]
+        torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_sac_smooth_actor_adds_its_penalty_to_sacs_actor_loss():
+    nets = make_sac_nets()
+    parent, _ = build("sac", nets=nets)
+    smooth = dict(actor_objective="smooth", actor_beta=1e3, start="random")
+    frm = build_frm("sac", nets=nets, frm_side="actor", **smooth)
+    batch = make_batch()
+    out, ref = outputs(frm, batch), outputs(parent, batch)
+    assert out["frm_gap_actor"] > 0
+    torch.testing.assert_close(out["loss_actor"], ref["loss_actor"] + out["frm_gap_actor"])
 
 
 @pytest.mark.parametrize("kind", KINDS)
