@@ -14,6 +14,7 @@ the failure rates of both (equal in distribution, not draw for draw: the random 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import platform
 import statistics
@@ -43,17 +44,22 @@ def per_eps(cfg: dict, probe: PolicyProbe, attack: str, eps: list[float], ids: l
     return rates
 
 
-def batched(cfg: dict, probe: PolicyProbe, attack: str, eps: list[float], ids: list[int]):
-    """Every eps in one rollout (per-row radii); returns the mean failure rate per eps."""
-    env = make_scene_env(cfg, num_envs=len(ids) * len(eps))
-    radii = torch.tensor(eps).repeat_interleave(len(ids))
-    policy = AttackedPolicy(probe, PGDConfig.evaluation(max(eps)), attack, radii=radii)
-    evaluation = cat_evaluation(env, policy, ids * len(eps))
-    rates = []
-    for k in range(len(eps)):
-        summary = evaluation.select(slice(k * len(ids), (k + 1) * len(ids))).summary()
-        rates.append((summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2)
-    return rates
+def load_measure_attacks():
+    """``recipes/study/measure_attacks.py`` as a module (a script, not a package)."""
+    path = ROOT / "recipes" / "study" / "measure_attacks.py"
+    spec = importlib.util.spec_from_file_location("measure_attacks", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def batched(run: Path, probe: PolicyProbe, attack: str, eps: list[float], ids: list[int]):
+    """Every eps in one rollout (the measurement's `attack_rollout`); mean failure rate per eps."""
+    config = PGDConfig.evaluation(max(eps))
+    summaries = load_measure_attacks().attack_rollout(run, probe, None, attack, eps, ids, config)
+    return [
+        (s["normal/failure_rate"] + s["adversarial/failure_rate"]) / 2 for s in summaries.values()
+    ]
 
 
 def main() -> None:
@@ -77,7 +83,8 @@ def main() -> None:
         for name, way in (("per_eps", per_eps), ("batched", batched)):
             torch.manual_seed(0)
             start = time.perf_counter()
-            rates[name] = way(cfg, probe, args.attack, args.eps, ids)
+            source = cfg if way is per_eps else args.run
+            rates[name] = way(source, probe, args.attack, args.eps, ids)
             times[name].append(time.perf_counter() - start)
     median = {name: statistics.median(values) for name, values in times.items()}
     print(
