@@ -106,7 +106,9 @@ def test_gradient_norm_is_the_norm_of_the_step_gradient():
 
 @pytest.mark.slow
 def test_compiled_update_matches_eager():
-    base = ["loss.variant=joint", "optim.fused=false"]
+    # the critic side's double-backward graph under inductor; the actor side's PGD is traced in
+    # test_a_compiled_frm_loss_stops_recompiling_under_an_eps_warm_up (joint costs 1.7x here)
+    base = ["loss.variant=critic", "optim.fused=false"]
     compiled, out_compiled = run([*base, "compile.compile=true"])
     eager, out_eager = run(base)
     for a, b in zip(out_compiled, out_eager, strict=True):
