@@ -40,9 +40,10 @@ LATER_LOSS_KEYS = {
     "actor_beta": 1.0,
     "loss_function": "smooth_l1",
 }
-"""Loss keys added after the study's grid, with their defaults (the paper's behaviour, TorchRL's
-TD loss): a saved config without them means these values, and a config at these values hashes
-to the run name it had before they existed."""
+"""Loss keys added after the study's grid, with the values the grid ran with (the paper's
+behaviour, TorchRL's Huber TD loss; the default TD loss is l2 since): a saved config without
+them means these values, and a config at these values hashes to the run name it had before
+they existed."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 """The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")

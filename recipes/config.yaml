@@ -79,8 +79,9 @@ network:
 
 loss:
   algorithm: td3            # td3 | sac
-  variant: actor            # cat (no FRM) | actor | critic | joint (the study: actor-side FRM
-                            # drives within noise of cat; critic and joint crash, docs/results.md)
+  variant: joint            # cat (no FRM) | actor | critic | joint. Joint with the l2 TD loss below
+                            # is the robust-critic screening's closest variant (docs/results.md):
+                            # it drives like cat; with the Huber loss critic and joint crash
   eps: 0.05                 # l_inf radius of the feature perturbation (paper: 0.05)
   step_size: 0.01           # PGD alpha (paper: 0.01)
   step_ratio: null          # if set, alpha = eps / step_ratio (the paper's 0.05 / 0.01 = 5), also
@@ -98,7 +99,8 @@ loss:
                             # -Q(f, mu(f)) + actor_beta * max |mu(f + d) - mu(f)|^2
   critic_beta: 1.0
   actor_beta: 1.0
-  loss_function: smooth_l1  # the TD loss: smooth_l1 (TorchRL's default, Huber) | l2 (CAT's)
+  loss_function: l2         # the TD loss: l2 (CAT's and Fujimoto's) | smooth_l1 (TorchRL's
+                            # default Huber, the study's: profile=driver sets it)
   eps_warmup_frames: 0      # ramp eps linearly from 0 over this many frames (0: off)
   policy_noise: 0.2         # TD3 target smoothing
   noise_clip: 0.5

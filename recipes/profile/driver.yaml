@@ -5,6 +5,7 @@
 profile: driver
 loss:
   variant: cat
+  loss_function: smooth_l1  # the study's TD loss (TorchRL's default Huber), whatever the default
 env:
   timeout_terminal: true    # CAT's: without it the policy turns timid late in training (ablation)
 collector:

@@ -4,6 +4,7 @@
 # (they cross the ball's diameter), beta 1 (SA-DDPG's order of magnitude; not tuned here).
 robust: actor_smooth
 loss:
+  loss_function: smooth_l1  # the screening's (TorchRL's default Huber)
   variant: actor
   actor_objective: smooth
   actor_beta: 1.0

@@ -5,6 +5,7 @@
 # Two normalised steps of 0.055 reach the sphere; the third moves along it.
 robust: critic_l2ball_mask
 loss:
+  loss_function: smooth_l1  # the screening's (TorchRL's default Huber)
   variant: critic
   ball: l2
   eps: 0.11

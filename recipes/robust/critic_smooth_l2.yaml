@@ -4,6 +4,7 @@
 # normalised steps of 0.055 from a random start, beta 1 (the penalty and the TD loss weighed alike).
 robust: critic_smooth_l2
 loss:
+  loss_function: smooth_l1  # the screening's (TorchRL's default Huber)
   variant: critic
   critic_objective: smooth
   critic_beta: 1.0

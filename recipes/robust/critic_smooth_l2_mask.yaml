@@ -3,6 +3,7 @@
 # route left included, stay clean: the penalty cannot prune the features that set the horizon).
 robust: critic_smooth_l2_mask
 loss:
+  loss_function: smooth_l1  # the screening's (TorchRL's default Huber)
   variant: critic
   critic_objective: smooth
   critic_beta: 1.0

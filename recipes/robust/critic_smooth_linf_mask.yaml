@@ -5,6 +5,7 @@
 # diameter (0.06) in 3 steps from a random start.
 robust: critic_smooth_linf_mask
 loss:
+  loss_function: smooth_l1  # the screening's (TorchRL's default Huber)
   variant: critic
   critic_objective: smooth
   critic_beta: 1.0

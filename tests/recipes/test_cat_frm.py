@@ -96,10 +96,22 @@ def test_the_study_cells_compose_the_config_they_trained_with():
     assert loss == saved["config"]["loss"]
 
 
-def test_the_default_run_is_actor_side_frm_on_cats_time_out_rule():
+def test_the_default_run_is_joint_frm_with_the_l2_td_loss_on_cats_time_out_rule():
     cfg = load_config([])
-    assert cfg["loss"]["variant"] == "actor" and cfg["env"]["timeout_terminal"] is True
+    assert cfg["loss"]["variant"] == "joint" and cfg["loss"]["loss_function"] == "l2"
+    assert cfg["env"]["timeout_terminal"] is True
     assert cfg["collector"]["total_frames"] == 200_000 and cfg["eval"]["final_window"] == 3
+    assert load_config(["robust=joint_l2loss"])["loss"] == cfg["loss"]
+
+
+@pytest.mark.parametrize("profile", [[], ["profile=driver"]])
+def test_the_screened_presets_keep_the_td_loss_they_trained_with(profile):
+    # the study and the screening ran with TorchRL's Huber loss: neither follows the default's l2
+    assert load_config(["profile=driver"])["loss"]["loss_function"] == "smooth_l1"
+    for name in robust_presets():
+        cfg = load_config([*profile, f"robust={name}"])
+        expected = "l2" if name.endswith("l2loss") else "smooth_l1"
+        assert cfg["loss"]["loss_function"] == expected, name
 
 
 def test_defaults_are_cat_td3_hyperparameters():
