@@ -14,6 +14,7 @@ the failure rates of both (equal in distribution, not draw for draw: the random 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import platform
@@ -44,8 +45,9 @@ def per_eps(cfg: dict, probe: PolicyProbe, attack: str, eps: list[float], ids: l
     return rates
 
 
+@functools.cache
 def load_measure_attacks():
-    """``recipes/study/measure_attacks.py`` as a module (a script, not a package)."""
+    """``recipes/study/measure_attacks.py`` as a module, loaded once (no round times it)."""
     path = ROOT / "recipes" / "study" / "measure_attacks.py"
     spec = importlib.util.spec_from_file_location("measure_attacks", path)
     module = importlib.util.module_from_spec(spec)
@@ -77,6 +79,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     cfg, _, loss, _ = load_run(args.run)
     probe, ids = PolicyProbe(loss), list(TEST_IDS)[: args.scenes]
+    load_measure_attacks()
     times = {"per_eps": [], "batched": []}
     rates = {}
     for _ in range(args.rounds):
