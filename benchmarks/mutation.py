@@ -194,27 +194,42 @@ def measure(
                 )
         if keep_dir is not None:
             shutil.copytree(tree / "mutants", keep_dir / label.replace(" ", "_"))
-    killed = sum(code in KILLED for code in codes.values())
-    equivalent = sum(name in known for name in codes)
-    survived = sum(code in SURVIVED and name not in known for name, code in codes.items())
-    other = len(codes) - killed - equivalent - survived  # timeouts, no tests, not checked
-    counted = len(codes) - equivalent
-    score = killed / counted if counted else float("nan")
+    counts = tally(codes, known)
     summary = {
         "files": list(row.files),
         "tests": list(row.tests),
-        "mutants": len(codes),
-        "killed": killed,
-        "survived": survived,
-        "equivalent": equivalent,
-        "other": other,
-        "score": round(score, 4),
+        **counts,
         "target": row.target,
-        "met": bool(score >= row.target),
+        "met": bool(counts["score"] >= row.target),
         "seconds": round(seconds, 1),
-        "survivors": sorted(n for n, c in codes.items() if c in SURVIVED and n not in known),
     }
     return summary, survivors
+
+
+def tally(codes: dict[str, int | None], known: dict[str, str]) -> dict:
+    """A row's counts from ``{mutant: pytest exit code}`` and the named equivalents.
+
+    Score = killed / (all - equivalent). A mutant named equivalent that a test kills is not
+    equivalent: it counts as killed and is listed (and warned of) so the file gets fixed.
+    """
+    killed = sum(code in KILLED for code in codes.values())
+    contradicted = sorted(n for n, c in codes.items() if n in known and c in KILLED)
+    for name in contradicted:
+        print(f"warning: {name} is listed as equivalent but a test kills it", file=sys.stderr)
+    equivalent = sum(name in known and code not in KILLED for name, code in codes.items())
+    survivors = sorted(n for n, c in codes.items() if c in SURVIVED and n not in known)
+    counted = len(codes) - equivalent
+    score = killed / counted if counted else float("nan")
+    return {
+        "mutants": len(codes),
+        "killed": killed,
+        "survived": len(survivors),
+        "equivalent": equivalent,
+        "other": len(codes) - killed - equivalent - len(survivors),  # timeouts, no tests
+        "score": round(score, 4),
+        "survivors": survivors,
+        "killed_but_listed_equivalent": contradicted,
+    }
 
 
 def table(rows: dict[str, dict]) -> list[str]:

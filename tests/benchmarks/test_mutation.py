@@ -82,3 +82,22 @@ def test_equivalents_need_a_reason(mutation, tmp_path, monkeypatch):
     listed.write_text('[[equivalent]]\nmutant = "a.x_f__mutmut_1"\n')
     with pytest.raises(KeyError):
         mutation.equivalents()
+
+
+def test_the_tally_excludes_only_surviving_equivalents(mutation, capsys):
+    # exit codes: 1 killed, 0 survived, None not run; "m.eq" survives and is equivalent,
+    # "m.wrong" is listed as equivalent but killed: it counts as killed and is reported.
+    codes = {"m.a": 1, "m.b": 1, "m.c": 0, "m.eq": 0, "m.wrong": 1, "m.none": None}
+    known = {"m.eq": "dead branch", "m.wrong": "mistaken"}
+    counts = mutation.tally(codes, known)
+    assert {k: counts[k] for k in ("mutants", "killed", "survived", "equivalent", "other")} == {
+        "mutants": 6,
+        "killed": 3,
+        "survived": 1,
+        "equivalent": 1,
+        "other": 1,
+    }
+    assert counts["score"] == round(3 / 5, 4)
+    assert counts["survivors"] == ["m.c"]
+    assert counts["killed_but_listed_equivalent"] == ["m.wrong"]
+    assert "m.wrong is listed as equivalent but a test kills it" in capsys.readouterr().err

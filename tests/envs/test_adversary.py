@@ -5,12 +5,20 @@ from highway_env import utils
 
 from torchrl_frm.envs.adversary import (
     FRAMES_PER_SAMPLE,
+    LANE_CHANGE_DURATION,
+    MAX_SAMPLES,
+    MAX_SPEED,
     PLAN_HORIZON,
+    SAMPLE_PERIOD,
+    SIM_DT,
     CATAdversary,
     EgoMemory,
+    Maneuver,
     adversarial_probability,
     maneuver_library,
+    opponent_candidates,
     reference_trajectory,
+    rollout_maneuvers,
     score_candidates,
     select_candidate,
 )
@@ -233,3 +241,181 @@ def test_adversarial_schedule():
         adversarial_probability(1, 0)
     with pytest.raises(ValueError):
         adversarial_probability(1, 10, cap=1.5)
+
+
+# ------------------------------------------------------------------ closed forms of the library
+
+
+def test_rollout_integrates_one_acceleration_phase_exactly():
+    # Speed ramps by a over [ts, ts + d); position is its exact integral:
+    # x = x0 + v0 t + a/2 clip(t - ts, 0, d)^2 + a d max(t - ts - d, 0).
+    start = torch.tensor([[10.0, 4.0, 0.0, 20.0]], dtype=torch.float64)
+    a, ts, d = -2.0, 1.0, 3.0
+    params = torch.tensor([[0.0, 0.0, a, ts, d]], dtype=torch.float64)
+    states, lateral, speed = rollout_maneuvers(start, params, horizon=6.0)
+    t = torch.arange(61, dtype=torch.float64) * SIM_DT
+    ramp = (t - ts).clamp(0, d)
+    torch.testing.assert_close(speed[0, 0], 20.0 + a * ramp)
+    x = 10.0 + 20.0 * t + a / 2 * ramp**2 + a * d * (t - ts - d).clamp(min=0)
+    torch.testing.assert_close(states[0, 0, :, 0], x)
+    torch.testing.assert_close(states[0, 0, :, 1], torch.full_like(t, 4.0))  # lane kept
+    assert torch.equal(states[0, 0, :, 2], torch.zeros_like(t)) and not lateral.any()
+
+
+def test_rollout_lane_change_is_a_quintic_with_its_heading():
+    start = torch.tensor([[0.0, 4.0, 0.0, 10.0]], dtype=torch.float64)
+    params = torch.tensor([[-1.0, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    states, lateral, _ = rollout_maneuvers(start, params, horizon=5.0)
+    t = torch.arange(51, dtype=torch.float64) * SIM_DT
+    u = ((t - 1.0) / LANE_CHANGE_DURATION).clamp(0, 1)
+    y = 4.0 - LANE_WIDTH * (10 * u**3 - 15 * u**4 + 6 * u**5)
+    torch.testing.assert_close(states[0, 0, :, 1], y)
+    rate = -LANE_WIDTH * 30 * u**2 * (1 - u) ** 2 / LANE_CHANGE_DURATION
+    torch.testing.assert_close(states[0, 0, :, 2], torch.atan(rate / 10.0))
+    accel = -LANE_WIDTH * 60 * u * (1 - u) * (1 - 2 * u) / LANE_CHANGE_DURATION**2
+    torch.testing.assert_close(lateral[0], accel)  # [J, T + 1] for [J, 5] manoeuvres
+    assert states[0, 0, 20, 2] < 0  # heading towards lane 0 (y decreasing) mid-change
+
+
+def test_rollout_speed_stays_between_zero_and_the_cap():
+    start = torch.tensor([[0.0, 0.0, 0.0, 2.0], [0.0, 0.0, 0.0, MAX_SPEED - 1]])
+    params = torch.tensor([[[0.0, 0.0, -6.0, 0.0, 2.0]], [[0.0, 0.0, 1.5, 0.0, 4.0]]])
+    states, _, speed = rollout_maneuvers(start, params, horizon=5.0)
+    assert speed[0, 0, -1] == 0.0 and speed[1, 0, -1] == MAX_SPEED
+    assert (speed >= 0).all() and (speed <= MAX_SPEED).all()
+    assert (torch.diff(states[..., 0], dim=-1) >= 0).all()  # a stopped car does not reverse
+    assert states[0, 0, -1, 0] == pytest.approx(2.0 * (1 / 3) / 2, abs=0.05)
+
+
+def test_the_prior_is_a_softmax_of_minus_the_comfort_cost():
+    # Lane keeping: cost = mean squared longitudinal acceleration over the horizon's frames.
+    library = [Maneuver(0, 0.0, 0.0, 0.0, 0.0), Maneuver(0, 0.0, 1.5, 0.0, 4.0)]
+    library.append(Maneuver(0, 0.0, -6.0, 1.0, 2.0))
+    start = torch.tensor([[0.0, 4.0, 0.0, 20.0]], dtype=torch.float64)
+    horizon, temperature = 10.0, 3.0
+    cands = opponent_candidates(start, torch.tensor([3]), horizon, library, temperature)
+    frames = round(horizon / SIM_DT)
+    cost = torch.tensor([0.0, 1.5**2 * 40 / frames, 6.0**2 * 20 / frames], dtype=torch.float64)
+    expected = torch.softmax(-cost / temperature, 0)
+    torch.testing.assert_close(cands.prior[0], expected)
+    assert cands.feasible.all()
+
+
+def test_lane_changes_off_the_road_are_infeasible():
+    # Lane 0 of 2 may only move right (+1); lane 1 of 2 only left; lane 1 of 3 both ways.
+    library = [Maneuver(shift, 0.0, 0.0, 0.0, 0.0) for shift in (-1, 0, 1)]
+    start = torch.tensor([[0.0, 0.0, 0.0, 20.0], [0.0, 4.0, 0.0, 20.0], [0.0, 4.0, 0.0, 20.0]])
+    cands = opponent_candidates(start, torch.tensor([2, 2, 3]), 5.0, library)
+    expected = [[False, True, True], [True, True, False], [True, True, True]]
+    assert cands.feasible.tolist() == expected
+    assert (cands.prior[~cands.feasible] == 0).all()
+    torch.testing.assert_close(cands.prior.sum(-1), torch.ones(3))
+
+
+def test_the_reference_trajectory_keeps_lane_and_speed_up_to_the_time_budget(bank):
+    batch = bank.batch([3, 77], dtype=torch.float64)
+    poses, valid = reference_trajectory(batch, num_samples=40)
+    t = torch.arange(1, 41, dtype=torch.float64) * SAMPLE_PERIOD
+    for b in range(2):
+        x0, y0, _, v0 = batch.ego[b].tolist()
+        torch.testing.assert_close(poses[b, :, 0], x0 + v0 * t)
+        assert (poses[b, :, 1] == y0).all() and (poses[b, :, 2] == 0).all()
+        assert valid[b].tolist() == (t <= batch.time_budget[b] + 1e-6).tolist()
+    assert valid.any(-1).all() and not valid.all()
+
+
+def test_a_plan_reports_the_chosen_candidates_score(bank):
+    batch = bank.batch(range(400, 460), dtype=torch.float64)
+    ego, valid = reference_trajectory(batch)
+    ego[::2, :, 0] += 2000.0  # out of reach: those scenes fall back to the closest approach
+    adversary = CATAdversary()
+    cands = adversary.candidates(batch)
+    scores = score_candidates(
+        cands.samples(), cands.prior, cands.feasible, ego[:, None], valid[:, None]
+    )
+    plan = adversary.generate(batch, ego[:, None], valid[:, None])
+    index, collides = select_candidate(scores)
+    assert torch.equal(plan.choice, index) and torch.equal(plan.collides, collides)
+    expected = scores.score[torch.arange(60), index].clamp(min=0)
+    torch.testing.assert_close(plan.score, expected, rtol=0, atol=0)
+    assert (plan.score[collides] > 0).all() and (plan.score[~collides] == 0).all()
+    assert (~collides).any() and collides.any()
+
+
+def test_a_lower_temperature_sharpens_the_prior(bank):
+    batch = bank.batch([5], dtype=torch.float64)
+    warm, cold = CATAdversary(temperature=4.0), CATAdversary(temperature=1.0)
+    assert warm.temperature == 4.0
+    p_warm, p_cold = warm.candidates(batch).prior[0], cold.candidates(batch).prior[0]
+    assert p_cold.max() > p_warm.max()
+    feasible = p_warm > 0
+    ratio = (p_cold[feasible] / p_cold[feasible].max()).log()
+    torch.testing.assert_close(ratio, 4.0 * (p_warm[feasible] / p_warm[feasible].max()).log())
+
+
+def test_the_default_horizon_covers_every_stored_sample(bank):
+    cands = CATAdversary().candidates(bank.batch([0]))
+    assert cands.states.shape[2] == round(PLAN_HORIZON / SIM_DT) + 1
+    assert cands.samples().shape[2] >= MAX_SAMPLES
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(library=[]), r"^the manoeuvre library is empty$"),
+        (dict(temperature=0.0), r"^temperature must be > 0, got 0.0$"),
+    ],
+)
+def test_adversary_settings_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CATAdversary(**kwargs)
+
+
+# ------------------------------------------------------------------ the memory
+
+
+def test_memory_state_dict_round_trip_and_clear():
+    memory = EgoMemory(num_scenarios=2, capacity=3, num_samples=4)
+    generator = torch.Generator().manual_seed(0)
+    memory.push(
+        torch.tensor([1, 1, 0]),
+        torch.rand(3, 4, 3, generator=generator),
+        torch.ones(3, 4, dtype=torch.bool),
+    )
+    copy = EgoMemory(num_scenarios=2, capacity=3, num_samples=4)
+    copy.load_state_dict(memory.state_dict())
+    for name in ("poses", "valid", "next_slot"):
+        assert torch.equal(getattr(copy, name), getattr(memory, name)), name
+    assert copy.next_slot.tolist() == [1, 2]
+    memory.clear()
+    assert not memory.valid.any() and memory.next_slot.tolist() == [0, 0]
+    assert copy.valid.any()  # the copy owns its storage
+    with pytest.raises(ValueError, match=r"^memory poses has shape \(2, 3, 4, 3\), expected"):
+        EgoMemory(num_scenarios=3, capacity=3, num_samples=4).load_state_dict(copy.state_dict())
+
+
+def test_memory_sizes_are_checked():
+    for kwargs in (dict(num_scenarios=0), dict(capacity=0), dict(num_samples=0)):
+        with pytest.raises(ValueError, match=r"must all be >= 1"):
+            EgoMemory(**{"num_scenarios": 2, **kwargs})
+
+
+def test_a_longer_trajectory_is_cut_and_a_shorter_one_padded_invalid():
+    memory = EgoMemory(num_scenarios=1, capacity=2, num_samples=4)
+    memory.push(torch.tensor([0]), torch.ones(1, 6, 3), torch.ones(1, 6, dtype=torch.bool))
+    memory.push(torch.tensor([0]), torch.full((1, 2, 3), 2.0), torch.ones(1, 2, dtype=torch.bool))
+    assert memory.valid[0].tolist() == [[True] * 4, [True, True, False, False]]
+    assert memory.poses[0, 1, 2:].eq(0).all()
+    memory.push(torch.tensor([0]), torch.full((1, 2, 3), 3.0), torch.ones(1, 2, dtype=torch.bool))
+    assert memory.valid[0, 0].tolist() == [True, True, False, False]  # slot 0 fully rewritten
+    assert memory.poses[0, 0, :, 0].tolist() == [3.0, 3.0, 0.0, 0.0]
+
+
+def test_schedule_errors_name_the_bad_value():
+    with pytest.raises(ValueError, match=r"^total_steps must be > 0, got 0$"):
+        adversarial_probability(1, 0)
+    for args in ((-1, 10), (1, 10, -0.5), (1, 10, 1.8, -0.1)):
+        with pytest.raises(ValueError, match=r"need step >= 0, slope >= 0, 0 <= cap <= 1"):
+            adversarial_probability(*args)
+    assert adversarial_probability(0, 10, cap=0.0) == 0.0
+    assert adversarial_probability(10, 10, slope=1.0, cap=1.0) == 1.0

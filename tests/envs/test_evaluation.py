@@ -2,7 +2,12 @@ import pytest
 import torch
 from torchrl.collectors import Collector
 
-from torchrl_frm.envs.evaluation import cat_evaluation, run_episodes
+from torchrl_frm.envs.evaluation import (
+    CATEvaluation,
+    EpisodeOutcomes,
+    cat_evaluation,
+    run_episodes,
+)
 from torchrl_frm.envs.factory import make_driving_env
 from torchrl_frm.envs.scripted import IDMLaneKeeper
 
@@ -148,3 +153,80 @@ def test_repeated_scenes_in_one_batch_drive_alike_and_select_splits_them(keeper)
             assert torch.equal(mine.crashed, theirs.crashed)
             torch.testing.assert_close(mine.ego_poses, theirs.ego_poses)
     assert twice.select(torch.tensor([1])).normal.scenario_ids.tolist() == [403]
+
+
+def outcomes(x, valid, **flags):
+    """Synthetic outcomes of len(x) episodes; ``x`` [S, K] ego positions along the road."""
+    x = torch.as_tensor(x, dtype=torch.float32)
+    poses = torch.zeros(*x.shape, 3)
+    poses[..., 0] = x
+    n = len(x)
+    default = torch.zeros(n, dtype=torch.bool)
+    return EpisodeOutcomes(
+        scenario_ids=torch.arange(n),
+        crashed=flags.get("crashed", default),
+        route_completion=flags.get("route_completion", torch.zeros(n)),
+        out_of_road=flags.get("out_of_road", default),
+        arrived=flags.get("arrived", default),
+        ego_poses=poses[:, None],
+        ego_valid=torch.as_tensor(valid)[:, None],
+    )
+
+
+def test_mean_speed_is_distance_over_the_time_between_first_and_last_pose():
+    # 3 valid samples 0.5 s apart covering 10 m: 10 m/s; one sample or none: 0.
+    valid = torch.tensor([[1, 1, 1, 0], [1, 0, 0, 0], [0, 0, 0, 0], [1, 1, 1, 1]], dtype=torch.bool)
+    x = [[0.0, 5.0, 10.0, 99.0], [3.0, 0.0, 0.0, 0.0], [0.0] * 4, [2.0, 4.0, 6.0, 17.0]]
+    speed = outcomes(x, valid).mean_speed()
+    torch.testing.assert_close(speed, torch.tensor([10.0, 0.0, 0.0, 15.0 / 1.5]))
+
+
+def test_summary_is_each_outcomes_episode_mean_and_failure_is_not_arriving():
+    valid = torch.ones(4, 2, dtype=torch.bool)
+    result = outcomes(
+        [[0.0, 1.0]] * 4,
+        valid,
+        crashed=torch.tensor([True, False, False, False]),
+        out_of_road=torch.tensor([False, True, False, False]),
+        arrived=torch.tensor([False, False, True, True]),
+        route_completion=torch.tensor([0.5, 0.25, 1.0, 1.0]),
+    )
+    assert result.summary() == {
+        "crash_rate": 0.25,
+        "route_completion": 0.6875,
+        "out_of_road_rate": 0.25,
+        "arrival_rate": 0.5,
+        "failure_rate": 0.5,
+        "mean_speed": 2.0,
+    }
+    both = CATEvaluation(result, result.select(slice(0, 1))).summary()
+    assert both["normal/arrival_rate"] == 0.5 and both["adversarial/arrival_rate"] == 0.0
+    assert both["adversarial/crash_rate"] == 1.0 and len(both) == 12
+    assert result.select(torch.tensor([3, 1])).scenario_ids.tolist() == [3, 1]
+
+
+def test_no_scenarios_is_an_error(keeper):
+    with pytest.raises(ValueError, match="^scenario_ids is empty$"):
+        run_episodes(make_driving_env("batched", 2), keeper, [], adversarial=False)
+
+
+def test_chunked_episodes_equal_the_scenes_run_one_at_a_time(keeper):
+    # 3 scenes on 2 envs (the last chunk padded) against one env taking them one by one: every
+    # outcome, pose and valid sample matches, in scenario order; an episode's outcome freezes
+    # when it ends, and the poses after it stay zero and invalid.
+    ids = [400, 407, 403]
+    wide = make_driving_env("batched", 2, terminate_on_crash=True)
+    one = make_driving_env("batched", 1, terminate_on_crash=True)
+    for adversarial in (False, True):
+        batched = run_episodes(wide, keeper, ids, adversarial=adversarial)
+        alone = run_episodes(one, keeper, ids, adversarial=adversarial)
+        assert batched.scenario_ids.tolist() == ids
+        for field in ("crashed", "route_completion", "out_of_road", "arrived", "ego_valid"):
+            assert torch.equal(getattr(batched, field), getattr(alone, field)), field
+        torch.testing.assert_close(batched.ego_poses, alone.ego_poses)
+        steps = batched.ego_valid[:, 0].sum(-1)
+        assert (steps > 1).all() and len(set(steps.tolist())) > 1
+        for row, n in enumerate(steps.tolist()):
+            assert batched.ego_valid[row, 0, :n].all()
+            assert batched.ego_poses[row, 0, n:].eq(0).all()
+    assert batched.crashed.any() and batched.arrived.any()

@@ -167,7 +167,8 @@ def rollout_maneuvers(
         horizon: seconds to roll out.
 
     Returns:
-        ``(states [B, J, T + 1, 4], lateral_accel [B or 1, J, T + 1], speed [B, J, T + 1])``.
+        ``(states [B, J, T + 1, 4], lateral_accel, speed [B, J, T + 1])``; ``lateral_accel`` is
+        ``[J, T + 1]`` for ``[J, 5]`` params and ``[B, J, T + 1]`` for ``[B, J, 5]``.
     """
     dtype, device = start.dtype, start.device
     steps = math.ceil(horizon / SIM_DT - 1e-9)

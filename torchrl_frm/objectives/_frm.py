@@ -123,12 +123,12 @@ class FRMMixin:
         kappa: float,
         encoder: TensorDictModule | None,
         feature_key: NestedKey | None,
-        norm: Norm = "linf",
-        feature_mask: Tensor | None = None,
-        critic_objective: Objective = "worst",
-        actor_objective: Objective = "worst",
-        critic_beta: float = 1.0,
-        actor_beta: float = 1.0,
+        norm: Norm,
+        feature_mask: Tensor | None,
+        critic_objective: Objective,
+        actor_objective: Objective,
+        critic_beta: float,
+        actor_beta: float,
     ) -> None:
         if frm_side not in _SIDES:
             raise ValueError(f"frm_side must be one of {_SIDES}, got {frm_side!r}.")
