@@ -19,9 +19,8 @@ def commands(page: Path) -> list[str]:
 def test_getting_started_shows_the_readmes_two_commands():
     readme = commands(ROOT / "README.md")
     assert len(readme) == 2 and commands(ROOT / "docs" / "getting-started.md") == readme
-    assert readme[0].endswith("python recipes/cat_frm.py") and readme[1].endswith(
-        "python -m pytest -q"
-    )
+    assert readme[0].endswith("python recipes/cat_frm.py")
+    assert readme[1].endswith("&& OMP_NUM_THREADS=1 python -m pytest -q -n 2")
 
 
 def test_the_nav_lists_every_page_and_only_existing_ones():
@@ -38,8 +37,8 @@ def test_every_ci_step_is_in_ci_run():
         "ruff check .",
         "mkdocs build --strict",
         "cffconvert --validate -i CITATION.cff",
-        "python -m pytest -q\n",
-        "python -m pytest -q -m slow",
+        "\nOMP_NUM_THREADS=1 python -m pytest -q -n 2\n",  # the README's test command
+        "\nOMP_NUM_THREADS=1 python -m pytest -q -m slow -n 2\n",
     ):
         assert step in script, step
     assert re.search(r'pip install -q -c constraints.txt -e "\.\[test,recipes,docs\]"', script)

@@ -16,6 +16,7 @@ from torchrl_frm.envs.adversary import (
     Maneuver,
     adversarial_probability,
     maneuver_library,
+    maneuver_parameters,
     opponent_candidates,
     reference_trajectory,
     rollout_maneuvers,
@@ -263,42 +264,60 @@ def test_rollout_integrates_one_acceleration_phase_exactly():
 
 
 def test_rollout_lane_change_is_a_quintic_with_its_heading():
-    start = torch.tensor([[0.0, 4.0, 0.0, 10.0]], dtype=torch.float64)
+    # At 10 m/s and at a crawl (0.5 m/s: the heading still divides by the speed, floored at 0.1)
+    start = torch.tensor([[0.0, 4.0, 0.0, 10.0], [0.0, 4.0, 0.0, 0.5]], dtype=torch.float64)
     params = torch.tensor([[-1.0, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     states, lateral, _ = rollout_maneuvers(start, params, horizon=5.0)
     t = torch.arange(51, dtype=torch.float64) * SIM_DT
     u = ((t - 1.0) / LANE_CHANGE_DURATION).clamp(0, 1)
     y = 4.0 - LANE_WIDTH * (10 * u**3 - 15 * u**4 + 6 * u**5)
-    torch.testing.assert_close(states[0, 0, :, 1], y)
     rate = -LANE_WIDTH * 30 * u**2 * (1 - u) ** 2 / LANE_CHANGE_DURATION
-    torch.testing.assert_close(states[0, 0, :, 2], torch.atan(rate / 10.0))
+    for row, speed in enumerate((10.0, 0.5)):
+        torch.testing.assert_close(states[row, 0, :, 1], y)
+        torch.testing.assert_close(states[row, 0, :, 2], torch.atan(rate / speed))
     accel = -LANE_WIDTH * 60 * u * (1 - u) * (1 - 2 * u) / LANE_CHANGE_DURATION**2
     torch.testing.assert_close(lateral[0], accel)  # [J, T + 1] for [J, 5] manoeuvres
     assert states[0, 0, 20, 2] < 0  # heading towards lane 0 (y decreasing) mid-change
 
 
 def test_rollout_speed_stays_between_zero_and_the_cap():
+    # Per-row manoeuvres [B, J, 5]: row 0 brakes to a stop, row 1 runs into the speed cap.
     start = torch.tensor([[0.0, 0.0, 0.0, 2.0], [0.0, 0.0, 0.0, MAX_SPEED - 1]])
-    params = torch.tensor([[[0.0, 0.0, -6.0, 0.0, 2.0]], [[0.0, 0.0, 1.5, 0.0, 4.0]]])
+    keep = [0.0, 0.0, 0.0, 0.0, 0.0]
+    params = torch.tensor(
+        [[[0.0, 0.0, -6.0, 0.0, 2.0], keep, keep], [[0.0, 0.0, 1.5, 0.0, 4.0], keep, keep]]
+    )
     states, _, speed = rollout_maneuvers(start, params, horizon=5.0)
+    assert speed.shape == (2, 3, 51)
     assert speed[0, 0, -1] == 0.0 and speed[1, 0, -1] == MAX_SPEED
+    assert (speed[0, 1:] == 2.0).all() and (speed[1, 1:] == MAX_SPEED - 1).all()
     assert (speed >= 0).all() and (speed <= MAX_SPEED).all()
     assert (torch.diff(states[..., 0], dim=-1) >= 0).all()  # a stopped car does not reverse
     assert states[0, 0, -1, 0] == pytest.approx(2.0 * (1 / 3) / 2, abs=0.05)
 
 
 def test_the_prior_is_a_softmax_of_minus_the_comfort_cost():
-    # Lane keeping: cost = mean squared longitudinal acceleration over the horizon's frames.
+    # cost = mean squared longitudinal acceleration over the horizon's frames, plus the mean
+    # squared lateral acceleration of the quintic lane change (over its T + 1 samples).
     library = [Maneuver(0, 0.0, 0.0, 0.0, 0.0), Maneuver(0, 0.0, 1.5, 0.0, 4.0)]
-    library.append(Maneuver(0, 0.0, -6.0, 1.0, 2.0))
+    library += [Maneuver(0, 0.0, -6.0, 1.0, 2.0), Maneuver(1, 2.0, 0.0, 0.0, 0.0)]
     start = torch.tensor([[0.0, 4.0, 0.0, 20.0]], dtype=torch.float64)
     horizon, temperature = 10.0, 3.0
     cands = opponent_candidates(start, torch.tensor([3]), horizon, library, temperature)
     frames = round(horizon / SIM_DT)
-    cost = torch.tensor([0.0, 1.5**2 * 40 / frames, 6.0**2 * 20 / frames], dtype=torch.float64)
+    t = torch.arange(frames + 1, dtype=torch.float64) * SIM_DT
+    u = ((t - 2.0) / LANE_CHANGE_DURATION).clamp(0, 1)
+    lateral = LANE_WIDTH * 60 * u * (1 - u) * (1 - 2 * u) / LANE_CHANGE_DURATION**2
+    cost = torch.tensor(
+        [0.0, 1.5**2 * 40 / frames, 6.0**2 * 20 / frames, lateral.pow(2).mean().item()],
+        dtype=torch.float64,
+    )
+    assert cost[3] > 0.1
     expected = torch.softmax(-cost / temperature, 0)
     torch.testing.assert_close(cands.prior[0], expected)
     assert cands.feasible.all()
+    default = opponent_candidates(start, torch.tensor([3]), horizon, library)
+    torch.testing.assert_close(default.prior[0], torch.softmax(-cost / 2.0, 0))
 
 
 def test_lane_changes_off_the_road_are_infeasible():
@@ -359,6 +378,17 @@ def test_the_default_horizon_covers_every_stored_sample(bank):
     assert cands.samples().shape[2] >= MAX_SAMPLES
 
 
+def test_adversary_defaults_and_a_one_manoeuvre_library():
+    assert CATAdversary().temperature == 2.0 and len(CATAdversary().library) == 66
+    brake = Maneuver(0, 0.0, -6.0, 1.0, 2.0)
+    batch = ScenarioBank().batch([3])
+    ego, valid = reference_trajectory(batch)
+    plan = CATAdversary(library=[brake]).generate(batch, ego[:, None], valid[:, None])
+    assert plan.choice.tolist() == [0]
+    params = maneuver_parameters([brake], torch.float64)
+    assert params.dtype == torch.float64 and params.tolist() == [[0.0, 0.0, -6.0, 1.0, 2.0]]
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -396,8 +426,12 @@ def test_memory_state_dict_round_trip_and_clear():
 
 def test_memory_sizes_are_checked():
     for kwargs in (dict(num_scenarios=0), dict(capacity=0), dict(num_samples=0)):
-        with pytest.raises(ValueError, match=r"must all be >= 1"):
+        with pytest.raises(
+            ValueError, match=r"^num_scenarios, capacity and num_samples must all be >= 1$"
+        ):
             EgoMemory(**{"num_scenarios": 2, **kwargs})
+    smallest = EgoMemory(num_scenarios=1, capacity=1, num_samples=1)
+    assert smallest.poses.shape == (1, 1, 1, 3)
 
 
 def test_a_longer_trajectory_is_cut_and_a_shorter_one_padded_invalid():
@@ -418,4 +452,7 @@ def test_schedule_errors_name_the_bad_value():
         with pytest.raises(ValueError, match=r"need step >= 0, slope >= 0, 0 <= cap <= 1"):
             adversarial_probability(*args)
     assert adversarial_probability(0, 10, cap=0.0) == 0.0
+    assert adversarial_probability(5, 10, slope=0.0) == 0.0  # a zero slope: never adversarial
+    assert adversarial_probability(5, 10, slope=0.5) == pytest.approx(0.25)
+    assert adversarial_probability(1, 1) == 0.9  # one step in all is a valid schedule
     assert adversarial_probability(10, 10, slope=1.0, cap=1.0) == 1.0

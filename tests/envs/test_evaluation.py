@@ -230,3 +230,13 @@ def test_chunked_episodes_equal_the_scenes_run_one_at_a_time(keeper):
             assert batched.ego_valid[row, 0, :n].all()
             assert batched.ego_poses[row, 0, n:].eq(0).all()
     assert batched.crashed.any() and batched.arrived.any()
+
+
+def test_a_progress_bar_names_the_pass_only_when_asked(keeper, capsys):
+    env = make_driving_env("batched", 1, terminate_on_crash=True)
+    run_episodes(env, keeper, [400], adversarial=True, progress=True)
+    assert "adversarial" in capsys.readouterr().err
+    run_episodes(env, keeper, [400], adversarial=False, progress=True)
+    assert "normal" in capsys.readouterr().err
+    run_episodes(env, keeper, [400], adversarial=False)
+    assert capsys.readouterr().err == ""

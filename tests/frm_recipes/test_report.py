@@ -523,3 +523,162 @@ def test_shortfall_sums_the_relative_misses_of_the_means():
     missed = [("x", 0.5), ("x", 0.0), ("x", 0.06), ("x", -0.04), ("x", 1.0)]
     assert claims.shortfall(missed) == pytest.approx(0.5 + 0.5 + 1.0)
     assert claims.shortfall([("x", float("nan"))] + met[1:]) == 1.0
+
+
+# ------------------------------------------------------------------ statistics and verdicts
+
+
+def test_mean_std_enough_and_verdict_above_on_their_edges():
+    assert statistics.mean_std([]) == "-"
+    assert statistics.mean_std([0.5]) == "0.500 (1 seed)"
+    assert statistics.mean_std([1.0, 2.0, 3.0]) == "2.000 +- 1.000"  # sample std (ddof 1)
+    assert statistics.enough({"a": [1.0, 2.0], "b": [3.0, 4.0, 5.0]})
+    assert not statistics.enough({"a": [1.0, 2.0], "b": [3.0]})
+    assert statistics.verdict_above(0.1, 0.2, 0.0) == "held"
+    assert statistics.verdict_above(-0.2, -0.1, 0.0) == "not held"
+    for low, high in ((-0.1, 0.1), (0.0, 0.1), (-0.1, 0.0)):  # touching counts as undecided
+        assert statistics.verdict_above(low, high, 0.0) == "inconclusive"
+
+
+def test_the_bootstrap_resamples_each_variants_seeds_and_is_seeded():
+    samples = {"a": [1.0, 2.0, 3.0], "b": [10.0, 10.0]}
+    draws = statistics.bootstrap(samples, lambda m: m["b"] - m["a"], np.random.default_rng(0))
+    assert draws.shape == (statistics.RESAMPLES,)
+    # b is constant, a's resampled mean ranges over {1, 4/3, ..., 3}: b - a in [7, 9]
+    assert draws.min() == pytest.approx(7.0) and draws.max() == pytest.approx(9.0)
+    assert draws.mean() == pytest.approx(8.0, abs=0.02)
+    again = statistics.bootstrap(samples, lambda m: m["b"] - m["a"], np.random.default_rng(0))
+    assert np.array_equal(draws, again)
+    low, high = statistics.interval(np.arange(1001.0))
+    assert (low, high) == (25.0, 975.0)
+
+
+def test_lowest_of_all_reaches_each_verdict():
+    rng = np.random.default_rng(0)
+    samples = {"a": [1.0, 1.1, 0.9], "b": [2.0, 2.1, 1.9], "c": [3.0, 3.1, 2.9]}
+    assert statistics.lowest_of_all(samples, "a", rng) == "held"
+    assert statistics.lowest_of_all(samples, "c", rng) == "not held"
+    close = {"a": [1.0, 1.5, 0.5], "b": [1.1, 1.6, 0.6]}
+    assert statistics.lowest_of_all(close, "a", rng) == "inconclusive"
+
+
+def test_correlation_cells_need_three_pairs_and_show_rho_and_its_interval():
+    rng = np.random.default_rng(0)
+    assert statistics.correlation_cell([1.0, 2.0], [2.0, 1.0], rng) == "-"
+    x = [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert statistics.correlation_cell(x, [2.0, 4.0, 5.0, 9.0, 11.0], rng) == (
+        "+1.00 [+1.00, +1.00]"
+    )
+    assert statistics.correlation_cell(x, [5.0, 3.0, 2.0, 1.0, 0.0], rng).startswith("-1.00 [")
+    assert np.isnan(statistics.rank_correlation(np.array(x), np.ones(5)))
+
+
+def test_combined_and_claim_rows():
+    assert claims.combined(["held", "held"]) == "held"
+    assert claims.combined(["held", "not held", "inconclusive"]) == "not held"
+    assert claims.combined(["held", "inconclusive"]) == "inconclusive"
+    row = claims.claim("1. c", "p", "o", "t", "held")
+    line = "| 1. c | p | o | t | **held** |"
+    assert claims.claim_rows([row, row]) == f"{line}\n{line}"
+
+
+def synthetic_run(value=None, crash=0.1, adv_crash=0.2, rc=0.9, bias=None, failure=None, seed=0):
+    """A loaded run (as `loading.load_study` gives it) with a seed's wobble of +-0.4%."""
+    wobble = 1 + 0.002 * (seed - 2)
+    final = {
+        "normal/crash_rate": crash * wobble,
+        "adversarial/crash_rate": adv_crash * wobble,
+        "normal/route_completion": rc * wobble,
+    }
+    robustness = None
+    if value is not None:
+        robustness = {"table2": {"value_deviation_mean": value * wobble}}
+        if bias is not None:
+            robustness["value_bias"] = {"value_bias_mean": bias * wobble}
+    attacks = None
+    if failure is not None:
+        cell = {"normal/failure_rate": failure * wobble, "adversarial/failure_rate": failure}
+        attacks = {"strongest": {"0.05": cell}}
+    config = {"loss": {"variant": "joint"}}
+    return {
+        "record": {"config": config, "final": final},
+        "robustness": robustness,
+        "attacks": attacks,
+    }
+
+
+def group(seeds=5, **kwargs):
+    return [synthetic_run(seed=s, **kwargs) for s in range(seeds)]
+
+
+def test_the_robust_critic_target_reaches_each_verdict_per_criterion():
+    rng = np.random.default_rng(0)
+    cat = group(value=12.0, crash=0.1, adv_crash=0.5, rc=0.9, bias=8.0)
+    good = group(value=2.0, crash=0.1, adv_crash=0.3, rc=0.9, bias=-1.0)
+    verdicts = claims.target_verdicts(good, cat, rng)
+    assert [v for v, _ in verdicts] == ["held"] * 5
+    points = [p for _, p in verdicts]
+    assert points == pytest.approx([2.0 / 12.0, 0.0, -0.2, 0.0, 1.0])
+    # a negative bias counts by its size; every criterion missed clearly
+    bad = group(value=9.0, crash=0.3, adv_crash=0.7, rc=0.8, bias=-5.0)
+    verdicts = claims.target_verdicts(bad, cat, rng)
+    assert [v for v, _ in verdicts] == ["not held"] * 5
+    assert [p for _, p in verdicts] == pytest.approx([0.75, 0.2, 0.2, -0.1, 5.0])
+    # statistics on their bounds: the wobble straddles them
+    edge = group(value=4.0, crash=0.14, adv_crash=0.54, rc=0.88, bias=2.0)
+    assert [v for v, _ in claims.target_verdicts(edge, cat, rng)] == ["inconclusive"] * 5
+
+
+def test_the_target_is_inconclusive_with_one_seed_or_none():
+    rng = np.random.default_rng(0)
+    cat = group(value=12.0, bias=8.0)
+    one = claims.target_verdicts(group(seeds=1, value=2.0, bias=1.0), cat, rng)
+    assert [v for v, _ in one] == ["inconclusive"] * 5
+    assert one[0][1] == pytest.approx(2.0 * 0.996 / 12.0)  # the point still comes with it
+    unmeasured = claims.target_verdicts(group(), cat, rng)  # no robustness files
+    assert unmeasured[0][0] == "inconclusive" and np.isnan(unmeasured[0][1])
+    assert unmeasured[1][0] == "held"  # closed-loop figures come from the record
+    assert claims.shortfall(unmeasured) >= 2.0  # two criteria without runs count 1 each
+
+
+def test_short_of_names_each_missed_criterion_and_whether_the_mean_meets_it():
+    verdicts = [
+        ("held", 0.2),
+        ("not held", 0.2),
+        ("inconclusive", 0.03),
+        ("held", 0.0),
+        ("inconclusive", 2.5),
+    ]
+    assert claims.short_of(verdicts) == (
+        "crash normal <= cat + 0.04 is not held (0.200); "
+        "crash adversarial <= cat + 0.04 is inconclusive (0.030, met by the mean); "
+        "abs(value bias) <= 2 is inconclusive (2.500)"
+    )
+    assert claims.met_by_mean(-0.02, ">=", -0.02) and not claims.met_by_mean(-0.03, ">=", -0.02)
+    assert claims.met_by_mean(2.0, "<=", 2.0) and not claims.met_by_mean(2.1, "<=", 2.0)
+
+
+def test_claim_a_ignores_baseline_groups_and_needs_two_seeds():
+    rng = np.random.default_rng(0)
+    baseline = group(failure=0.1)
+    for run in baseline:
+        run["record"]["config"]["loss"]["variant"] = "cat"  # e.g. cat with the l2 TD loss
+    groups = {"cat": group(failure=0.5), "cat_l2loss": baseline, "joint": group(failure=0.7)}
+    row = claims.frm_lowers_failure_under_attack(groups, rng)
+    assert row["verdict"] == "not held" and "cat_l2loss" not in row["ours"]
+    assert row["ours"].startswith("joint [+0.")
+    groups["joint"] = group(seeds=1, failure=0.1)
+    assert claims.frm_lowers_failure_under_attack(groups, rng)["verdict"] == "inconclusive"
+    groups["critic"] = group(failure=0.2)
+    assert claims.frm_lowers_failure_under_attack(groups, rng)["verdict"] == "held"
+
+
+def test_claim_b_needs_three_runs_with_both_measurements():
+    rng = np.random.default_rng(0)
+    two = {"cat": [synthetic_run(value=v, failure=v / 10) for v in (1.0, 2.0)]}
+    row = claims.value_deviation_ranks_failure(two, rng)
+    assert (row["ours"], row["verdict"]) == ("-", "inconclusive")
+    three = {"cat": [synthetic_run(value=v, failure=v / 10, seed=2) for v in (1.0, 2.0, 3.0)]}
+    three["joint"] = [synthetic_run(failure=0.9)]  # no Table II: left out
+    row = claims.value_deviation_ranks_failure(three, rng)
+    assert row["ours"] == "rho +1.00 [+1.00, +1.00] over 3 runs" and row["verdict"] == "held"

@@ -132,12 +132,14 @@ class CandidateSamples:
 
 
 def _smoothstep(u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Quintic 0->1 ramp on [0, 1] (flat at both ends) and its first two derivatives."""
-    inside = (u > 0) & (u < 1)
+    """Quintic 0->1 ramp on [0, 1] (flat at both ends) and its first two derivatives.
+
+    Outside [0, 1] ``u`` is clamped: both derivatives vanish at 0 and 1, so they are 0 there.
+    """
     u = u.clamp(0, 1)
     s = u**3 * (10 - 15 * u + 6 * u**2)
-    ds = torch.where(inside, 30 * u**2 * (1 - u) ** 2, torch.zeros_like(u))
-    dds = torch.where(inside, 60 * u * (1 - u) * (1 - 2 * u), torch.zeros_like(u))
+    ds = 30 * u**2 * (1 - u) ** 2
+    dds = 60 * u * (1 - u) * (1 - 2 * u)
     return s, ds, dds
 
 
