@@ -6,7 +6,7 @@ tree (the tracked files; the tree itself is never touched) with mutmut (pinned i
 extra), against the test files that mirror it. Mutants of the functions a row does not cover are
 not run. Score = killed / (all - equivalent); an equivalent mutant (one that cannot change any
 behaviour) is excluded only when ``benchmarks/mutation_equivalents.toml`` names it with its
-reason. Not in CI: the whole table takes about an hour on the 2-core machine.
+reason. Not in CI: the whole table took 85 min on the 2-core Intel VM (report claims: 52).
 
     python benchmarks/mutation.py [--modules pgd objectives ...] [--jobs 2]
         [--out results/benchmarks/mutation.json] [--docs docs/testing.md] [--keep DIR]
