@@ -177,24 +177,23 @@ def measure(
             raise SystemExit(message) from None
         seconds = time.perf_counter() - start
         codes = {n: c for n, c in mutant_names(tree, row).items() if keep(n, row)}
+        counts = tally(codes, known)
         survivors = {}
-        for name, code in sorted(codes.items()):
-            if diffs and code in SURVIVED and name not in known:
-                shown = subprocess.run(
-                    [sys.executable, "-m", "mutmut", "show", name],
-                    cwd=tree,
-                    capture_output=True,
-                    text=True,
-                    env={**os.environ, "PYTHONPATH": ""},
-                )
-                survivors[name] = "\n".join(
-                    line
-                    for line in shown.stdout.splitlines()
-                    if line[:1] in "+-" and line[:3] not in ("+++", "---")
-                )
+        for name in counts["survivors"] if diffs else []:
+            shown = subprocess.run(
+                [sys.executable, "-m", "mutmut", "show", name],
+                cwd=tree,
+                capture_output=True,
+                text=True,
+                env={**os.environ, "PYTHONPATH": ""},
+            )
+            survivors[name] = "\n".join(
+                line
+                for line in shown.stdout.splitlines()
+                if line[:1] in "+-" and line[:3] not in ("+++", "---")
+            )
         if keep_dir is not None:
             shutil.copytree(tree / "mutants", keep_dir / label.replace(" ", "_"))
-    counts = tally(codes, known)
     summary = {
         "files": list(row.files),
         "tests": list(row.tests),

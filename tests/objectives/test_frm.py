@@ -306,8 +306,10 @@ SIDES = {
     "actor worst": dict(frm_side="actor"),
     "actor smooth": dict(frm_side="actor", actor_objective="smooth", actor_beta=1e3),
 }
-KEYS = {"critic": ("frm_gap_qvalue", "frm_delta_linf_qvalue", "loss_qvalue")}
-KEYS["actor"] = ("frm_gap_actor", "frm_delta_linf_actor", "loss_actor")
+KEYS = {
+    "critic": ("frm_gap_qvalue", "frm_delta_linf_qvalue", "loss_qvalue"),
+    "actor": ("frm_gap_actor", "frm_delta_linf_actor", "loss_actor"),
+}
 
 
 def seeded(loss, td):
@@ -368,44 +370,45 @@ def test_the_gap_at_kappa_one_is_the_adversarial_minus_the_clean_loss(kind):
     )
 
 
+PENALTIES = {  # side: (gap key, keys the network reads, params, network value, per-sample penalty)
+    "critic": (
+        "frm_gap_qvalue",
+        ("observation", "action"),
+        "qvalue_network_params",
+        "_qvalues",
+        lambda moved, clean: (moved - clean).pow(2).mean(0),  # mean over the Q heads
+    ),
+    "actor": (
+        "frm_gap_actor",
+        ("observation",),
+        "actor_network_params",
+        "_mean_action",
+        lambda moved, clean: (moved - clean).pow(2).sum(-1),  # squared l2 over the action
+    ),
+}
+
+
 @pytest.mark.parametrize("kind", KINDS)
-def test_the_smooth_critic_penalty_is_taken_at_the_delta_pgd_found(kind):
-    smooth = dict(critic_objective="smooth", critic_beta=2.0, eps=0.5, step_size=0.2)
-    loss = frm(kind, frm_side="critic", start="random", **smooth)
+@pytest.mark.parametrize("side", PENALTIES)
+def test_the_smooth_penalty_is_taken_at_the_delta_pgd_found(kind, side):
+    gap_key, keys, params_name, network, penalty = PENALTIES[side]
+    smooth = {f"{side}_objective": "smooth", f"{side}_beta": 2.0, "eps": 0.5, "step_size": 0.2}
+    loss = frm(kind, frm_side=side, start="random", **smooth)
     recorder = Recorder(loss)
     batch = make_batch()
     out = seeded(loss, batch)
     features, delta = recorder.calls[-1]
-    base = batch.select("observation", "action")
-    params = loss.qvalue_network_params
+    base = batch.select(*keys)
+    params = getattr(loss, params_name)
+    value = getattr(loss, network)
     with torch.no_grad():
-        clean = loss._qvalues(base, features, params)
-        moved = loss._qvalues(base, features + delta, params)
-        mirrored = loss._qvalues(base, features - delta, params)
-    expected = 2.0 * (moved - clean).pow(2).mean(0).mean()
-    torch.testing.assert_close(out["frm_gap_qvalue"], expected, rtol=1e-5, atol=0)
-    mirror = 2.0 * (mirrored - clean).pow(2).mean(0).mean()
-    assert abs(mirror / expected - 1) > 0.01  # the critic is not symmetric about f
-
-
-@pytest.mark.parametrize("kind", KINDS)
-def test_the_smooth_actor_penalty_is_taken_at_the_delta_pgd_found(kind):
-    smooth = dict(actor_objective="smooth", actor_beta=2.0, eps=0.5, step_size=0.2)
-    loss = frm(kind, frm_side="actor", start="random", **smooth)
-    recorder = Recorder(loss)
-    batch = make_batch()
-    out = seeded(loss, batch)
-    features, delta = recorder.calls[-1]
-    base = batch.select("observation")
-    params = loss.actor_network_params
-    with torch.no_grad():
-        clean = loss._mean_action(base, features, params)
-        moved = loss._mean_action(base, features + delta, params)
-        mirrored = loss._mean_action(base, features - delta, params)
-    expected = 2.0 * (moved - clean).pow(2).sum(-1).mean()
-    torch.testing.assert_close(out["frm_gap_actor"], expected, rtol=1e-5, atol=0)
-    mirror = 2.0 * (mirrored - clean).pow(2).sum(-1).mean()
-    assert abs(mirror / expected - 1) > 0.01  # the actor is not symmetric about f
+        clean = value(base, features, params)
+        moved = value(base, features + delta, params)
+        mirrored = value(base, features - delta, params)
+    expected = 2.0 * penalty(moved, clean).mean()
+    torch.testing.assert_close(out[gap_key], expected, rtol=1e-5, atol=0)
+    mirror = 2.0 * penalty(mirrored, clean).mean()
+    assert abs(mirror / expected - 1) > 0.01  # the network is not symmetric about f
 
 
 def test_td3_critic_metadata_is_td3losss_for_the_adversarial_q():
