@@ -13,7 +13,10 @@ nav:
   - Library guide: library.md
   - Driving envs: driving.md
   - Recipes: recipes.md
+  - Choosing an FRM setting: choosing.md
   - Results: results.md
+  - Findings in brief: findings.md
+  - Benchmarks: benchmarks.md
   - Testing: testing.md
   - API reference: api.md
 markdown_extensions:

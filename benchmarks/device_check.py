@@ -10,7 +10,8 @@ others):
   resume), with ``env.device=auto`` (their default), so on a GPU machine they train on it.
   ``--quick`` skips them (the suite runs them anyway).
 - ``update``: ``benchmarks/frm_update.py`` on the device: milliseconds per update of TD3Loss and
-  every FRM side, fused (and compiled, without ``--quick``), with the ratios to TD3Loss.
+  every FRM side, fused (and compiled, without ``--quick``, and on a GPU compiled with CUDA graphs,
+  ``reduce-overhead``), with the ratios to TD3Loss.
 - ``env``: frames/s of the batched simulator at N = 80, 1024 and 4096 (``--quick``: 16, 64)
   with the IDM keeper, and its host syncs per step (``benchmarks/device_syncs.py``).
 - ``cat_protocol``: CAT's protocol for the IDM keeper on the CPU and on the device: the crash
@@ -56,6 +57,7 @@ TINY = [
     "eval.robustness_batch=16",
     "output.checkpoint_interval_frames=160",
     "logger.backend=none",
+    "compile.compile=false",  # compiling takes longer than a tiny run; the update tests compile
 ]  # as tests/recipes/test_cat_frm.py
 
 
@@ -99,28 +101,36 @@ def recipe_tests(device: torch.device, quick: bool) -> dict:
 
 
 def update_cost(device: torch.device, quick: bool) -> dict:
-    """``frm_update.py`` on ``device``: ms per update and the FRM ratios."""
-    modes = ["fused"] if quick else ["fused", "compiled"]
-    done = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "benchmarks" / "frm_update.py"),
-            "--device",
-            str(device),
-            "--rounds",
-            "3" if quick else "20",
-            "--warmup",
-            "1" if quick else "5",
-            "--modes",
-            *modes,
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    report = json.loads(done.stdout[done.stdout.index("{") :])
+    """``frm_update.py`` on ``device``: ms per update and the FRM ratios.
+
+    Without ``--quick`` also every variant compiled (the PGD and the backward in one graph) and,
+    on a GPU, compiled with CUDA graphs (``reduce-overhead``): ``cuda_graphs`` holds that run.
+    """
+    report = _frm_update(device, quick, ["fused"] if quick else ["fused", "compiled"])
+    if not quick and device.type == "cuda":
+        report["cuda_graphs"] = _frm_update(device, quick, ["compiled"], "reduce-overhead")
     return {"ok": True, **report}
+
+
+def _frm_update(
+    device: torch.device, quick: bool, modes: list[str], compile_mode: str | None = None
+) -> dict:
+    command = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "frm_update.py"),
+        "--device",
+        str(device),
+        "--rounds",
+        "3" if quick else "20",
+        "--warmup",
+        "1" if quick else "5",
+        "--modes",
+        *modes,
+    ]
+    if compile_mode is not None:
+        command += ["--compile-mode", compile_mode]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout[done.stdout.index("{") :])
 
 
 def env_speed(device: torch.device, quick: bool) -> dict:

@@ -3,8 +3,11 @@
 One step = loss forward, actor and critic backward, two Adam steps, a soft target update.
 Batch 256, 101-dim features, 256x256 MLPs (CAT's sizes), torch on ``--threads`` CPU threads.
 Modes: ``eager`` (torch's default Adam: a loop of small ops per tensor on a CPU), ``fused``
-(fused Adam kernels, the recipe's default), ``compiled`` (fused, and the loss + backward + Adam
-step under ``torch.compile``; compiled for ``--compile-variants`` only, tens of seconds each).
+(fused Adam kernels, the recipe's default), ``compiled`` (the loss, its PGD and the backward in
+one ``torch.compile`` graph per variant, then the fused Adam steps: torch.optim breaks a graph
+around every step, and the variants' optimisers would share one compiled ``Adam.step`` and its
+cache limit; every variant by default, tens of seconds each: ``compile_s`` is the first call,
+compilation included).
 Variants and modes are interleaved round by round so machine noise hits them alike; prints JSON
 with the median milliseconds per step, the ratio to the plain TorchRL loss of the same algorithm
 and mode, the ratio to the eager plain loss, and the matmul GFLOP of one step (forward and
@@ -12,7 +15,7 @@ backward, counted by the torch profiler) with its ratio to the plain loss: the f
 removal of overhead gets under.
 
     python benchmarks/frm_update.py [--rounds 30] [--threads 2] [--device cpu]
-        [--modes eager fused compiled] [--compile-variants td3_plain td3_frm_both]
+        [--modes eager fused compiled] [--compile-variants td3_plain td3_frm_both ...]
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import json
 import platform
 import statistics
 import time
+import types
 
 import torch
 from tensordict import TensorDict
@@ -35,6 +39,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, TD3Loss
 from torchrl_frm import FRMSACLoss, FRMTD3Loss
 
 FEATURES, ACTIONS, BATCH, HIDDEN = 101, 2, 256, [256, 256]
+SIDES = (None, "actor", "critic", "both")
 
 
 class Critic(nn.Module):
@@ -114,20 +119,36 @@ def make_step(
         if alpha_opt:
             total = total + out["loss_alpha"]
         total.backward()
-        for opt in optimizers:
-            opt.step()
 
     if mode == "compiled":
         torch._inductor.config.fallback_random = True  # as the recipe: eager's random draws
-        optimise = torch.compile(optimise, mode=compile_mode)
+        torch._dynamo.config.trace_autograd_ops = True  # as the recipe: the backward in the graph
+        optimise = torch.compile(own_code(optimise, algorithm, side), mode=compile_mode)
+
+    cuda_graphs = mode == "compiled" and compile_mode in ("reduce-overhead", "max-autotune")
 
     def step(batch: TensorDict) -> None:
         for opt in optimizers:
             opt.zero_grad(set_to_none=True)
+        if cuda_graphs:  # a new iteration for the CUDA-graph trees, as the recipe marks it
+            torch.compiler.cudagraph_mark_step_begin()
         optimise(batch)
+        for opt in optimizers:  # outside the graph: torch.optim breaks it around every step
+            opt.step()
         updater.step()
 
     return step
+
+
+def own_code(fn, algorithm: str, side: str | None):
+    """``fn`` with a code object of its own, named after the variant.
+
+    Dynamo caches compiled graphs per code object: variants sharing one would each check the
+    others' guards on every call (measured: compiled td3_plain 15.8 ms interleaved with seven
+    other compiled variants, 9.6 ms alone) and fill the cache's size limit.
+    """
+    code = fn.__code__.replace(co_name=f"optimise_{variant_name(algorithm, side)}")
+    return types.FunctionType(code, fn.__globals__, code.co_name, fn.__defaults__, fn.__closure__)
 
 
 def make_batch(device: torch.device) -> TensorDict:
@@ -167,7 +188,11 @@ def main() -> None:
     parser.add_argument(
         "--modes", nargs="+", default=["eager", "fused"], choices=["eager", "fused", "compiled"]
     )
-    parser.add_argument("--compile-variants", nargs="+", default=["td3_plain", "td3_frm_both"])
+    parser.add_argument(
+        "--compile-variants",
+        nargs="+",
+        default=[variant_name(algo, side) for algo in ("td3", "sac") for side in SIDES],
+    )
     parser.add_argument("--compile-mode", default=None, help="torch.compile mode (default: none)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -178,11 +203,12 @@ def main() -> None:
         (mode, algo, side): make_step(algo, side, device, mode, args.compile_mode)
         for mode in args.modes
         for algo in ("td3", "sac")
-        for side in (None, "actor", "critic", "both")
+        for side in SIDES
         if mode != "compiled" or variant_name(algo, side) in args.compile_variants
     }
     batches = [make_batch(device) for _ in range(4)]
     times: dict = {key: [] for key in variants}
+    first_call_s: dict = {}
     for round_ in range(args.warmup + args.rounds):
         for key, step in variants.items():
             batch = batches[round_ % len(batches)].clone()
@@ -190,6 +216,8 @@ def main() -> None:
             start = time.perf_counter()
             step(batch)
             sync()
+            if round_ == 0:
+                first_call_s[key] = time.perf_counter() - start
             if round_ >= args.warmup:
                 times[key].append(time.perf_counter() - start)
     medians = {key: statistics.median(values) * 1e3 for key, values in times.items()}
@@ -209,6 +237,11 @@ def main() -> None:
         "pgd_steps": 3,
         "compile_mode": args.compile_mode,
         "median_ms": {},
+        "compile_s": {
+            variant_name(algo, side): round(first_call_s[(mode, algo, side)], 1)
+            for (mode, algo, side) in variants
+            if mode == "compiled"
+        },
         "ratio_to_plain": {},
         "ratio_to_eager_plain": {},
         "matmul_gflop": {variant_name(*key): round(value, 3) for key, value in flops.items()},

@@ -47,6 +47,7 @@ they existed."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 """The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")  # the modes that capture CUDA graphs
 
 
 def profiles(config_dir: Path | str = CONFIG_DIR) -> list[str]:
@@ -311,7 +312,13 @@ def validate_config(cfg: dict) -> None:
         if not ok:
             raise ValueError(message)
     RewardConfig.from_dict(env["reward"])  # unknown reward terms raise, naming them
-    resolve_device(env["device"])  # raises on an unavailable device
+    device = resolve_device(env["device"])  # raises on an unavailable device
+    mode = cfg["compile"]["compile_mode"]
+    if cfg["compile"]["compile"] and mode in CUDA_GRAPH_MODES and device.type != "cuda":
+        raise ValueError(
+            f"compile.compile_mode={mode} replays CUDA graphs, which need a GPU; on "
+            f"{device.type} use compile.compile_mode=max-autotune-no-cudagraphs or null"
+        )
 
 
 def _number(value) -> bool:

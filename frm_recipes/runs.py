@@ -14,6 +14,7 @@ import copy
 import hashlib
 import json
 import os
+import pickle
 import re
 import time
 from pathlib import Path
@@ -81,10 +82,10 @@ def load_networks(
     device = torch.device("cpu")
     actor, qvalue = make_networks(cfg, env, device)
     loss = make_loss(cfg, actor, qvalue, env, device)[0] if critic else None
-    policy = torch.load(Path(run_dir) / POLICY, map_location=device, weights_only=True)
+    policy = safe_load(Path(run_dir) / POLICY, device)
     actor.load_state_dict(policy)
     if loss is not None:
-        params = torch.load(Path(run_dir) / CRITIC, map_location=device, weights_only=True)
+        params = safe_load(Path(run_dir) / CRITIC, device)
         loss.qvalue_network_params.load_state_dict(params)
     return actor, loss
 
@@ -248,11 +249,36 @@ def save_training_state(
     save_checkpoint(path, state)
 
 
+class UnsafeCheckpointError(RuntimeError):
+    """A file the project reads back holds something other than tensors and plain values."""
+
+
+def safe_load(path: Path, device: torch.device | str = "cpu"):
+    """``torch.load(path, weights_only=True)``: tensors, containers and plain values only.
+
+    Nothing in the file runs: a pickled callable or any other object is refused with a one-line
+    `UnsafeCheckpointError` that names the file and what it holds. Every file the project saves
+    (policies, critics, run checkpoints with the replay buffer, optimisers and RNG states) is
+    made of allowed types only.
+    """
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as error:
+        found = str(error).split("Unsupported global: ")[-1].split(" was not")[0].splitlines()[0]
+        raise UnsafeCheckpointError(
+            f"{path} holds a type that loading with weights_only=True refuses ({found}); it was "
+            "not unpickled. Only load files you trust, re-saved as tensors and plain values."
+        ) from None
+
+
 def load_training_state(
     path: Path, device: torch.device, loss, buffer, optimizers: dict, env: EnvBase
 ) -> dict:
-    """Restore `save_training_state`'s checkpoint in place; returns its counters."""
-    state = torch.load(path, map_location=device, weights_only=False)
+    """Restore `save_training_state`'s checkpoint in place; returns its counters.
+
+    Loaded with `safe_load`: a checkpoint that carries code is refused before anything runs.
+    """
+    state = safe_load(path, device)
     loss.load_state_dict(state["loss"])
     for name, optimizer in optimizers.items():
         optimizer.load_state_dict(state["optimizers"][name])

@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from torchrl._utils import timeit
 
-from frm_recipes.config import resolve_device
+from frm_recipes.config import CUDA_GRAPH_MODES, resolve_device
 
 
 class UpdateStep:
@@ -40,13 +40,15 @@ class UpdateStep:
             # draw random numbers as eager torch does (TD3's target noise, SAC's samples), so
             # a compiled run computes the eager run's losses up to rounding
             torch._inductor.config.fallback_random = True
+            # trace the backward too: the loss, FRM's PGD (torch.func) and the backward are one
+            # graph; torch.optim breaks the graph around each optimiser step by design
+            torch._dynamo.config.trace_autograd_ops = True
             mode = cfg["compile"]["compile_mode"]
             steps = {name: torch.compile(fn, mode=mode) for name, fn in steps.items()}
         # CUDA graphs (these modes) replay into static buffers: each step is marked as a new
         # iteration, and what it returns is copied out before the next replay overwrites it
         self._cuda_graphs = cfg["compile"]["compile"] and cfg["compile"]["compile_mode"] in (
-            "reduce-overhead",
-            "max-autotune",
+            CUDA_GRAPH_MODES
         )
         self._steps = steps
 

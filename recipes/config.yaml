@@ -117,7 +117,8 @@ eval:
   robustness_batch: 256
 
 compile:                    # as TorchRL's sota recipes
-  compile: false            # torch.compile each optimiser's loss + backward + step
+  compile: true             # torch.compile each optimiser's loss + PGD + backward (one graph)
+                            # and step; ~40 s to compile, repaid within the default run
   compile_mode: null        # null (torch's default) | reduce-overhead | max-autotune | ...
 
 logger:

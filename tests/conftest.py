@@ -101,6 +101,7 @@ TINY = [
     "eval.robustness_batch=16",
     "output.checkpoint_interval_frames=160",
     "logger.backend=none",
+    "compile.compile=false",  # compiling takes longer than a tiny run; the update tests compile
 ]
 
 

@@ -342,7 +342,10 @@ def _check_radii(radii: Tensor, config: PGDConfig) -> None:
             "per-sample radii scale config's attack: it needs config.eps > 0 and sign steps, "
             f"got eps {config.eps} and step_rule {config.step_rule!r}."
         )
-    if not torch.isfinite(radii).all() or (radii < 0).any():
+    valid = (torch.isfinite(radii) & (radii >= 0)).all()
+    if radii.device.type != "cpu":  # checked on the device: no host sync inside an attack step
+        torch._assert_async(valid, "radii must be finite and >= 0.")
+    elif not valid:
         raise ValueError("radii must be finite and >= 0.")
 
 

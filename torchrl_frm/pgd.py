@@ -162,15 +162,19 @@ def _single_run(
     norm: str,
     mask: Tensor | None,
 ) -> tuple[Tensor, Tensor | None]:
+    def summed(delta: Tensor) -> tuple[Tensor, Tensor]:
+        value = objective(features + delta)
+        return value.sum(), value.detach()
+
+    # torch.func's gradient, not torch.autograd.grad: it traces into one torch.compile graph
+    grad_and_value = torch.func.grad_and_value(summed, has_aux=True)
     objective_at_start = None
     for step in range(num_steps):
-        delta.requires_grad_(True)
-        value = objective(features + delta)
+        grad, (_, value) = grad_and_value(delta)
         if step == 0:
-            objective_at_start = value.detach()
-        (grad,) = torch.autograd.grad(value.sum(), delta)
+            objective_at_start = value
         direction = _direction(grad, step_rule, norm, mask)
-        delta = _project(delta.detach() + step_size * direction, eps, norm)
+        delta = _project(delta + step_size * direction, eps, norm)
     return delta.detach(), objective_at_start
 
 
@@ -231,6 +235,41 @@ def feature_pgd(
             restart request with an objective that is not per-sample.
     """
     check_pgd_args(eps, step_size, num_steps, step_rule, start, restarts, norm)
+    return _checked_pgd(
+        objective,
+        features,
+        eps,
+        step_size,
+        num_steps,
+        step_rule,
+        start,
+        restarts,
+        norm,
+        mask,
+        generator,
+        check_finite,
+    )
+
+
+def _checked_pgd(
+    objective: Callable[[Tensor], Tensor],
+    features: Tensor,
+    eps: float,
+    step_size: float,
+    num_steps: int,
+    step_rule: str,
+    start: str,
+    restarts: int,
+    norm: str,
+    mask: Tensor | None,
+    generator: torch.Generator | None,
+    check_finite: bool,
+) -> PGDResult:
+    """`feature_pgd` once its settings are known to be valid (a `PGDConfig` validated them).
+
+    No Python check of a float setting here: under torch.compile a scheduled eps is a symbolic
+    float, which ``math.isfinite`` cannot read.
+    """
     _check_features(features, check_finite)
     mask = check_feature_mask(mask, features)
     features = features.detach()
@@ -328,17 +367,17 @@ class PGDConfig:
         """Run `feature_pgd` with these settings (``mask``: the perturbable features)."""
         # the fields one by one: asdict deep-copies them, and under torch.compile a guard on
         # each float's identity would recompile for every new eps
-        return feature_pgd(
+        return _checked_pgd(
             objective,
             features,
-            eps=self.eps,
-            step_size=self.step_size,
-            num_steps=self.num_steps,
-            step_rule=self.step_rule,
-            start=self.start,
-            restarts=self.restarts,
-            norm=self.norm,
-            generator=generator,
-            check_finite=check_finite,
-            mask=mask,
+            self.eps,
+            self.step_size,
+            self.num_steps,
+            self.step_rule,
+            self.start,
+            self.restarts,
+            self.norm,
+            mask,
+            generator,
+            check_finite,
         )

@@ -16,3 +16,5 @@ eval:
   final_window: 5           # CAT's: the study's figures are the mean of the last 5 evaluations
 output:
   checkpoint_interval_frames: 5000
+compile:
+  compile: false            # the study's cells trained eager (their saved configs say so)

@@ -1,11 +1,14 @@
 """The study's results page from the committed records: Tables I and II, Figs 2 and 3, claims.
 
     python recipes/study/report.py [--study results/study] [--out docs/results.md]
+        [--choosing docs/choosing.md] [--costs results/benchmarks/frm_update.json]
 
 Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (written by
 ``recipes/study/measure.py``) and, when present, the eps sweep's ``<study>/sweep/*/record.json``
 (and ``robustness.json``, from ``python recipes/study/measure.py results/study/sweep/*/``);
-trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``).
+trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``), and the
+"Choosing an FRM setting" page (every variant's driving, failure under attack and update cost,
+the last from the update-cost benchmark's record).
 Deterministic: the same records give the same page byte for byte (fixed bootstrap seed, no
 timestamps).
 
@@ -27,6 +30,7 @@ from pathlib import Path
 
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.config import ROOT, robust_presets
+from frm_recipes.report.choosing import load_costs, render_choosing
 from frm_recipes.report.loading import load_study
 from frm_recipes.report.page import render
 
@@ -36,6 +40,10 @@ def main(argv: list[str] | None = None) -> Path:
     parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", type=Path, default=ROOT / "results" / "study")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
+    parser.add_argument("--choosing", type=Path, default=ROOT / "docs" / "choosing.md")
+    parser.add_argument(
+        "--costs", type=Path, default=ROOT / "results" / "benchmarks" / "frm_update.json"
+    )
     args = parser.parse_args(argv)
     if not args.study.is_dir():
         parser.error(f"no study folder at {args.study}")
@@ -45,7 +53,16 @@ def main(argv: list[str] | None = None) -> Path:
     page.parent.mkdir(parents=True, exist_ok=True)
     page.write_text(render(runs, page.parent / "figures", page, args.study, beyond))
     print(f"wrote {page}")
+    if args.costs.is_file():
+        costs = _relative_to_root(args.costs)
+        args.choosing.write_text(render_choosing({**runs, **beyond}, load_costs(args.costs), costs))
+        print(f"wrote {args.choosing}")
     return page
+
+
+def _relative_to_root(path: Path) -> str:
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from frm_recipes.factories import (
 )
 from frm_recipes.runs import (
     RunRecord,
+    UnsafeCheckpointError,
     cell_name,
     group_name,
     load_record,
@@ -24,6 +25,7 @@ from frm_recipes.runs import (
     parse_cell_name,
     restore_rng_state,
     rng_state,
+    safe_load,
     save_checkpoint,
     save_training_state,
     saved_config,
@@ -70,7 +72,7 @@ def test_rng_state_survives_a_checkpoint_mapped_to_another_device(tmp_path):
     torch.manual_seed(7)
     save_checkpoint(tmp_path / "c.pt", {"rng": rng_state(env)})
     expected = (torch.rand(3), env.reset()["scenario_id"])
-    state = torch.load(tmp_path / "c.pt", map_location="meta", weights_only=False)
+    state = safe_load(tmp_path / "c.pt", "meta")
     torch.manual_seed(0)
     env.set_seed(1)
     restore_rng_state(state["rng"], env)
@@ -178,7 +180,7 @@ def test_the_checkpoint_carries_the_ego_memory_and_older_ones_load(tmp_path):
     load_training_state(tmp_path / "c.pt", torch.device("cpu"), loss2, buffer2, optimizers2, env2)
     for key, value in env2.memory.state_dict().items():
         assert torch.equal(value, saved[key]), key
-    state = torch.load(tmp_path / "c.pt", weights_only=False)
+    state = safe_load(tmp_path / "c.pt")
     del state["wall_s"]  # a checkpoint from before wall_s was kept
     torch.save(state, tmp_path / "old.pt")
     old = load_training_state(
@@ -214,3 +216,36 @@ def test_a_new_record_starts_empty_and_an_existing_one_is_read_back(tmp_path):
     record.save()
     again = RunRecord(tmp_path / "record.json", {"seed": 4})
     assert again.finished and again.data["config"] == {"seed": 3}
+
+
+def _leave_a_mark(marker):
+    """The code a checkpoint may carry: here it only creates a file."""
+    open(marker, "w").close()
+
+
+class _Payload:
+    """Unpickling it would call `_leave_a_mark` on a marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (_leave_a_mark, (self.marker,))
+
+
+def test_a_checkpoint_carrying_code_is_refused_before_the_code_runs(tmp_path):
+    cfg, env, loss, optimizers, buffer = _training_pieces(seed=0)
+    save_training_state(
+        tmp_path / "c.pt", {"frames": 0, "updates": 0}, loss, buffer, optimizers, env
+    )
+    state = safe_load(tmp_path / "c.pt")  # what the project writes loads with weights_only=True
+    marker = tmp_path / "ran"
+    state["buffer"]["payload"] = _Payload(marker)
+    torch.save(state, tmp_path / "shared.pt")
+    with pytest.raises(UnsafeCheckpointError) as refused:
+        load_training_state(
+            tmp_path / "shared.pt", torch.device("cpu"), loss, buffer, optimizers, env
+        )
+    message = str(refused.value)
+    assert "shared.pt" in message and "_leave_a_mark" in message and "\n" not in message
+    assert not marker.exists()

@@ -1,7 +1,7 @@
 """What FRMTD3Loss and FRMSACLoss share (``torchrl_frm/objectives/_frm.py``).
 
 Settings and their errors, when a side is active, the encoder's keys and target, the random
-start's own generator, and the diagnostics under every reduction, mask and batch shape.
+start's stream, and the diagnostics under every reduction, mask and batch shape.
 """
 
 import copy
@@ -130,7 +130,6 @@ def test_a_side_is_active_when_pgd_can_move(kind, num_steps, start, active):
     loss = frm(kind, frm_side="critic", num_steps=num_steps, start=start)
     out = loss(make_batch())
     assert ("frm_gap_qvalue" in out.keys()) is active
-    assert ("frm_gap_qvalue" in loss.out_keys) is active
 
 
 def test_a_state_without_a_step_size_keeps_the_current_one():
@@ -272,22 +271,23 @@ def test_the_encoder_writes_one_entry():
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("side", ["critic", "actor", "both"])
-def test_a_random_start_leaves_the_global_stream_where_the_parent_loss_does(kind, side):
-    # The random start has its own generator (seeded once, on the first call), so TD3's target
-    # noise and SAC's samples keep the draws they have without FRM.
+def test_a_random_start_draws_from_the_global_stream(kind, side):
+    # The start is drawn from the global RNG (the stream torch.compile traces): a seeded call
+    # repeats exactly, and it moves the stream past where the parent loss leaves it.
     loss, reference = frm(kind, frm_side=side, start="random"), parent(kind)
     batch = make_batch()
-    loss(batch.clone())
-    states = []
-    for module in (loss, reference):
+    outputs, states = [], []
+    for module in (loss, loss, reference):
         torch.manual_seed(7)
-        module(batch.clone())
+        outputs.append(module(batch.clone()))
         states.append(torch.get_rng_state())
-    assert torch.equal(states[0], states[1])
+    assert torch.equal(states[0], states[1]) and not torch.equal(states[0], states[2])
+    for key in ("loss_actor", "loss_qvalue"):
+        assert torch.equal(outputs[0][key], outputs[1][key])
 
 
 def test_random_starts_differ_between_global_seeds():
-    # The start generator is seeded from the global stream: 40 seeds give 40 different starts.
+    # The start comes from the global stream: 40 seeds give 40 different starts.
     starts = set()
     for seed in range(40):
         loss = frm("td3", frm_side="critic", start="random", num_steps=0)
@@ -407,8 +407,8 @@ def test_the_smooth_penalty_is_taken_at_the_delta_pgd_found(kind, side):
         mirrored = value(base, features - delta, params)
     expected = 2.0 * penalty(moved, clean).mean()
     torch.testing.assert_close(out[gap_key], expected, rtol=1e-5, atol=0)
-    mirror = 2.0 * penalty(mirrored, clean).mean()
-    assert abs(mirror / expected - 1) > 0.01  # the network is not symmetric about f
+    # the network is not symmetric about f: per sample, -delta gives another penalty
+    assert not torch.allclose(penalty(mirrored, clean), penalty(moved, clean), rtol=0.01)
 
 
 def test_td3_critic_metadata_is_td3losss_for_the_adversarial_q():

@@ -29,7 +29,7 @@ def run(loss, batch, seed=5):
 
 @pytest.mark.parametrize("frm", [dict(frm_side="none"), dict(eps=0.0), dict(eps=1e-30)])
 def test_matches_sacloss_exactly_when_perturbation_vanishes(batch, frm):
-    # eps=1e-30 runs the FRM path (PGD with rewound noise) while f + delta == f in float32:
+    # eps=1e-30 runs the FRM path (PGD with its one noise draw) while f + delta == f in float32:
     # equality then also proves the final loss draws the same noise as SACLoss.
     nets = make_sac_nets()
     out_plain, td_plain = run(build(SACLoss, nets), batch)

@@ -295,11 +295,13 @@ def test_sac_v1_still_refused():
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("frm_side", ["none", "actor", "critic", "both"])
-def test_a_keyword_call_returns_what_the_tensordict_call_does(kind, frm_side):
-    # TorchRL's test_*_notensordict contract: the keyword call returns the values of out_keys,
-    # so the frm_* diagnostics must be among them exactly when the output holds them
-    _, loss = build(kind, frm_side)
-    loss.make_value_estimator(gamma=0.99)
+def test_a_keyword_call_returns_exactly_what_the_parent_returns(kind, frm_side):
+    # Drop-in: a keyword call gives the parent's values in the parent's number and order (code
+    # that unpacks SACLoss's five values keeps working); the frm_* diagnostics stay in the
+    # TensorDict output, where the recipe's logs read them.
+    parent, loss = build(kind, frm_side)
+    for module in (parent, loss):
+        module.make_value_estimator(gamma=0.99)
     batch = make_batch()
     kwargs = {
         "observation": batch["observation"],
@@ -309,15 +311,15 @@ def test_a_keyword_call_returns_what_the_tensordict_call_does(kind, frm_side):
         "next_terminated": batch["next", "terminated"],
         "next_observation": batch["next", "observation"],
     }
+    assert loss.out_keys == parent.out_keys
     torch.manual_seed(0)
     by_td = loss(batch.clone())
     torch.manual_seed(0)
     by_keyword = loss(**kwargs)
-    frm_keys = sorted(k for k in by_td.keys() if k.startswith("frm_"))
-    assert sorted(k for k in loss.out_keys if k.startswith("frm_")) == frm_keys
-    assert (len(frm_keys) > 0) == (frm_side != "none")
-    assert len(by_keyword) == len(loss.out_keys)
+    torch.manual_seed(0)
+    by_parent = parent(**kwargs)
+    assert len(by_keyword) == len(by_parent) == len(parent.out_keys)
     for key, value in zip(loss.out_keys, by_keyword, strict=True):
         torch.testing.assert_close(value, by_td[key], rtol=0, atol=0, msg=key)
-    loss.eps = 0.0  # a warm-up's start: no diagnostics, and none announced
-    assert not any(k.startswith("frm_") for k in loss.out_keys)
+    frm_keys = [k for k in by_td.keys() if k.startswith("frm_")]
+    assert (len(frm_keys) > 0) == (frm_side != "none")

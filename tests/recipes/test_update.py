@@ -11,6 +11,7 @@ from tensordict import TensorDict
 
 from frm_recipes.config import load_config
 from frm_recipes.factories import make_loss, make_networks, make_optimizers
+from frm_recipes.runs import safe_load
 from frm_recipes.transitions import make_n_step, timeout_as_terminal
 from frm_recipes.update import NonFiniteError, NonFiniteGuard, UpdateStep, timed
 
@@ -180,7 +181,7 @@ def test_nan_observation_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pa
     assert "last good checkpoint (160 frames)" in str(error.value)
     record = json.loads((run_dir / "record.json").read_text())
     assert not record["finished"] and "up to 240 frames" in record["stopped"]
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    state = safe_load(run_dir / "checkpoint.pt")
     assert state["frames"] == 160
     assert all(torch.isfinite(v).all() for v in state["loss"].values() if torch.is_tensor(v))
     assert not (run_dir / "policy.pt").exists()
@@ -278,6 +279,9 @@ def test_cuda_graph_modes_mark_each_step_and_copy_its_outputs(monkeypatch):
     # reduce-overhead / max-autotune replay CUDA graphs into static buffers: every call must be
     # marked as a new step and its outputs copied before the next replay (no compile needed)
     marks = []
+    import frm_recipes.config
+
+    monkeypatch.setattr(frm_recipes.config, "resolve_device", lambda name: torch.device("cuda"))
     monkeypatch.setattr(torch, "compile", lambda fn, mode=None: fn)
     monkeypatch.setattr(torch.compiler, "cudagraph_mark_step_begin", lambda: marks.append(1))
     for mode, marked in (("reduce-overhead", True), ("max-autotune", True), ("default", False)):
@@ -291,6 +295,13 @@ def test_cuda_graph_modes_mark_each_step_and_copy_its_outputs(monkeypatch):
         name = next(iter(returned[0]))
         assert (out[name] is returned[0][name]) is not marked
         assert torch.equal(out[name], returned[0][name])
+
+
+@pytest.mark.parametrize("mode", ["reduce-overhead", "max-autotune"])
+def test_cuda_graph_modes_are_refused_without_a_gpu(mode):
+    with pytest.raises(ValueError, match=f"compile_mode={mode} replays CUDA graphs"):
+        load_config(["compile.compile=true", f"compile.compile_mode={mode}", "env.device=cpu"])
+    load_config(["compile.compile=false", f"compile.compile_mode={mode}", "env.device=cpu"])
 
 
 @pytest.mark.slow

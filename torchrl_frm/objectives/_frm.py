@@ -43,25 +43,6 @@ def _check_mask(mask: Tensor | None) -> Tensor | None:
     return mask
 
 
-class RNGSnapshot:
-    """The global RNG state (CPU, and the CUDA device of ``device``) at construction.
-
-    `restore` rewinds to it, so that every PGD step and the final loss draw the same
-    reparameterisation noise, and the RNG ends where one plain loss call would leave it.
-    """
-
-    def __init__(self, device: torch.device) -> None:
-        self._device = device
-        self._cpu = torch.get_rng_state()
-        self._cuda = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
-
-    def restore(self) -> None:
-        """Rewind the global RNG to the snapshot."""
-        torch.set_rng_state(self._cpu)
-        if self._cuda is not None:
-            torch.cuda.set_rng_state(self._cuda, self._device)
-
-
 def _infer_feature_key(
     actor_network: TensorDictModule, qvalue_network: TensorDictModule, action_key: NestedKey
 ) -> NestedKey:
@@ -87,28 +68,6 @@ class FRMMixin:
     """
 
     encoder_network: TensorDictModule | None
-    _frm_out_keys: list | None = None  # set by select_out_keys (tensordict's out-keys hook)
-
-    @property
-    def out_keys(self) -> list:
-        """The parent's output keys plus the ``frm_*`` diagnostics of the sides active now.
-
-        A keyword call returns the values of these keys, so the diagnostics come back as they do
-        in the output TensorDict; they follow ``eps`` (none while it is 0, e.g. in a warm-up).
-        """
-        if self._frm_out_keys is not None:
-            return self._frm_out_keys
-        keys = list(super().out_keys)
-        if hasattr(self, "pgd_config"):  # the parent's __init__ may ask before FRM is set up
-            for side, name in (("actor", "actor"), ("critic", "qvalue")):
-                if self._side_active(side):
-                    keys += [f"frm_gap_{name}", f"frm_delta_linf_{name}"]
-        return keys
-
-    @out_keys.setter
-    def out_keys(self, values: list) -> None:
-        self._frm_out_keys = values
-
     def _init_frm(
         self,
         *,
@@ -159,7 +118,6 @@ class FRMMixin:
         self.pgd_config = PGDConfig(eps, step_size, num_steps, step_rule, start, norm=norm)
         self.feature_mask: Tensor | None
         self.register_buffer("feature_mask", _check_mask(feature_mask), persistent=False)
-        self._start_generators: dict[torch.device, torch.Generator] = {}
 
         if encoder is not None:
             if len(encoder.out_keys) != 1:
@@ -271,16 +229,9 @@ class FRMMixin:
         return out
 
     def _run_pgd(self, objective, features: Tensor) -> PGDResult:
-        generator = None
-        if self.pgd_config.start == "random":
-            generator = self._start_generators.get(features.device)
-            if generator is None:
-                generator = torch.Generator(features.device)
-                generator.manual_seed(int(torch.randint(2**62, ())))
-                self._start_generators[features.device] = generator
-        return self.pgd_config.run(
-            objective, features, generator=generator, check_finite=False, mask=self.feature_mask
-        )
+        # a random start draws from the global RNG: the one stream torch.compile traces (and
+        # CUDA graphs replay), so the update stays one graph; it advances that stream
+        return self.pgd_config.run(objective, features, check_finite=False, mask=self.feature_mask)
 
     def _diagnostics(
         self, side: str, gap: Tensor, result: PGDResult, tensordict: TensorDictBase

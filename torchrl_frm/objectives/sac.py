@@ -4,15 +4,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor
+from torch import distributions as D
+from torch.distributions.utils import _sum_rightmost
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import TanhNormal
 from torchrl.objectives import SACLoss
-from torchrl.objectives.sac import compute_rsample_log_prob
 
-from torchrl_frm.objectives._frm import FRMMixin, FRMSide, Objective, RNGSnapshot
+from torchrl_frm.objectives._frm import FRMMixin, FRMSide, Objective
 from torchrl_frm.pgd import Norm, Start, StepRule
 
 
@@ -25,9 +28,10 @@ class FRMSACLoss(FRMMixin, SACLoss):
 
     Actor side (eqs. 10-12, with SAC's entropy term): PGD maximises the per-sample actor loss
     ``alpha * log pi(a~|f + delta) - min_i Q_i(f + delta, a~)``, ``a~`` the reparameterised action,
-    with actor and critic frozen and the reparameterisation noise fixed across PGD steps (the
-    global RNG is rewound before each draw, so the final loss uses that same noise and the RNG
-    ends where one SACLoss call leaves it). The actor loss is then taken at ``f + delta``.
+    with actor and critic frozen and the reparameterisation noise fixed: one standard normal draw,
+    taken from the global RNG as SACLoss's ``rsample`` takes it, serves every PGD step and the final
+    loss, so the RNG ends where one SACLoss call leaves it and the whole update traces into one
+    ``torch.compile`` graph. The actor loss is then taken at ``f + delta``.
 
     ``critic_objective="smooth"`` regresses the clean Q onto the soft target and adds
     ``critic_beta * max_delta mean_i (Q_i(f + delta) - Q_i(f))^2``; ``actor_objective="smooth"``
@@ -167,21 +171,19 @@ class FRMSACLoss(FRMMixin, SACLoss):
         td_error = (qvalues - target_value).abs().detach().max(0)[0]
         return loss, {"td_error": td_error}
 
-    def _frozen_actor_loss(
-        self, tensordict: TensorDictBase, feature: Tensor, noise: RNGSnapshot
-    ) -> Tensor:
-        """Per-sample ``alpha log pi - min Q`` with every parameter frozen and fixed noise."""
-        noise.restore()
+    def _sampled_actor_loss(
+        self, tensordict: TensorDictBase, feature: Tensor, params, noise: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Per-sample ``alpha log pi(a~|f) - min_i Q_i(f, a~)``; ``a~`` drawn by ``noise``.
+
+        SACLoss.actor_loss's arithmetic, critic parameters detached as there.
+        """
         td = self._with_feature(tensordict, feature)
         with (
             set_exploration_type(ExplorationType.RANDOM),
-            (
-                self._cached_detach_actor_network_params.to_module(
-                    self.actor_network, preserve_module_state=False
-                )
-            ),
+            params.to_module(self.actor_network, preserve_module_state=False),
         ):
-            action, log_prob = compute_rsample_log_prob(self.actor_network.get_dist(td))
+            action, log_prob = reparameterised_sample(self.actor_network.get_dist(td), noise)
         td_q = td.select(*self.qvalue_network.in_keys, strict=False)
         td_q.set(self.tensor_keys.action, action)
         min_q = (
@@ -190,7 +192,23 @@ class FRMSACLoss(FRMMixin, SACLoss):
             .min(0)[0]
             .squeeze(-1)
         )
-        return self._alpha * log_prob - min_q
+        return self._alpha * log_prob - min_q, log_prob
+
+    def _standard_normal_noise(self, tensordict: TensorDictBase, features: Tensor) -> Tensor:
+        """The standard normal draw SACLoss's ``rsample`` would take now, ``[*batch, action]``.
+
+        Drawn once per actor loss from the global RNG, as ``Normal.rsample`` draws it: every PGD
+        step and the final loss reuse it, so the RNG ends where one SACLoss call leaves it and
+        nothing host-side (no RNG rewind) breaks a ``torch.compile`` graph.
+        """
+        action = tensordict.get(self.tensor_keys.action, None)
+        if action is None:
+            with self._cached_detach_actor_network_params.to_module(
+                self.actor_network, preserve_module_state=False
+            ):
+                dist = self.actor_network.get_dist(self._with_feature(tensordict, features))
+            action = normal_root(dist).loc
+        return torch.empty_like(action).normal_()
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
         """SAC's actor loss, taken at actor-side adversarial features when that side is on."""
@@ -206,23 +224,67 @@ class FRMSACLoss(FRMMixin, SACLoss):
         keys.discard(self.tensor_keys.action)
         base = tensordict.select(*keys, strict=False)
         features = base.get(self.tensor_keys.feature)
-        noise = RNGSnapshot(features.device)
+        noise = self._standard_normal_noise(tensordict, features)
+        frozen = self._cached_detach_actor_network_params
 
         def objective(feature: Tensor) -> Tensor:
-            return self._frozen_actor_loss(base, feature, noise)
+            return self._sampled_actor_loss(base, feature, frozen, noise)[0]
 
         result = self._run_pgd(objective, features)
-        noise.restore()
-        loss_adv, metadata = super().actor_loss(
-            self._with_feature(tensordict, features + result.delta)
+        weights = self._maybe_get_priority_weight(tensordict)
+        params = self.actor_network_params
+        adversarial, log_prob = self._sampled_actor_loss(
+            base, features + result.delta, params, noise
         )
+        loss_adv = self._reduce_loss(adversarial, tensordict=tensordict, weights=weights)
 
         def clean_loss() -> Tensor:
-            noise.restore()
-            return super(FRMSACLoss, self).actor_loss(tensordict)[0]
+            clean = self._sampled_actor_loss(base, features, params, noise)[0]
+            return self._reduce_loss(clean, tensordict=tensordict, weights=weights)
 
         loss, diagnostics = self._mix_with_clean(
             "actor", loss_adv, clean_loss, result, objective, features, tensordict
         )
         self._frm_diagnostics.update(diagnostics)
-        return loss, metadata
+        return loss, {"log_prob": log_prob.detach()}
+
+
+def normal_root(dist: D.Distribution) -> D.Normal:
+    """The Normal under ``dist``'s transforms and ``Independent`` wrappers (TanhNormal's too).
+
+    Raises ``ValueError`` for a distribution not built on one Normal: FRMSACLoss's actor side
+    reuses one standard normal draw across PGD steps, which needs that structure.
+    """
+    root = dist.base_dist if isinstance(dist, D.TransformedDistribution) else dist
+    while isinstance(root, D.Independent):
+        root = root.base_dist
+    if not isinstance(root, D.Normal):
+        raise ValueError(
+            "FRMSACLoss's actor side needs an action distribution built on a Normal "
+            f"(TanhNormal, IndependentNormal, Normal), got {type(dist).__name__}."
+        )
+    return root
+
+
+def reparameterised_sample(dist: D.Distribution, noise: Tensor) -> tuple[Tensor, Tensor]:
+    """``compute_rsample_log_prob(dist)`` when its standard normal draw is ``noise``.
+
+    The same arithmetic as ``Normal.rsample`` (``loc + noise * scale``) and, for a TanhNormal,
+    its ``rsample_and_log_prob`` (the log-prob scored at the pre-tanh value), so a draw of
+    ``noise`` equal to the one ``rsample`` takes gives SACLoss's action and log-prob bit for bit.
+    Returns ``(action [*batch, action], log_prob [*batch])``.
+    """
+    root = normal_root(dist)
+    preimage = root.loc + noise * root.scale
+    if isinstance(dist, TanhNormal):
+        transform = dist.transforms[0]
+        action = transform(preimage)
+        jacobian = transform.log_abs_det_jacobian(preimage, action)
+        return action, dist.base_dist.log_prob(preimage) - _sum_rightmost(
+            jacobian, len(dist.event_shape)
+        )
+    action = preimage
+    if isinstance(dist, D.TransformedDistribution):
+        for transform in dist.transforms:
+            action = transform(action)
+    return action, dist.log_prob(action)

@@ -1,0 +1,80 @@
+"""The "Choosing an FRM setting" page: every variant's driving, failure under attack and cost.
+
+One row per trained variant (the study's four and the robust presets) from the committed
+records: clean closed-loop crash rates and route completion (``record.json``), the failure rate
+clean and under the strongest attack at eps 0.05 (``attacks.json``), and the cost of one update
+of its FRM side(s) against TD3Loss (``results/benchmarks/frm_update.json``, TD3, compiled when
+that record has compiled rows). The prose, with the recommendation, is ``choosing.md.tmpl``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from string import Template
+
+from frm_recipes.report.claims import ATTACK_EPS
+from frm_recipes.report.loading import MODES, VARIANTS, closed_loop, describe, under_attack
+from frm_recipes.report.statistics import mean_std
+
+TEMPLATE = Path(__file__).with_name("choosing.md.tmpl")
+SIDE_ROW = {  # a variant's FRM side(s) -> its row in frm_update.json
+    "cat": "td3_plain",
+    "actor": "td3_frm_actor",
+    "critic": "td3_frm_critic",
+    "joint": "td3_frm_both",
+}
+
+
+def update_cost(costs: dict, variant: str) -> tuple[str, str]:
+    """``(ratio to TD3Loss, mode)`` of the FRM side(s) ``variant`` trains, from frm_update.json.
+
+    The compiled rows where the record has every side's, else the fused ones.
+    """
+    median = costs["median_ms"]
+    mode = "compiled" if set(SIDE_ROW.values()) <= set(median.get("compiled", {})) else "fused"
+    ratio = median[mode][SIDE_ROW[variant]] / median[mode]["td3_plain"]
+    return f"{ratio:.2f}x", mode
+
+
+def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str], str]:
+    """The table's lines (header, rule, a row per group with an attack record) and its mode."""
+    lines = [
+        "| variant | seeds | what it trains | crash normal / adversarial | route completion "
+        f"| failure clean | failure, strongest attack at eps {ATTACK_EPS:g} | update cost |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    mode = "fused"
+    for name, group in groups.items():
+        measured = [run for run in group if run.get("attacks")]
+        if not measured:
+            continue
+        config = group[0]["record"]["config"]
+        crash = [mean_std([closed_loop(r, m, "crash_rate") for r in group]) for m in MODES]
+        completion = mean_std([closed_loop(r, "normal", "route_completion") for r in group])
+        clean = mean_std([under_attack(r, 0.0, "failure_rate") for r in measured])
+        attacked = mean_std([under_attack(r, ATTACK_EPS, "failure_rate") for r in measured])
+        cost, mode = update_cost(costs, config["loss"]["variant"])
+        lines.append(
+            f"| {name} | {len(group)} | {describe(config)} | {crash[0]} / {crash[1]} "
+            f"| {completion} | {clean} | {attacked} | {cost} |"
+        )
+    return lines, mode
+
+
+def render_choosing(groups: dict[str, list[dict]], costs: dict, costs_name: str) -> str:
+    """The page: the template with the table and where its numbers come from."""
+    order = [v for v in VARIANTS if v in groups] + [n for n in groups if n not in VARIANTS]
+    lines, mode = choosing_rows({name: groups[name] for name in order}, costs)
+    return Template(TEMPLATE.read_text()).substitute(
+        table="\n".join(lines),
+        cost_mode=mode,
+        costs=costs_name,
+        machine=costs.get("machine", "unknown"),
+        eager_td3_ms=f"{costs['median_ms']['eager']['td3_plain']:.2f}",
+    )
+
+
+def load_costs(path: Path) -> dict:
+    """``frm_update.json``: the update-cost benchmark's record."""
+    return json.loads(path.read_text())
