@@ -183,7 +183,8 @@ def recipe_counts(device: torch.device) -> dict:
             "collector.total_frames=2000",
             "collector.init_random_frames=0",
             "replay_buffer.batch_size=64",
-        ]
+            "compile.compile=false",  # eager counts each op's syncs; the compiled FRM graph has
+        ]  # none by construction (a host read would break the fullgraph tests)
     )
     env = make_env(cfg, device)
     env.dense = True  # the GPU path, whatever the device

@@ -538,3 +538,25 @@ def test_restarts_keep_the_clean_objective_and_name_their_error():
     assert str(error.value) == "restarts need a per-sample objective of shape (5,), got ()."
     assert PGDConfig.evaluation() == PGDConfig.evaluation(0.05)
     assert PGDConfig.evaluation().eps == 0.05
+
+
+@pytest.mark.slow
+def test_the_evaluation_attack_compiles_into_one_graph_with_random_starts_and_restarts():
+    # The metrics' PGD (random start, restarts) traces with fullgraph=True when it draws from the
+    # global RNG and skips the host-side finiteness check, and gives the eager perturbation.
+    net = torch.nn.Sequential(torch.nn.Linear(6, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
+    config = PGDConfig.evaluation(eps=0.05, num_steps=5, restarts=2)
+    features = torch.randn(8, 6)
+
+    def attack(features):
+        clean = net(features).detach()
+        objective = lambda x: (net(x) - clean).pow(2).sum(-1)  # noqa: E731
+        return config.run(objective, features, check_finite=False).delta
+
+    torch._dynamo.reset()
+    compiled = torch.compile(attack, fullgraph=True, backend="aot_eager")
+    torch.manual_seed(0)
+    expected = attack(features)
+    torch.manual_seed(0)
+    torch.testing.assert_close(compiled(features), expected)
+    assert expected.abs().max() == pytest.approx(0.05)

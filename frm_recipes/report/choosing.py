@@ -37,13 +37,17 @@ def update_cost(costs: dict, variant: str) -> tuple[str, str]:
     return f"{ratio:.2f}x", mode
 
 
-def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str], str]:
-    """The table's lines (header, rule, a row per group with an attack record) and its mode."""
+def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str], list[str], str]:
+    """The results table, the settings table and the cost's mode.
+
+    Each table: header, rule, then one row per group that has an attack record.
+    """
     lines = [
-        "| variant | seeds | what it trains | crash normal / adversarial | route completion "
-        f"| failure clean | failure, strongest attack at eps {ATTACK_EPS:g} | update cost |",
-        "|---|---|---|---|---|---|---|---|",
+        "| variant | seeds | crash normal / adversarial | route completion | failure clean "
+        f"| failure under attack (eps {ATTACK_EPS:g}) | update cost |",
+        "|---|---|---|---|---|---|---|",
     ]
+    settings = ["| variant | what it trains |", "|---|---|"]
     mode = "fused"
     for name, group in groups.items():
         measured = [run for run in group if run.get("attacks")]
@@ -56,18 +60,20 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
         attacked = mean_std([under_attack(r, ATTACK_EPS, "failure_rate") for r in measured])
         cost, mode = update_cost(costs, config["loss"]["variant"])
         lines.append(
-            f"| {name} | {len(group)} | {describe(config)} | {crash[0]} / {crash[1]} "
-            f"| {completion} | {clean} | {attacked} | {cost} |"
+            f"| {name} | {len(group)} | {crash[0]} / {crash[1]} | {completion} | {clean} "
+            f"| {attacked} | {cost} |"
         )
-    return lines, mode
+        settings.append(f"| {name} | {describe(config)} |")
+    return lines, settings, mode
 
 
 def render_choosing(groups: dict[str, list[dict]], costs: dict, costs_name: str) -> str:
     """The page: the template with the table and where its numbers come from."""
     order = [v for v in VARIANTS if v in groups] + [n for n in groups if n not in VARIANTS]
-    lines, mode = choosing_rows({name: groups[name] for name in order}, costs)
+    lines, settings, mode = choosing_rows({name: groups[name] for name in order}, costs)
     return Template(TEMPLATE.read_text()).substitute(
         table="\n".join(lines),
+        settings="\n".join(settings),
         cost_mode=mode,
         costs=costs_name,
         machine=costs.get("machine", "unknown"),

@@ -38,6 +38,7 @@ from frm_recipes.runs import (
     load_record,
     load_run,
     missing_files,
+    safe_load,
     write_json,
 )
 from torchrl_frm.envs.adversary import SAMPLE_PERIOD
@@ -209,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     if not args.states.is_file():
         parser.error(f"no shared states at {args.states}; make them with --make-states RUN")
-    states = TensorDict(torch.load(args.states, weights_only=True), batch_size=[])
+    states = TensorDict(safe_load(args.states), batch_size=[])
     states.batch_size = states["observation"].shape[:1]
     for run in args.run_dirs:
         out = run / "robustness.json"

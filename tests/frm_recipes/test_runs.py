@@ -160,10 +160,10 @@ def test_a_saved_run_loads_back_its_trained_networks(tmp_path):
     run = load("cat_frm").main([*TINY, "loss.variant=critic", f"output.dir={tmp_path}"])
     cfg, actor, loss, env = load_run(run)
     assert cfg["loss"]["variant"] == "critic" and env.batch_size.numel() == 4
-    saved = torch.load(run / "policy.pt", weights_only=True)
+    saved = safe_load(run / "policy.pt")
     for key, value in actor.state_dict().items():
         assert torch.equal(value, saved[key]), key
-    critic = torch.load(run / "critic.pt", weights_only=True)
+    critic = safe_load(run / "critic.pt")
     for key, value in loss.qvalue_network_params.state_dict().items():
         assert torch.equal(value, critic[key]), key
 

@@ -68,7 +68,7 @@ CONFIGS = {
     "mask": dict(frm_side="both", feature_mask=torch.tensor([True, False] * (OBS_DIM // 2))),
     "encoder": dict(frm_side="both"),
 }
-FAST = [("td3", "both"), ("sac", "both")]
+FAST = [("td3", "both")]  # the rest (tens of seconds each to trace and compile) run with -m slow
 
 
 def build(kind: str, config: str):
@@ -132,7 +132,7 @@ def test_the_update_traces_into_one_graph_and_computes_the_eager_values(kind, co
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["td3", "sac"])
+@pytest.mark.parametrize("kind", ["td3", pytest.param("sac", marks=pytest.mark.slow)])
 def test_an_eps_schedule_does_not_recompile(kind):
     from torch._dynamo.utils import counters
 

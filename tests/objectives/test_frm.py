@@ -130,6 +130,7 @@ def test_a_side_is_active_when_pgd_can_move(kind, num_steps, start, active):
     loss = frm(kind, frm_side="critic", num_steps=num_steps, start=start)
     out = loss(make_batch())
     assert ("frm_gap_qvalue" in out.keys()) is active
+    assert ("frm_gap_qvalue" in loss.out_keys) is (active and kind == "td3")  # TD3Loss's rule
 
 
 def test_a_state_without_a_step_size_keeps_the_current_one():

@@ -215,3 +215,35 @@ def test_all_true_mask_equals_no_mask_exactly(batch):
     masked, _ = run(build(nets=nets, feature_mask=torch.ones(OBS_DIM, dtype=torch.bool)), batch)
     for key in SHARED:
         assert torch.equal(out[key], masked[key]), key
+
+
+@pytest.mark.parametrize("kind", ["tanh_normal", "independent_normal"])
+def test_one_noise_draw_gives_rsamples_action_and_log_prob(kind):
+    # The actor side draws the standard normal once, as Normal.rsample does: reusing it gives
+    # compute_rsample_log_prob's action and log-prob bit for bit.
+    from torch import distributions as D
+    from torchrl.modules import TanhNormal
+    from torchrl.objectives.sac import compute_rsample_log_prob
+
+    from torchrl_frm.objectives.sac import _reparameterised_sample
+
+    loc, scale = torch.randn(5, ACT_DIM), torch.rand(5, ACT_DIM) + 0.1
+    if kind == "tanh_normal":
+        dist = TanhNormal(loc, scale, low=-torch.ones(ACT_DIM), high=torch.ones(ACT_DIM) * 2)
+    else:
+        dist = D.Independent(D.Normal(loc, scale), 1)
+    torch.manual_seed(3)
+    expected = compute_rsample_log_prob(dist)
+    torch.manual_seed(3)
+    got = _reparameterised_sample(dist, torch.empty_like(loc).normal_())
+    for a, b in zip(got, expected, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_an_action_distribution_not_built_on_a_normal_is_refused():
+    from torch import distributions as D
+
+    from torchrl_frm.objectives.sac import _reparameterised_sample
+
+    with pytest.raises(ValueError, match="built on a Normal"):
+        _reparameterised_sample(D.Uniform(torch.zeros(2), torch.ones(2)), torch.zeros(2))

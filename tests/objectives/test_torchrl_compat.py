@@ -295,10 +295,11 @@ def test_sac_v1_still_refused():
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("frm_side", ["none", "actor", "critic", "both"])
-def test_a_keyword_call_returns_exactly_what_the_parent_returns(kind, frm_side):
-    # Drop-in: a keyword call gives the parent's values in the parent's number and order (code
-    # that unpacks SACLoss's five values keeps working); the frm_* diagnostics stay in the
-    # TensorDict output, where the recipe's logs read them.
+def test_a_keyword_call_returns_the_parents_values_as_each_parent_does(kind, frm_side):
+    # The two TorchRL suites ask different things of out_keys, and each subclass follows its
+    # parent: test_td3_notensordict rebuilds TD3Loss's whole output from the keyword call, so
+    # FRMTD3Loss returns TD3Loss's values and then the frm_* diagnostics; test_sac_notensordict
+    # unpacks exactly SACLoss's five values, so FRMSACLoss returns those and nothing else.
     parent, loss = build(kind, frm_side)
     for module in (parent, loss):
         module.make_value_estimator(gamma=0.99)
@@ -311,15 +312,17 @@ def test_a_keyword_call_returns_exactly_what_the_parent_returns(kind, frm_side):
         "next_terminated": batch["next", "terminated"],
         "next_observation": batch["next", "observation"],
     }
-    assert loss.out_keys == parent.out_keys
     torch.manual_seed(0)
     by_td = loss(batch.clone())
     torch.manual_seed(0)
     by_keyword = loss(**kwargs)
-    torch.manual_seed(0)
-    by_parent = parent(**kwargs)
-    assert len(by_keyword) == len(by_parent) == len(parent.out_keys)
+    frm_keys = sorted(k for k in by_td.keys() if k.startswith("frm_"))
+    assert (len(frm_keys) > 0) == (frm_side != "none")
+    expected_keys = list(parent.out_keys) + (frm_keys if kind == "td3" else [])
+    assert sorted(loss.out_keys) == sorted(expected_keys)
+    assert loss.out_keys[: len(parent.out_keys)] == list(parent.out_keys)
+    assert len(by_keyword) == len(expected_keys)
     for key, value in zip(loss.out_keys, by_keyword, strict=True):
         torch.testing.assert_close(value, by_td[key], rtol=0, atol=0, msg=key)
-    frm_keys = [k for k in by_td.keys() if k.startswith("frm_")]
-    assert (len(frm_keys) > 0) == (frm_side != "none")
+    loss.eps = 0.0  # a warm-up's start: no diagnostics, and none announced
+    assert loss.out_keys == list(parent.out_keys)

@@ -28,7 +28,7 @@ class FakeEnv:
 
 
 def build(overrides, seed=0):
-    cfg = load_config(["network.hidden=[32,32]", *overrides])
+    cfg = load_config(["network.hidden=[32,32]", "compile.compile=false", *overrides])
     torch.manual_seed(seed)
     env, device = FakeEnv(), torch.device("cpu")
     actor, qvalue = make_networks(cfg, env, device)

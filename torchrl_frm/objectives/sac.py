@@ -14,6 +14,7 @@ from torch.distributions.utils import _sum_rightmost
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TanhNormal
 from torchrl.objectives import SACLoss
+from torchrl.objectives.sac import compute_rsample_log_prob
 
 from torchrl_frm.objectives._frm import FRMMixin, FRMSide, Objective
 from torchrl_frm.pgd import Norm, Start, StepRule
@@ -31,7 +32,9 @@ class FRMSACLoss(FRMMixin, SACLoss):
     with actor and critic frozen and the reparameterisation noise fixed: one standard normal draw,
     taken from the global RNG as SACLoss's ``rsample`` takes it, serves every PGD step and the final
     loss, so the RNG ends where one SACLoss call leaves it and the whole update traces into one
-    ``torch.compile`` graph. The actor loss is then taken at ``f + delta``.
+    ``torch.compile`` graph (for an action distribution built on one Normal; any other rewinds the
+    RNG before each draw, eagerly). The actor loss is then taken at ``f + delta``. A keyword call
+    returns SACLoss's five values; the ``frm_*`` diagnostics are in the output TensorDict.
 
     ``critic_objective="smooth"`` regresses the clean Q onto the soft target and adds
     ``critic_beta * max_delta mean_i (Q_i(f + delta) - Q_i(f))^2``; ``actor_objective="smooth"``
@@ -172,18 +175,24 @@ class FRMSACLoss(FRMMixin, SACLoss):
         return loss, {"td_error": td_error}
 
     def _sampled_actor_loss(
-        self, tensordict: TensorDictBase, feature: Tensor, params, noise: Tensor
+        self, tensordict: TensorDictBase, feature: Tensor, params, noise: Tensor | RNGSnapshot
     ) -> tuple[Tensor, Tensor]:
-        """Per-sample ``alpha log pi(a~|f) - min_i Q_i(f, a~)``; ``a~`` drawn by ``noise``.
+        """Per-sample ``alpha log pi(a~|f) - min_i Q_i(f, a~)`` and ``log pi``, ``a~`` by ``noise``.
 
-        SACLoss.actor_loss's arithmetic, critic parameters detached as there.
+        SACLoss.actor_loss's arithmetic, critic parameters detached as there. ``noise``: the
+        standard normal draw (`_fixed_noise`), or a snapshot the global RNG is rewound to.
         """
         td = self._with_feature(tensordict, feature)
         with (
             set_exploration_type(ExplorationType.RANDOM),
             params.to_module(self.actor_network, preserve_module_state=False),
         ):
-            action, log_prob = reparameterised_sample(self.actor_network.get_dist(td), noise)
+            dist = self.actor_network.get_dist(td)
+            if isinstance(noise, RNGSnapshot):
+                noise.restore()
+                action, log_prob = compute_rsample_log_prob(dist)
+            else:
+                action, log_prob = _reparameterised_sample(dist, noise)
         td_q = td.select(*self.qvalue_network.in_keys, strict=False)
         td_q.set(self.tensor_keys.action, action)
         min_q = (
@@ -194,21 +203,23 @@ class FRMSACLoss(FRMMixin, SACLoss):
         )
         return self._alpha * log_prob - min_q, log_prob
 
-    def _standard_normal_noise(self, tensordict: TensorDictBase, features: Tensor) -> Tensor:
-        """The standard normal draw SACLoss's ``rsample`` would take now, ``[*batch, action]``.
+    def _fixed_noise(self, tensordict: TensorDictBase, features: Tensor) -> Tensor | RNGSnapshot:
+        """The reparameterisation noise every PGD step and the final loss share.
 
-        Drawn once per actor loss from the global RNG, as ``Normal.rsample`` draws it: every PGD
-        step and the final loss reuse it, so the RNG ends where one SACLoss call leaves it and
-        nothing host-side (no RNG rewind) breaks a ``torch.compile`` graph.
+        For an action distribution built on one Normal (TanhNormal, IndependentNormal): the
+        standard normal draw SACLoss's ``rsample`` would take now, drawn once from the global RNG
+        as ``Normal.rsample`` draws it, so the RNG ends where one SACLoss call leaves it and the
+        update stays one ``torch.compile`` graph. For any other (a composite action, say): a
+        snapshot of the global RNG, rewound before each draw (a host-side step: eager only).
         """
-        action = tensordict.get(self.tensor_keys.action, None)
-        if action is None:
-            with self._cached_detach_actor_network_params.to_module(
-                self.actor_network, preserve_module_state=False
-            ):
-                dist = self.actor_network.get_dist(self._with_feature(tensordict, features))
-            action = normal_root(dist).loc
-        return torch.empty_like(action).normal_()
+        with self._cached_detach_actor_network_params.to_module(
+            self.actor_network, preserve_module_state=False
+        ):
+            dist = self.actor_network.get_dist(self._with_feature(tensordict, features))
+        root = _normal_root(dist)
+        if root is None:
+            return RNGSnapshot(features.device)
+        return torch.empty_like(root.loc).normal_()
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
         """SAC's actor loss, taken at actor-side adversarial features when that side is on."""
@@ -224,49 +235,74 @@ class FRMSACLoss(FRMMixin, SACLoss):
         keys.discard(self.tensor_keys.action)
         base = tensordict.select(*keys, strict=False)
         features = base.get(self.tensor_keys.feature)
-        noise = self._standard_normal_noise(tensordict, features)
+        noise = self._fixed_noise(base, features)
         frozen = self._cached_detach_actor_network_params
 
         def objective(feature: Tensor) -> Tensor:
             return self._sampled_actor_loss(base, feature, frozen, noise)[0]
 
         result = self._run_pgd(objective, features)
-        weights = self._maybe_get_priority_weight(tensordict)
-        params = self.actor_network_params
-        adversarial, log_prob = self._sampled_actor_loss(
-            base, features + result.delta, params, noise
-        )
-        loss_adv = self._reduce_loss(adversarial, tensordict=tensordict, weights=weights)
+        adversarial = self._with_feature(tensordict, features + result.delta)
+        if isinstance(noise, RNGSnapshot):  # SACLoss's own loss, at the rewound RNG
+            noise.restore()
+            loss_adv, metadata = super().actor_loss(adversarial)
 
-        def clean_loss() -> Tensor:
-            clean = self._sampled_actor_loss(base, features, params, noise)[0]
-            return self._reduce_loss(clean, tensordict=tensordict, weights=weights)
+            def clean_loss() -> Tensor:
+                noise.restore()
+                return super(FRMSACLoss, self).actor_loss(tensordict)[0]
+
+        else:
+            weights = self._maybe_get_priority_weight(tensordict)
+            params = self.actor_network_params
+            per_sample, log_prob = self._sampled_actor_loss(
+                base, features + result.delta, params, noise
+            )
+            loss_adv = self._reduce_loss(per_sample, tensordict=tensordict, weights=weights)
+            metadata = {"log_prob": log_prob.detach()}
+
+            def clean_loss() -> Tensor:
+                clean = self._sampled_actor_loss(base, features, params, noise)[0]
+                return self._reduce_loss(clean, tensordict=tensordict, weights=weights)
 
         loss, diagnostics = self._mix_with_clean(
             "actor", loss_adv, clean_loss, result, objective, features, tensordict
         )
         self._frm_diagnostics.update(diagnostics)
-        return loss, {"log_prob": log_prob.detach()}
+        return loss, metadata
 
 
-def normal_root(dist: D.Distribution) -> D.Normal:
+class RNGSnapshot:
+    """The global RNG state (CPU, and the CUDA device of ``device``) at construction.
+
+    `restore` rewinds to it, so that every PGD step and the final loss draw the same
+    reparameterisation noise, and the RNG ends where one plain loss call would leave it.
+    Host-side: the fallback for action distributions not built on one Normal.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self._device = device
+        self._cpu = torch.get_rng_state()
+        self._cuda = torch.cuda.get_rng_state(device) if device.type == "cuda" else None
+
+    def restore(self) -> None:
+        """Rewind the global RNG to the snapshot."""
+        torch.set_rng_state(self._cpu)
+        if self._cuda is not None:
+            torch.cuda.set_rng_state(self._cuda, self._device)
+
+
+def _normal_root(dist: D.Distribution) -> D.Normal | None:
     """The Normal under ``dist``'s transforms and ``Independent`` wrappers (TanhNormal's too).
 
-    Raises ``ValueError`` for a distribution not built on one Normal: FRMSACLoss's actor side
-    reuses one standard normal draw across PGD steps, which needs that structure.
+    None for a distribution not built on one Normal (a composite one, a Delta, ...).
     """
     root = dist.base_dist if isinstance(dist, D.TransformedDistribution) else dist
     while isinstance(root, D.Independent):
         root = root.base_dist
-    if not isinstance(root, D.Normal):
-        raise ValueError(
-            "FRMSACLoss's actor side needs an action distribution built on a Normal "
-            f"(TanhNormal, IndependentNormal, Normal), got {type(dist).__name__}."
-        )
-    return root
+    return root if isinstance(root, D.Normal) else None
 
 
-def reparameterised_sample(dist: D.Distribution, noise: Tensor) -> tuple[Tensor, Tensor]:
+def _reparameterised_sample(dist: D.Distribution, noise: Tensor) -> tuple[Tensor, Tensor]:
     """``compute_rsample_log_prob(dist)`` when its standard normal draw is ``noise``.
 
     The same arithmetic as ``Normal.rsample`` (``loc + noise * scale``) and, for a TanhNormal,
@@ -274,7 +310,12 @@ def reparameterised_sample(dist: D.Distribution, noise: Tensor) -> tuple[Tensor,
     ``noise`` equal to the one ``rsample`` takes gives SACLoss's action and log-prob bit for bit.
     Returns ``(action [*batch, action], log_prob [*batch])``.
     """
-    root = normal_root(dist)
+    root = _normal_root(dist)
+    if root is None:
+        raise ValueError(
+            "a fixed-noise sample needs an action distribution built on a Normal "
+            f"(TanhNormal, IndependentNormal, Normal), got {type(dist).__name__}."
+        )
     preimage = root.loc + noise * root.scale
     if isinstance(dist, TanhNormal):
         transform = dist.transforms[0]

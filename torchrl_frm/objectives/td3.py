@@ -129,6 +129,31 @@ class FRMTD3Loss(FRMMixin, TD3Loss):
             actor_beta=actor_beta,
         )
 
+    _frm_out_keys: list | None = None  # set by select_out_keys (tensordict's out-keys hook)
+
+    @property
+    def out_keys(self) -> list:
+        """TD3Loss's output keys, then the ``frm_*`` diagnostics of the sides active now.
+
+        TD3Loss's contract: a keyword call returns the value of every entry of its output
+        TensorDict (TorchRL's ``test_td3_notensordict`` rebuilds the output from it), so the
+        diagnostics come after TD3Loss's own values, in this order; they follow ``eps`` (none
+        while it is 0, e.g. in a warm-up). SACLoss's contract is its five losses only, and
+        `FRMSACLoss` keeps exactly those.
+        """
+        if self._frm_out_keys is not None:
+            return self._frm_out_keys
+        keys = list(super().out_keys)
+        if hasattr(self, "pgd_config"):  # the parent's __init__ may ask before FRM is set up
+            for side, name in (("actor", "actor"), ("critic", "qvalue")):
+                if self._side_active(side):
+                    keys += [f"frm_gap_{name}", f"frm_delta_linf_{name}"]
+        return keys
+
+    @out_keys.setter
+    def out_keys(self, values: list) -> None:
+        self._frm_out_keys = values
+
     @property
     def _frozen_qvalue_params(self) -> TensorDictParams:
         return self._cached_detach_qvalue_network_params

@@ -1,0 +1,82 @@
+"""frm_recipes.report.choosing: the "Choosing an FRM setting" page from records."""
+
+import pytest
+
+from frm_recipes.report.choosing import choosing_rows, render_choosing, update_cost
+
+COSTS = {
+    "machine": "x86_64",
+    "median_ms": {
+        "eager": {"td3_plain": 15.0},
+        "fused": {"td3_plain": 10.0, "td3_frm_actor": 15.0, "td3_frm_critic": 16.0},
+        "compiled": {"td3_plain": 8.0, "td3_frm_both": 20.0},
+    },
+}
+COSTS["median_ms"]["fused"]["td3_frm_both"] = 25.0
+
+
+def run(variant, crash, failure_clean, failure_attacked, attacks=True):
+    cell = lambda f: {"normal/failure_rate": f, "adversarial/failure_rate": f + 0.2}  # noqa: E731
+    final = {
+        "normal/crash_rate": crash,
+        "adversarial/crash_rate": crash + 0.1,
+        "normal/route_completion": 1 - crash,
+    }
+    return {
+        "record": {
+            "config": {"loss": {"variant": variant, "eps": 0.05, "step_size": 0.01}},
+            "final": final,
+        },
+        "robustness": None,
+        "attacks": {"clean": cell(failure_clean), "strongest": {"0.05": cell(failure_attacked)}}
+        if attacks
+        else None,
+    }
+
+
+def test_the_cost_is_the_compiled_ratio_only_where_every_side_was_compiled():
+    assert update_cost(COSTS, "joint") == ("2.50x", "fused")  # compiled rows incomplete
+    full = {**COSTS, "median_ms": {**COSTS["median_ms"]}}
+    full["median_ms"]["compiled"] = {
+        "td3_plain": 8.0,
+        "td3_frm_actor": 12.0,
+        "td3_frm_critic": 12.0,
+        "td3_frm_both": 20.0,
+    }
+    assert update_cost(full, "joint") == ("2.50x", "compiled")
+    assert update_cost(full, "cat") == ("1.00x", "compiled")
+    with pytest.raises(KeyError):
+        update_cost(full, "unknown")
+
+
+def test_each_measured_group_gets_its_figures_and_unmeasured_ones_are_left_out():
+    groups = {
+        "cat": [run("cat", 0.1, 0.1, 0.8), run("cat", 0.3, 0.3, 1.0)],
+        "joint_l2loss": [run("joint", 0.0, 0.1, 0.2)],
+        "unmeasured": [run("actor", 0.0, 0.0, 0.0, attacks=False)],
+    }
+    lines, settings, mode = choosing_rows(groups, COSTS)
+    assert mode == "fused" and len(lines) == 4 and len(settings) == 4
+    cat = lines[2].split(" | ")
+    assert cat[0] == "| cat" and cat[1] == "2"
+    assert cat[2].startswith("0.200 +- 0.141 / 0.300 +- 0.141")
+    # failure: the mean of both traffic modes, clean and under the strongest attack
+    assert cat[4].startswith("0.300 +- ") and cat[5].startswith("1.000 +- ")
+    assert lines[3].endswith("| 2.50x |") and "unmeasured" not in "\n".join(lines)
+    page = render_choosing(groups, COSTS, "costs.json")
+    assert "`costs.json`" in page and "eager TD3Loss step 15.00 ms" in page
+    assert page.index("| cat |") < page.index("| joint_l2loss |")
+
+
+def test_the_committed_page_is_the_one_the_committed_records_give():
+    # docs/choosing.md is generated (recipes/study/report.py); a record or template change
+    # without regenerating it would leave the README's "which setting" link stale
+    from frm_recipes.config import ROOT, robust_presets
+    from frm_recipes.report.choosing import load_costs
+    from frm_recipes.report.loading import load_study
+
+    study = ROOT / "results" / "study"
+    groups = {**load_study(study), **load_study(study, tuple(robust_presets()))}
+    costs = load_costs(ROOT / "results" / "benchmarks" / "frm_update.json")
+    page = render_choosing(groups, costs, "results/benchmarks/frm_update.json")
+    assert page == (ROOT / "docs" / "choosing.md").read_text()
