@@ -80,3 +80,5 @@ def test_the_committed_page_is_the_one_the_committed_records_give():
     costs = load_costs(ROOT / "results" / "benchmarks" / "frm_update.json")
     page = render_choosing(groups, costs, "results/benchmarks/frm_update.json")
     assert page == (ROOT / "docs" / "choosing.md").read_text()
+    measured = [name for name, group in groups.items() if any(r["attacks"] for r in group)]
+    assert len(measured) >= 12 and all(f"\n| {name} | " in page for name in measured)

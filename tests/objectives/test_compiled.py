@@ -95,9 +95,13 @@ def step(loss, td):
     return out["loss_actor"].detach(), out["loss_qvalue"].detach()
 
 
+SAC_CONFIGS = ("critic", "actor", "both", "smooth")  # the ball, mask, kappa and encoder code is
+# shared by both losses (pgd.py, _frm.py): TD3 covers it, SAC its own sides and objectives
+
+
 def cases():
-    for kind in ("td3", "sac"):
-        for config in CONFIGS:
+    for kind, configs in (("td3", CONFIGS), ("sac", SAC_CONFIGS)):
+        for config in configs:
             marks = () if (kind, config) in FAST else (pytest.mark.slow,)
             yield pytest.param(kind, config, marks=marks, id=f"{kind}-{config}")
 
