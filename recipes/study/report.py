@@ -1,7 +1,7 @@
 """The study's results page from the committed records: Tables I and II, Figs 2 and 3, claims.
 
     python recipes/study/report.py [--study results/study] [--out docs/results.md]
-        [--choosing docs/choosing.md] [--costs results/benchmarks/frm_update.json]
+        [--choosing <beside --out>/choosing.md] [--costs results/benchmarks/frm_update.json]
 
 Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (written by
 ``recipes/study/measure.py``) and, when present, the eps sweep's ``<study>/sweep/*/record.json``
@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> Path:
     parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--study", type=Path, default=ROOT / "results" / "study")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results.md")
-    parser.add_argument("--choosing", type=Path, default=ROOT / "docs" / "choosing.md")
+    parser.add_argument(
+        "--choosing", type=Path, default=None, help="default: choosing.md beside --out"
+    )
     parser.add_argument(
         "--costs", type=Path, default=ROOT / "results" / "benchmarks" / "frm_update.json"
     )
@@ -54,9 +56,10 @@ def main(argv: list[str] | None = None) -> Path:
     page.write_text(render(runs, page.parent / "figures", page, args.study, beyond))
     print(f"wrote {page}")
     if args.costs.is_file():
+        choosing = args.choosing or page.with_name("choosing.md")
         costs = _relative_to_root(args.costs)
-        args.choosing.write_text(render_choosing({**runs, **beyond}, load_costs(args.costs), costs))
-        print(f"wrote {args.choosing}")
+        choosing.write_text(render_choosing({**runs, **beyond}, load_costs(args.costs), costs))
+        print(f"wrote {choosing}")
     return page
 
 

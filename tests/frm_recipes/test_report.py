@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from frm_recipes.config import ROOT
 from frm_recipes.report import claims, figures, loading, page, statistics, tables
 from frm_recipes.report.tables import CALIBRATION
 
@@ -183,8 +184,12 @@ def test_claims_two_to_four_fail_when_the_data_turn(report, tmp_path, claim, cha
 def test_the_page_is_deterministic_and_links_its_figures(report, tmp_path):
     write_study(tmp_path / "study", sweep=True)
     page = tmp_path / "docs" / "results.md"
+    committed = (ROOT / "docs" / "choosing.md").read_text()
     report.main(["--study", str(tmp_path / "study"), "--out", str(page)])
     first = page.read_text()
+    # the choosing page goes beside the results page, never over the committed one
+    assert (page.parent / "choosing.md").is_file()
+    assert (ROOT / "docs" / "choosing.md").read_text() == committed
     figures = {p.name: p.read_bytes() for p in (tmp_path / "docs" / "figures").iterdir()}
     report.main(["--study", str(tmp_path / "study"), "--out", str(page)])
     assert page.read_text() == first
