@@ -234,21 +234,8 @@ def feature_pgd(
         ValueError: on invalid settings, non-float or non-finite features, a bad mask, or a
             restart request with an objective that is not per-sample.
     """
-    check_pgd_args(eps, step_size, num_steps, step_rule, start, restarts, norm)
-    return _checked_pgd(
-        objective,
-        features,
-        eps,
-        step_size,
-        num_steps,
-        step_rule,
-        start,
-        restarts,
-        norm,
-        mask,
-        generator,
-        check_finite,
-    )
+    config = PGDConfig(eps, step_size, num_steps, step_rule, start, restarts, norm)  # validates
+    return config.run(objective, features, generator, check_finite, mask)
 
 
 def _checked_pgd(
