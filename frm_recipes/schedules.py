@@ -54,5 +54,3 @@ def adversary_probability_at(cfg: dict, frames: int) -> float:
     return adversarial_probability(
         frames, col["total_frames"], col["adversary_slope"], col["adversary_cap"]
     )
-
-

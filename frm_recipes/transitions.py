@@ -59,5 +59,3 @@ def make_n_step(cfg: dict) -> NStepReturns | None:
     if n_steps == 1:
         return None
     return NStepReturns(n_steps, cfg["optim"]["gamma"])
-
-

@@ -178,5 +178,3 @@ def timed(name: str, device: torch.device):
         yield
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-
-

@@ -5,13 +5,11 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.data import Bounded
 from torchrl.modules import Actor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, TD3Loss
 
 from torchrl_frm import FRMTD3Loss, PGDConfig
 from torchrl_frm.metrics import (
-    AttackedPolicy,
     PolicyProbe,
     action_deviation,
     action_deviation_curve,
@@ -26,33 +24,11 @@ from torchrl_frm.metrics import (
 )
 
 from conftest import ACT_DIM, OBS_DIM, action_spec, make_batch, make_sac_nets, make_td3_nets
+from linear import LinearQ, td3_linear
 from toy_env import ToyRoadEnv
 
 EPS = 0.05
 STRONG = PGDConfig(eps=EPS, step_size=EPS / 4, num_steps=20, start="random", restarts=8)
-
-
-class LinearQ(nn.Module):
-    def __init__(self, w, u, c=0.3):
-        super().__init__()
-        self.lin = nn.Linear(w.numel() + u.numel(), 1)
-        self.lin.weight.data.copy_(torch.cat([w, u])[None])
-        self.lin.bias.data.fill_(c)
-
-    def forward(self, observation, action):
-        return self.lin(torch.cat([observation, action], -1))
-
-
-def td3_linear(W, w, u, cls=TD3Loss):
-    lin = nn.Linear(W.shape[1], W.shape[0], bias=False)
-    lin.weight.data.copy_(W)
-    spec = Bounded(-10 * torch.ones(W.shape[0]), 10 * torch.ones(W.shape[0]), (W.shape[0],))
-    actor = Actor(lin, in_keys=["observation"], spec=spec)
-    critic = ValueOperator(LinearQ(w, u), in_keys=["observation", "action"])
-    loss = cls(actor, critic, action_spec=spec, num_qvalue_nets=1)
-    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
-        params["module", "lin", "weight"].data.copy_(torch.cat([w, u])[None, None])
-    return loss
 
 
 def box_vertices_max(W, eps):
@@ -200,32 +176,6 @@ def test_action_deviation_curve_grows_with_eps():
     assert curve[2]["attack"]["name"] == "critic"
 
 
-def test_closed_loop_attack_curve_on_toy_road():
-    lin = nn.Linear(1, 1, bias=False)
-    lin.weight.data.fill_(-1.0)
-    spec = Bounded(-torch.ones(1), torch.ones(1), (1,))
-    actor = Actor(lin, in_keys=["observation"], spec=spec)
-
-    class Q(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.lin = nn.Linear(2, 1)
-
-        def forward(self, observation, action):
-            return self.lin(torch.cat([observation, action], -1))
-
-    loss = TD3Loss(actor, ValueOperator(Q(), in_keys=["observation", "action"]), action_spec=spec)
-    env = ToyRoadEnv(num_envs=8, horizon=10)
-    curve = closed_loop_attack_curve(env, loss, [2.0], attack="action", max_steps=20)
-    clean, attacked = curve
-    # clean: a = -x drives x to 0, every episode completes its route
-    assert clean["crash_rate"] == 0 and clean["route_completion"] == pytest.approx(1.0)
-    # |delta| = 2: a = -(x + delta) puts x at -delta, off the road: every episode crashes at step 1
-    assert attacked["crash_rate"] == 1 and attacked["route_completion"] == pytest.approx(0.1)
-    assert attacked["route_completion_drop"] == pytest.approx(0.9)
-    assert attacked["crash_rate_increase"] == 1 and attacked["episodes"] == 8
-
-
 def _standing_still_on_toy_road(c: float):
     """a = 0 keeps x at 0.5 (reward -0.5 a step until the route's end); Q = c everywhere."""
     loss = td3_linear(torch.zeros(1, 1), torch.zeros(1), torch.zeros(1))
@@ -339,123 +289,6 @@ def test_value_deviation_reads_the_chosen_head_and_the_larger_side():
         torch.testing.assert_close(dev, torch.full((16,), (2 * s * e + e**2).item()))
 
 
-def test_the_critic_attack_lowers_q_at_the_attacked_action_for_nearly_every_sample():
-    actor, critic = make_td3_nets()
-    loss = TD3Loss(actor, critic, action_spec=action_spec())
-    probe = PolicyProbe(loss)
-    batch = make_batch(batch=128)
-    config = PGDConfig.evaluation(0.05)
-    features = probe.features(batch)
-    with torch.no_grad():
-        clean = probe.qvalue(batch, features, probe.action(batch, features))
-        for attack, lowers in (("critic", True), ("random", False)):
-            delta = attack_delta(probe, batch, config, attack, torch.Generator().manual_seed(0))
-            attacked = probe.qvalue(batch, features + delta, probe.action(batch, features + delta))
-            fraction = (attacked < clean).float().mean().item()
-            assert fraction > 0.95 if lowers else 0.2 < fraction < 0.8, (attack, fraction)
-
-
-def test_attacks_on_a_linear_policy_closed_forms():
-    # One action output mu = w.f: MAD's maximiser of (w.d)^2 over the ball is eps sign(w) (up to
-    # the sign), its deviation eps |w|_1. The critic attack lowers Q = v.f + u mu = (v + u w).f
-    # along -sign(v + u w); the transfer attack does the same with the other critic's slopes.
-    # At eps 0 every attack leaves the actions clean.
-    dim = 4
-    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
-    W = torch.stack([w, torch.zeros(dim)])  # the second action is constant 0
-    own_v, own_u = torch.tensor([1.0, 1.0, -1.5, 3.0]), torch.tensor([0.5, 0.0])
-    other_v, other_u = torch.tensor([-2.0, 0.3, 0.1, -0.4]), torch.tensor([-1.0, 0.0])
-    own, other = td3_linear(W, own_v, own_u), td3_linear(W, other_v, other_u)
-    probe, judge = PolicyProbe(own), PolicyProbe(other)
-    batch = make_batch(batch=8, obs_dim=dim)
-    config = PGDConfig(eps=EPS, step_size=EPS / 2, num_steps=4, start="random")
-    mad = attack_delta(probe, batch, config, "action", torch.Generator().manual_seed(0))
-    torch.testing.assert_close(mad.abs(), torch.full_like(mad, EPS))
-    torch.testing.assert_close((mad * w.sign()).sum(-1).abs(), torch.full((8,), dim * EPS))
-    deviation = action_deviation(probe, batch, config, "action")
-    torch.testing.assert_close(deviation, torch.full((8,), EPS * w.abs().sum().item()))
-    for attack, (v, u) in (("critic", (own_v, own_u)), ("transfer", (other_v, other_u))):
-        delta = attack_delta(probe, batch, config, attack, critic=judge)
-        expected = -EPS * (v + u[0] * w).sign()
-        torch.testing.assert_close(delta, expected.expand(8, dim), msg=attack)
-    clean = probe.action(batch, probe.features(batch))
-    for attack in ("action", "critic", "transfer", "random"):
-        policy = AttackedPolicy(probe, PGDConfig(eps=0.0), attack, judge)
-        torch.testing.assert_close(policy(batch.clone())["action"], clean, msg=attack)
-    with pytest.raises(ValueError, match="transfer attack needs critic"):
-        attack_delta(probe, batch, config, "transfer")
-
-
-def test_per_row_radii_attack_each_row_in_its_own_ball_linear_closed_forms():
-    # The linear policy of the test above, rows at radii 0, eps / 2, eps and 2 eps in one batch:
-    # MAD moves every feature by the row's radius r (deviation r |w|_1), the critic attack is
-    # -r sign(v + u w), random noise stays inside each row's ball; radius 0 is exactly clean.
-    dim = 4
-    w = torch.tensor([0.5, -1.0, 2.0, 0.25])
-    W = torch.stack([w, torch.zeros(dim)])
-    v, u = torch.tensor([1.0, 1.0, -1.5, 3.0]), torch.tensor([0.5, 0.0])
-    probe = PolicyProbe(td3_linear(W, v, u))
-    batch = make_batch(batch=8, obs_dim=dim)
-    radii = torch.tensor([0.0, EPS / 2, EPS, 2 * EPS]).repeat(2)
-    config = PGDConfig(eps=EPS, step_size=EPS / 2, num_steps=4, start="random")
-    column = radii.unsqueeze(-1)
-    mad = attack_delta(
-        probe, batch, config, "action", torch.Generator().manual_seed(0), radii=radii
-    )
-    torch.testing.assert_close(mad.abs(), column.expand(8, dim))
-    critic = attack_delta(probe, batch, config, "critic", radii=radii)
-    torch.testing.assert_close(critic, -column * (v + u[0] * w).sign())
-    noise = attack_delta(probe, batch, config, "random", radii=radii)
-    assert (noise.abs() <= column).all() and torch.equal(noise[radii == 0], torch.zeros(2, dim))
-    policy = AttackedPolicy(probe, config, "action", radii=radii)
-    features = probe.features(batch)
-    actions = policy(batch.clone())["action"]
-    clean = probe.action(batch, features)
-    torch.testing.assert_close(actions[radii == 0], clean[radii == 0])
-    torch.testing.assert_close(
-        (actions - clean)[:, 0].abs(), radii * w.abs().sum(), msg="deviation r |w|_1"
-    )
-
-
-def test_per_row_radii_give_the_attack_at_that_eps_bit_for_bit():
-    # Sign steps are scale-free: the evaluation PGD at eps, scaled to radius 2 eps (a power of
-    # two, so every product is exact in float), is the evaluation PGD at 2 eps, same draws.
-    actor, critic = make_td3_nets()
-    probe = PolicyProbe(TD3Loss(actor, critic, action_spec=action_spec()))
-    batch = make_batch(batch=32)
-    radii = torch.full((32,), 2 * EPS)
-    for attack in ("action", "critic", "random"):
-        scaled = attack_delta(
-            probe,
-            batch,
-            PGDConfig.evaluation(EPS),
-            attack,
-            torch.Generator().manual_seed(3),
-            radii=radii,
-        )
-        direct = attack_delta(
-            probe, batch, PGDConfig.evaluation(2 * EPS), attack, torch.Generator().manual_seed(3)
-        )
-        assert torch.equal(scaled, direct), attack
-        assert EPS < scaled.abs().amax() <= 2 * EPS  # the 2 eps ball, not eps's
-
-
-def test_per_row_radii_are_checked():
-    actor, critic = make_td3_nets()
-    probe = PolicyProbe(TD3Loss(actor, critic, action_spec=action_spec()))
-    batch = make_batch(batch=8)
-    config = PGDConfig.evaluation(EPS)
-    with pytest.raises(ValueError, match="batch shape"):
-        attack_delta(probe, batch, config, "action", radii=torch.full((4,), EPS))
-    with pytest.raises(ValueError, match="finite and >= 0"):
-        AttackedPolicy(probe, config, "action", radii=torch.tensor([EPS, -EPS]))
-    with pytest.raises(ValueError, match="sign steps"):
-        gradient = PGDConfig(eps=EPS, step_size=0.01, num_steps=3, step_rule="gradient")
-        attack_delta(probe, batch, gradient, "critic", radii=torch.full((8,), EPS))
-    with pytest.raises(ValueError, match="eps > 0"):
-        AttackedPolicy(probe, PGDConfig(eps=0.0), "action", radii=torch.zeros(8))
-
-
 def test_action_deviation_passes_its_mask_generator_and_critic_to_the_attack():
     # A linear actor mu = w.f: with only feature 2 free, MAD moves it alone, so the deviation is
     # eps |w_2|; the transfer attack needs the other critic; random draws follow the generator
@@ -503,36 +336,6 @@ def test_action_deviation_curve_reports_the_mean_square_too():
     # the default attack is the critic's: Q = (1 + 0.5 w).f falls along -f, |w.delta| = eps |sum w|
     (critic_row,) = action_deviation_curve(own, batch, [EPS])
     assert critic_row["action_deviation_mean"] == pytest.approx(EPS * w.sum().item(), rel=1e-5)
-
-
-def test_closed_loop_transfer_attack_reads_the_other_critic_and_eps_0_comes_first():
-    # a = -x on the toy road; any |delta| = 2 puts the car off the road (as above). The transfer
-    # attack must take its direction from critic_loss (without it the attack cannot run).
-    lin = nn.Linear(1, 1, bias=False)
-    lin.weight.data.fill_(-1.0)
-    spec = Bounded(-torch.ones(1), torch.ones(1), (1,))
-    actor = Actor(lin, in_keys=["observation"], spec=spec)
-
-    def critic(slope_obs: float):
-        q = nn.Linear(2, 1)
-        q.weight.data = torch.tensor([[slope_obs, 0.0]])
-
-        class Q(nn.Module):
-            def forward(self, observation, action):
-                return q(torch.cat([observation, action], -1))
-
-        return ValueOperator(Q(), in_keys=["observation", "action"])
-
-    loss = TD3Loss(actor, critic(0.0), action_spec=spec)  # its own Q is flat in the features
-    judge = TD3Loss(actor, critic(1.0), action_spec=spec)
-    env = ToyRoadEnv(num_envs=8, horizon=10)
-    curve = closed_loop_attack_curve(
-        env, loss, [2.0, 0.0], attack="transfer", max_steps=20, critic_loss=judge
-    )
-    assert [row["eps"] for row in curve] == [0.0, 2.0]
-    assert curve[0]["crash_rate"] == 0 and curve[1]["crash_rate"] == 1
-    with pytest.raises(ValueError, match="transfer attack needs critic"):
-        closed_loop_attack_curve(env, loss, [2.0], attack="transfer", max_steps=20)
 
 
 def test_the_attacks_refuse_bad_settings_with_messages_that_say_what_to_do():

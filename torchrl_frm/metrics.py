@@ -20,9 +20,9 @@ the head TD3's actor maximises); every ``delta`` is the attack's worst case in
 - action deviation (eq. 16): ``|mu(f + delta) - mu(f)|_2`` with ``mu`` the deterministic action
   (SAC: the tanh of the Normal's mean) and ``delta`` from ``attack``: ``"action"`` maximises
   ``|mu(f + delta) - mu(f)|^2`` (eq. 16, MAD), ``"critic"`` minimises ``Q(f + delta, mu(f +
-  delta))`` (the actor-side FRM objective), ``"transfer"`` does the same with another critic
-  (one that did not train with this policy, e.g. a cat run of another seed: a miscalibrated own
-  critic cannot blunt it), ``"random"`` draws ``delta`` uniformly in the ball.
+  delta))`` (the actor-side FRM objective), and the other attacks of
+  [`torchrl_frm.attacks.gradient`][torchrl_frm.attacks.gradient] (where the attacks live;
+  their names are re-exported here).
 
 Beside them, [`value_bias`][torchrl_frm.metrics.value_bias] checks the critic against the returns
 its policy earns in closed
@@ -33,113 +33,40 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
-from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import LossModule, SACLoss, TD3Loss
+from torchrl.objectives import LossModule
 
-from torchrl_frm.objectives._frm import _infer_feature_key
+from torchrl_frm.attacks import (
+    ActionAttack,
+    AttackedPolicy,
+    PolicyProbe,
+    attack_delta,
+    closed_loop_attack_curve,
+)
+from torchrl_frm.attacks.gradient import require_moving_start
 from torchrl_frm.pgd import PGDConfig
 
-ActionAttack = Literal["action", "critic", "transfer", "random"]
-_ACTION_ATTACKS = ("action", "critic", "transfer", "random")
-
-
-class PolicyProbe:
-    """Frozen functions of the feature tensor, read off a trained TD3 or SAC loss module.
-
-    Args:
-        loss: a ``TD3Loss`` / ``SACLoss`` (or FRM subclass) holding the trained parameters.
-        feature_key: the feature entry; the loss's own (FRM losses) or inferred by default.
-        qvalue_head: which Q head is "the critic" for value metrics.
-        td3_sigma: std of TD3's Gaussian exploration policy, used for its KL (CAT: 0.1).
-
-    Attributes:
-        stochastic: ``True`` for SAC.
-    """
-
-    def __init__(
-        self,
-        loss: LossModule,
-        *,
-        feature_key=None,
-        qvalue_head: int = 0,
-        td3_sigma: float = 0.1,
-    ) -> None:
-        if not isinstance(loss, (TD3Loss, SACLoss)):
-            raise ValueError(f"expected a TD3Loss or SACLoss, got {type(loss).__name__}.")
-        if not 0 <= qvalue_head < loss.num_qvalue_nets:
-            raise ValueError(
-                f"qvalue_head must be in [0, {loss.num_qvalue_nets}), got {qvalue_head}."
-            )
-        if not td3_sigma > 0:
-            raise ValueError(f"td3_sigma must be > 0, got {td3_sigma}.")
-        self.loss = loss
-        self.stochastic = isinstance(loss, SACLoss)
-        self.td3_sigma = float(td3_sigma)
-        keys = loss.tensor_keys
-        if feature_key is None:
-            feature_key = getattr(keys, "feature", None) or _infer_feature_key(
-                loss.actor_network, loss.qvalue_network, keys.action
-            )
-        self.feature_key = feature_key
-        self.action_key = keys.action
-        self.value_key = keys.state_action_value
-        self._actor_params = loss.actor_network_params.detach()
-        self._q_params = loss.qvalue_network_params.detach()[qvalue_head]
-
-    def features(self, batch: TensorDictBase) -> Tensor:
-        """The clean features of ``batch`` (the encoder's output when the loss has one)."""
-        encoder = getattr(self.loss, "encoder_network", None)
-        if encoder is not None:
-            with (
-                torch.no_grad(),
-                self.loss.encoder_network_params.to_module(encoder, preserve_module_state=False),
-            ):
-                return encoder(batch.clone(False)).get(self.feature_key)
-        features = batch.get(self.feature_key, None)
-        if features is None:
-            raise ValueError(f"the batch has no feature entry {self.feature_key!r}.")
-        return features.detach()
-
-    def _at(self, batch: TensorDictBase, feature: Tensor) -> TensorDictBase:
-        td = batch.clone(False)
-        td.set(self.feature_key, feature)
-        return td
-
-    def qvalue(self, batch: TensorDictBase, feature: Tensor, action: Tensor) -> Tensor:
-        """``Q(feature, action)``, shape ``[*batch]``."""
-        td = self._at(batch, feature)
-        td.set(self.action_key, action)
-        with self._q_params.to_module(self.loss.qvalue_network, preserve_module_state=False):
-            return self.loss.qvalue_network(td).get(self.value_key).squeeze(-1)
-
-    def _policy_output(self, batch: TensorDictBase, feature: Tensor):
-        td = self._at(batch, feature)
-        with (
-            self._actor_params.to_module(self.loss.actor_network, preserve_module_state=False),
-            set_exploration_type(ExplorationType.DETERMINISTIC),
-        ):
-            if self.stochastic:
-                dist = self.loss.actor_network.get_dist(td)
-                return dist, dist.deterministic_sample
-            return None, self.loss.actor_network(td).get(self.action_key)
-
-    def action(self, batch: TensorDictBase, feature: Tensor) -> Tensor:
-        """The deterministic action ``mu(feature)``, shape ``[*batch, action_dim]``."""
-        return self._policy_output(batch, feature)[1]
-
-    def normal(self, batch: TensorDictBase, feature: Tensor) -> tuple[Tensor, Tensor]:
-        """The policy's Gaussian ``(mean, std)``: SAC's pre-tanh Normal, TD3's exploration one."""
-        dist, action = self._policy_output(batch, feature)
-        if dist is None:
-            return action, torch.full_like(action, self.td3_sigma)
-        return dist.loc, dist.scale.expand_as(dist.loc)
+__all__ = [
+    "ActionAttack",
+    "AttackedPolicy",
+    "PolicyProbe",
+    "action_deviation",
+    "action_deviation_curve",
+    "attack_delta",
+    "closed_loop_attack_curve",
+    "gaussian_kl",
+    "gradient_norm",
+    "gradient_profile",
+    "input_gradient",
+    "policy_divergence",
+    "robustness_metrics",
+    "value_bias",
+    "value_deviation",
+]
 
 
 def gaussian_kl(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) -> Tensor:
@@ -147,14 +74,6 @@ def gaussian_kl(mean_p: Tensor, std_p: Tensor, mean_q: Tensor, std_q: Tensor) ->
     var_p, var_q = std_p.pow(2), std_q.pow(2)
     kl = torch.log(std_q / std_p) + (var_p + (mean_p - mean_q).pow(2)) / (2 * var_q) - 0.5
     return kl.sum(-1)
-
-
-def _require_moving_start(config: PGDConfig, metric: str) -> None:
-    if config.start != "random":
-        raise ValueError(
-            f"{metric} is minimal at delta = 0, where its gradient vanishes: a zero-start PGD "
-            "never moves. Use a random start (PGDConfig.evaluation does)."
-        )
 
 
 def _check_batch(batch: TensorDictBase) -> None:
@@ -187,7 +106,7 @@ def policy_divergence(
     probe: PolicyProbe, batch: TensorDictBase, config: PGDConfig, mask: Tensor | None = None
 ) -> Tensor:
     """Per-state worst-case ``KL(pi(.|f) || pi(.|f + delta))`` (eq. 14), shape ``[*batch]``."""
-    _require_moving_start(config, "the policy KL")
+    require_moving_start(config, "the policy KL")
     features = probe.features(batch)
     with torch.no_grad():
         mean, std = probe.normal(batch, features)
@@ -230,7 +149,7 @@ def gradient_profile(
             ``OBSERVATION_LAYOUT``): adds each block's mean over its features.
         dead_below: a feature whose mean ``|dQ/df_j|`` is below this counts as dead (Q units per
             feature unit; the features of the driving env are in [0, 1]).
-        **probe_kwargs: [`PolicyProbe`][torchrl_frm.metrics.PolicyProbe] keyword arguments
+        **probe_kwargs: [`PolicyProbe`][torchrl_frm.attacks.PolicyProbe] keyword arguments
             (``qvalue_head``, ...).
 
     Returns:
@@ -270,97 +189,6 @@ def action_deviation(
         return (probe.action(batch, features + delta) - clean).norm(dim=-1)
 
 
-def attack_delta(
-    probe: PolicyProbe,
-    batch: TensorDictBase,
-    config: PGDConfig,
-    attack: ActionAttack,
-    generator: torch.Generator | None = None,
-    mask: Tensor | None = None,
-    critic: PolicyProbe | None = None,
-    radii: Tensor | None = None,
-) -> Tensor:
-    """The perturbation of ``attack`` (see the module docstring) on ``batch``.
-
-    ``critic``: the probe whose Q the ``"transfer"`` attack lowers (required for it); the
-    ``"critic"`` attack lowers ``probe``'s own.
-
-    ``"random"`` is uniform in the l_inf ball (``config.norm`` is not read); ``mask``: optional
-    boolean ``[feature_dim]``, the features the attack may perturb. ``generator``, if given,
-    lives on the features' device, for every attack (PGD's random starts draw there too).
-
-    ``radii``: optional per-sample radii, shape ``batch.shape``: sample ``i`` is attacked in the
-    ball of radius ``radii[i]``, with ``config``'s steps and start scaled by ``radii[i] /
-    config.eps`` (so every eps of an attack runs in one batch: ``config`` at ``radii[i]`` and
-    this agree in distribution). Sign steps are scale-free, which makes this exact for them;
-    ``config.step_rule`` must be ``"sign"`` and ``config.eps > 0``. A radius 0 gives
-    ``delta = 0``.
-    """
-    if attack not in _ACTION_ATTACKS:
-        raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
-    features = probe.features(batch)
-    scale = None if radii is None else _radius_scale(radii, config, features)
-    if attack == "random":
-        noise = torch.rand(
-            features.shape, generator=generator, dtype=features.dtype, device=features.device
-        )
-        delta = (2 * noise - 1) * config.eps
-        delta = delta if mask is None else delta * mask.to(delta.device)
-        return delta if scale is None else delta * scale
-    if attack == "action":
-        _require_moving_start(config, "the action deviation")
-        with torch.no_grad():
-            clean = probe.action(batch, features)
-
-        def objective(feature: Tensor) -> Tensor:
-            return (probe.action(batch, feature) - clean).pow(2).sum(-1)
-
-    else:
-        if attack == "transfer" and critic is None:
-            raise ValueError("the transfer attack needs critic=PolicyProbe(another_loss).")
-        judge = probe if attack == "critic" else critic
-
-        def objective(feature: Tensor) -> Tensor:
-            return -judge.qvalue(batch, feature, probe.action(batch, feature))
-
-    if scale is None:
-        return config.run(objective, features, generator=generator, mask=mask).delta
-    # PGD on u in config's ball, the attacked features f + scale * u: sign(grad_u) is
-    # sign(grad_delta), so each row takes the steps of its own ball
-    unit = config.run(
-        lambda u: objective(features + scale * u),
-        torch.zeros_like(features),
-        generator=generator,
-        mask=mask,
-    ).delta
-    return unit * scale
-
-
-def _check_radii(radii: Tensor, config: PGDConfig) -> None:
-    if config.eps <= 0 or config.step_rule != "sign":
-        raise ValueError(
-            "per-sample radii scale config's attack: it needs config.eps > 0 and sign steps, "
-            f"got eps {config.eps} and step_rule {config.step_rule!r}."
-        )
-    valid = (torch.isfinite(radii) & (radii >= 0)).all()
-    if radii.device.type != "cpu":  # checked on the device: no host sync inside an attack step
-        torch._assert_async(valid, "radii must be finite and >= 0.")
-    elif not valid:
-        raise ValueError("radii must be finite and >= 0.")
-
-
-def _radius_scale(radii: Tensor, config: PGDConfig, features: Tensor) -> Tensor:
-    """``radii / config.eps`` as a ``[*batch, 1]`` column on the features' device; validated."""
-    radii = torch.as_tensor(radii, dtype=features.dtype, device=features.device)
-    _check_radii(radii, config)
-    if radii.shape != features.shape[:-1]:
-        raise ValueError(
-            f"radii must have the batch shape {tuple(features.shape[:-1])}, "
-            f"got {tuple(radii.shape)}."
-        )
-    return (radii / config.eps).unsqueeze(-1)
-
-
 def robustness_metrics(
     loss: LossModule,
     batch: TensorDictBase,
@@ -379,7 +207,7 @@ def robustness_metrics(
             ``eps`` by default.
         mask: optional boolean ``[feature_dim]``: the features every attack may perturb (the
             gradient norm stays the full one).
-        **probe_kwargs: passed to [`PolicyProbe`][torchrl_frm.metrics.PolicyProbe] (``qvalue_head``,
+        **probe_kwargs: passed to [`PolicyProbe`][torchrl_frm.attacks.PolicyProbe] (``qvalue_head``,
             ``td3_sigma``, ...).
 
     Returns:
@@ -435,125 +263,6 @@ def action_deviation_curve(
     return curve
 
 
-class AttackedPolicy(TensorDictModuleBase):
-    """The deterministic policy of ``probe``, acting on attacked features.
-
-    Reads the feature entry, perturbs it with ``attack`` under ``config`` (nothing when
-    ``config.eps == 0``) and writes ``mu(f + delta)`` to the action entry: the clean
-    observation stays in the TensorDict, only what the policy acts on is attacked. ``critic``:
-    the other critic of the ``"transfer"`` attack. ``radii``: optional per-row radii ``[N]`` for
-    an env of batch size ``[N]`` (every eps of an attack in one rollout; see `attack_delta`).
-    Usable as the policy of
-    [`cat_evaluation`][torchrl_frm.envs.evaluation.cat_evaluation] (CAT's protocol under attack).
-    """
-
-    def __init__(
-        self,
-        probe: PolicyProbe,
-        config: PGDConfig,
-        attack: ActionAttack,
-        critic: PolicyProbe | None = None,
-        radii: Tensor | None = None,
-    ) -> None:
-        super().__init__()
-        if attack not in _ACTION_ATTACKS:
-            raise ValueError(f"attack must be one of {_ACTION_ATTACKS}, got {attack!r}.")
-        if attack == "transfer" and critic is None:
-            raise ValueError("the transfer attack needs critic=PolicyProbe(another_loss).")
-        if radii is not None:
-            radii = torch.as_tensor(radii, dtype=torch.float32)
-            _check_radii(radii, config)
-        self.probe, self.config, self.attack, self.critic = probe, config, attack, critic
-        self.radii = radii
-        self.in_keys = [probe.feature_key]
-        self.out_keys = [probe.action_key]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write the attacked policy's action into ``tensordict``."""
-        features = self.probe.features(tensordict)
-        if self.config.eps > 0:
-            features = features + attack_delta(
-                self.probe,
-                tensordict,
-                self.config,
-                self.attack,
-                critic=self.critic,
-                radii=self.radii,
-            )
-        with torch.no_grad():
-            tensordict.set(self.probe.action_key, self.probe.action(tensordict, features))
-        return tensordict
-
-
-def _first_episode_outcomes(
-    rollout: TensorDictBase, crash_key, completion_key
-) -> tuple[Tensor, Tensor]:
-    done = rollout.get(("next", "done")).squeeze(-1)  # [*env_batch, time]
-    steps = done.shape[-1]
-    index = torch.arange(steps, device=done.device).expand_as(done)
-    first = torch.where(done, index, torch.full_like(index, steps - 1)).amin(-1, keepdim=True)
-    crash = rollout.get(("next", crash_key)).squeeze(-1).gather(-1, first).squeeze(-1)
-    completion = rollout.get(("next", completion_key)).squeeze(-1).gather(-1, first).squeeze(-1)
-    return crash.float(), completion.float()
-
-
-def closed_loop_attack_curve(
-    env: EnvBase,
-    loss: LossModule,
-    eps_values: Sequence[float],
-    attack: ActionAttack = "action",
-    *,
-    max_steps: int = 1000,
-    config_for_eps: Callable[[float], PGDConfig] = PGDConfig.evaluation,
-    crash_key="crashed",
-    completion_key="route_completion",
-    critic_loss: LossModule | None = None,
-    **probe_kwargs,
-) -> list[dict]:
-    """Closed-loop crash rate and route completion with every observation attacked (Fig. 3b).
-
-    Runs one episode per sub-environment of ``env`` (reset, then up to ``max_steps`` steps) for
-    each eps, the deterministic policy acting on ``attack``-perturbed features; eps 0 is always
-    run first as the clean reference. An episode's outcome is read at its first ``done`` (or the
-    last step if it never ends): ``("next", crash_key)`` and ``("next", completion_key)``.
-
-    ``critic_loss``: the loss whose critic the ``"transfer"`` attack lowers (its head
-    ``qvalue_head``), e.g. a cat run of another seed.
-
-    Returns:
-        One dict per eps, clean first: ``eps``, ``crash_rate``, ``route_completion``,
-        ``crash_rate_increase`` and ``route_completion_drop`` (both relative to clean),
-        ``episodes``, and the ``attack`` (name and PGD settings).
-    """
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
-    probe = PolicyProbe(loss, **probe_kwargs)
-    critic = None if critic_loss is None else PolicyProbe(critic_loss, **probe_kwargs)
-    results = []
-    for eps in [0.0, *[e for e in eps_values if e != 0]]:
-        config = config_for_eps(eps)
-        policy = AttackedPolicy(probe, config, attack, critic)
-        with torch.no_grad():
-            rollout = env.rollout(
-                max_steps, policy, break_when_any_done=False, break_when_all_done=True
-            )
-        crash, completion = _first_episode_outcomes(rollout, crash_key, completion_key)
-        results.append(
-            {
-                "eps": float(eps),
-                "crash_rate": crash.mean().item(),
-                "route_completion": completion.mean().item(),
-                "episodes": crash.numel(),
-                "attack": {"name": attack, **asdict(config)},
-            }
-        )
-    clean = results[0]
-    for row in results:
-        row["crash_rate_increase"] = row["crash_rate"] - clean["crash_rate"]
-        row["route_completion_drop"] = clean["route_completion"] - row["route_completion"]
-    return results
-
-
 def _first_episode_mask(done: Tensor) -> Tensor:
     """``[*env_batch, time]`` bool: the steps up to and including each row's first ``done``."""
     before = done.cumsum(-1) - done.long()
@@ -590,7 +299,7 @@ def value_bias(
         truncation_is_terminal: ``True`` when the critic was trained with time-outs as the task's
             end (``env.timeout_terminal``); with ``False`` only episodes that ended by
             ``terminated`` count, and a truncated step bootstraps.
-        **probe_kwargs: [`PolicyProbe`][torchrl_frm.metrics.PolicyProbe] keyword arguments.
+        **probe_kwargs: [`PolicyProbe`][torchrl_frm.attacks.PolicyProbe] keyword arguments.
 
     Returns:
         ``q_mean``, ``return_mean``, ``value_bias_mean``, ``value_bias_median``,

@@ -76,7 +76,6 @@ def q_growth(runs: dict[str, list[dict]], out: Path) -> Path | None:
     return out
 
 
-
 def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
     """Fig. 3a (action deviation vs eps) and 3b (closed-loop route completion drop vs eps)."""
     import matplotlib.pyplot as plt
@@ -111,7 +110,6 @@ def fig3(runs: dict[str, list[dict]], out: Path) -> Path | None:
     fig.savefig(out, dpi=120, metadata={"Software": None})
     plt.close(fig)
     return out
-
 
 
 def sweep_figure(by_eps: dict[float, list[dict]], out: Path) -> Path:
@@ -203,9 +201,7 @@ def attack_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
     """
     import matplotlib.pyplot as plt
 
-    measured = {
-        name: [run for run in group if attack_eps(run)] for name, group in groups.items()
-    }
+    measured = {name: [run for run in group if attack_eps(run)] for name, group in groups.items()}
     measured = {name: group for name, group in measured.items() if group}
     if not measured:
         return None
@@ -229,4 +225,86 @@ def attack_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
     fig.suptitle("the strongest of the attacks at each eps (per run); band: mean +- std over runs")
+    return _save(fig, out)
+
+
+def adversary_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
+    """Learned adversaries' learning curves: failure on the test scenes against frames.
+
+    One line per victim run (colour: its variant), the mean of both traffic modes, PA-AD's
+    training realiser; dashed: the failure rate of the training episodes. None without any.
+    """
+    import matplotlib.pyplot as plt
+
+    curves = [
+        (name, run, adversary)
+        for name, group in groups.items()
+        for run in group
+        for adversary in run.get("adversaries") or []
+    ]
+    if not curves:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    names = list(dict.fromkeys(name for name, _, _ in curves))
+    for name, _, adversary in curves:
+        extra = sum(n not in COLORS for n in names[: names.index(name)])
+        color = COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)])
+        history = adversary["history"]
+        frames = [h["frames"] for h in history]
+        test = [
+            (h["eval/normal/failure_rate"] + h["eval/adversarial/failure_rate"]) / 2
+            for h in history
+        ]
+        axes[0].plot(frames, test, color=color, alpha=0.8)
+        axes[1].plot(frames, [h["train/failure_rate"] for h in history], color=color, ls="--")
+    for name in names:
+        extra = sum(n not in COLORS for n in names[: names.index(name)])
+        axes[0].plot(
+            [], [], color=COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)]), label=name
+        )
+    axes[0].set(
+        title="test scenes (CAT's protocol)", xlabel="adversary frames", ylabel="failure rate"
+    )
+    axes[1].set(title="training episodes since the last point", xlabel="adversary frames")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("learned adversaries (PA-AD, eps 0.05): one line per victim run")
+    return _save(fig, out)
+
+
+def strongest_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
+    """Per variant, the strongest attack of each family and of all, by unsafe and failure rate.
+
+    Bars: mean over the runs with an audit; whiskers: std. None without any audit.
+    """
+    import matplotlib.pyplot as plt
+
+    from frm_recipes.report.audit import FAMILIES, clean_cell, mode_mean, strongest
+
+    if not groups:
+        return None
+    bars = ("clean", *FAMILIES, "strongest")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
+    width = 0.8 / len(bars)
+    for ax, metric, key in zip(
+        axes, ("unsafe", "failure"), ("unsafe_rate", "failure_rate"), strict=True
+    ):
+        for b, bar in enumerate(bars):
+            means, stds = [], []
+            for group in groups.values():
+                if bar == "clean":
+                    values = [mode_mean(c, key) for r in group if (c := clean_cell(r))]
+                else:
+                    family = None if bar == "strongest" else bar
+                    values = [s[1] for r in group if (s := strongest(r, metric, family))]
+                means.append(np.mean(values) if values else np.nan)
+                stds.append(np.std(values) if values else 0.0)
+            x = np.arange(len(groups)) + (b - (len(bars) - 1) / 2) * width
+            ax.bar(x, means, width, yerr=stds, label=bar, color=f"C{b}", capsize=2)
+        ax.set_xticks(np.arange(len(groups)), list(groups), rotation=30, ha="right")
+        ax.set(title=f"{metric} rate (mean of both modes)", ylim=(0, 1.05))
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=8, ncol=2)
+    fig.suptitle("eps 0.05: the strongest attack of each family per run, by each metric")
     return _save(fig, out)

@@ -30,15 +30,25 @@ EVAL_EPS = 0.05  # Table II's attack (measure.py --eps)
 
 
 def run_files(folder: Path, record: dict) -> dict:
-    """``{"record", "robustness", "attacks"}`` of a run folder (None for what is not measured).
+    """A run folder's records: ``record``, ``robustness``, ``attacks``, ``audit``, ``adversaries``.
 
-    ``attacks``: ``attacks.json`` of ``recipes/study/measure_attacks.py``.
+    None for what is not measured (``adversaries``: an empty list).
+
+    ``attacks``: ``attacks.json`` of ``recipes/study/measure_attacks.py``; ``audit``:
+    ``audit.json`` of ``recipes/study/audit_attacks.py``; ``adversaries``: the records of the
+    run's finished learned adversaries (``adversaries/*/record.json``, a list).
     """
     robustness, attacks = folder / "robustness.json", folder / "attacks.json"
+    audit = folder / "audit.json"
+    adversaries = sorted((folder / "adversaries").glob("*/record.json"))
     return {
         "record": record,
         "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
         "attacks": json.loads(attacks.read_text()) if attacks.exists() else None,
+        "audit": json.loads(audit.read_text()) if audit.exists() else None,
+        "adversaries": [
+            r for path in adversaries if (r := json.loads(path.read_text())).get("finished")
+        ],
     }
 
 

@@ -15,7 +15,7 @@ from string import Template
 import numpy as np
 
 from frm_recipes.curves import plot as plot_curves
-from frm_recipes.report import figures, tables
+from frm_recipes.report import audit, figures, tables
 from frm_recipes.report.claims import ATTACK_EPS, attack_claims, claim_rows, claims
 from frm_recipes.report.loading import VARIANTS, load_sweep, value_bias_of
 from frm_recipes.report.statistics import SEED
@@ -153,6 +153,35 @@ def attack_values(
     }
 
 
+def audit_values(
+    groups: dict[str, list[dict]], figures_dir: Path, page: Path
+) -> dict[str, str | None]:
+    """The attack audit's and the learned adversaries' values, over the audited runs."""
+    order = [v for v in VARIANTS if v in groups] + [n for n in groups if n not in VARIANTS]
+    measured = audit.audited({n: groups[n] for n in order})
+    if not measured:
+        return {}
+    values = {
+        "audit_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
+        "audit_checks_table": _lines(audit.checks_table(measured)),
+        "audit_strongest_table": _lines(audit.strongest_table(measured)),
+        "audit_claims_rows": claim_rows(audit.claim_a_by_metric(measured)),
+        "audit_gradient_claims_rows": claim_rows(audit.claim_a_by_metric(measured, "gradient")),
+        "audit_outcome_table": _lines(audit.outcome_table(measured)),
+        "audit_components_table": _lines(audit.components_table(measured)),
+        "audit_burst_table": _lines(audit.burst_table(measured)),
+    }
+    out = figures.strongest_figure(measured, figures_dir / "study_audit_strongest.png")
+    values["audit_strongest_figure"] = None if out is None else _relative(out, page)
+    learned = {n: [r for r in g if r.get("adversaries")] for n, g in measured.items()}
+    learned = {n: g for n, g in learned.items() if g}
+    if learned:
+        out = figures.adversary_figure(learned, figures_dir / "study_adversaries.png")
+        values["adversary_figure"] = _relative(out, page)
+        values["adversary_runs"] = ", ".join(f"{n} {len(g)}" for n, g in learned.items())
+    return values
+
+
 def render(
     runs: dict[str, list[dict]],
     figures_dir: Path,
@@ -165,6 +194,6 @@ def render(
     values = paper_values(runs, figures_dir, page, study)
     values.update(beyond_values(runs, beyond or {}, figures_dir, page))
     values.update(attack_values({**runs, **(beyond or {})}, figures_dir, page))
+    values.update(audit_values({**runs, **(beyond or {})}, figures_dir, page))
     present = {name: value for name, value in values.items() if value is not None}
     return fill(template_blocks(TEMPLATE.read_text()), present)
-

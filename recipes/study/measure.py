@@ -31,6 +31,7 @@ from tensordict import TensorDict
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.config import PERCEPTION_BLOCKS, ROOT
 from frm_recipes.factories import feature_mask, make_scene_env
+from frm_recipes.measurement import make_states
 from frm_recipes.runs import (
     CRITIC,
     POLICY,
@@ -58,18 +59,6 @@ DEFAULT_STATES = ROOT / "results" / "study" / "states.pt"
 CURVE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1)
 ROUTE_LEFT = NAVIGATION_ENTRIES["route_left"]
 """The observation entry ``route left / ROUTE_SCALE`` (docs/driving.md)."""
-
-
-def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
-    """The first ``count`` (observation, action) pairs of the run's policy in the test scenes."""
-    _, actor, _, env = load_run(run_dir)
-    width = env.batch_size.numel()
-    with torch.no_grad():
-        rollout = env.rollout(-(-count // width), actor, break_when_any_done=False)
-    states = rollout.transpose(0, 1).reshape(-1)[:count]  # time-major: early states first
-    if states.numel() < count:
-        raise ValueError(f"only {states.numel()} states, {count} asked for")
-    return states.select("observation", "action").clone()
 
 
 def measure_value_bias(cfg: dict, loss) -> dict:

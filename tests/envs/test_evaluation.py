@@ -186,22 +186,23 @@ def test_summary_is_each_outcomes_episode_mean_and_failure_is_not_arriving():
     result = outcomes(
         [[0.0, 1.0]] * 4,
         valid,
-        crashed=torch.tensor([True, False, False, False]),
+        crashed=torch.tensor([True, True, False, False]),
         out_of_road=torch.tensor([False, True, False, False]),
         arrived=torch.tensor([False, False, True, True]),
         route_completion=torch.tensor([0.5, 0.25, 1.0, 1.0]),
     )
     assert result.summary() == {
-        "crash_rate": 0.25,
+        "crash_rate": 0.5,
         "route_completion": 0.6875,
         "out_of_road_rate": 0.25,
+        "unsafe_rate": 0.5,  # a crash off the road is one unsafe episode
         "arrival_rate": 0.5,
         "failure_rate": 0.5,
         "mean_speed": 2.0,
     }
     both = CATEvaluation(result, result.select(slice(0, 1))).summary()
     assert both["normal/arrival_rate"] == 0.5 and both["adversarial/arrival_rate"] == 0.0
-    assert both["adversarial/crash_rate"] == 1.0 and len(both) == 12
+    assert both["adversarial/crash_rate"] == 1.0 and len(both) == 14
     assert result.select(torch.tensor([3, 1])).scenario_ids.tolist() == [3, 1]
 
 

@@ -128,9 +128,7 @@ def test_defaults_are_cat_td3_hyperparameters():
     )
     assert cfg["loss"]["policy_noise"] == 0.2 and cfg["loss"]["noise_clip"] == 0.5
     assert cfg["loss"]["exploration_noise"] == 0.1 and cfg["network"]["hidden"] == [256, 256]
-    assert eps_at({"loss": {"eps": 0.05, "eps_warmup_frames": 100}}, 50) == pytest.approx(
-        0.025
-    )
+    assert eps_at({"loss": {"eps": 0.05, "eps_warmup_frames": 100}}, 50) == pytest.approx(0.025)
 
 
 def test_lr_decays_linearly_after_the_warm_up():
@@ -600,5 +598,3 @@ def test_keys_added_after_the_study_keep_old_run_names():
     assert run_name(cfg) == run_name(legacy)
     changed = load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
     assert run_name(changed) != run_name(cfg)
-
-

@@ -53,9 +53,10 @@ class EpisodeOutcomes:
         return EpisodeOutcomes(*(getattr(self, f.name)[rows] for f in fields(self)))
 
     def summary(self) -> dict[str, float]:
-        """Crash rate, route completion, off-road, arrival and failure rates, mean speed.
+        """Crash rate, route completion, off-road, unsafe, arrival and failure rates, mean speed.
 
-        Episode means. ``failure_rate`` counts every episode that does not arrive: a crash, a
+        Episode means. ``unsafe_rate``: the episodes with a crash or a departure from the road
+        (or both). ``failure_rate`` counts every episode that does not arrive: a crash, a
         departure from the road or a time-out (a car that stalls under attack fails too).
         """
         arrival = self.arrived.float().mean().item()
@@ -63,6 +64,7 @@ class EpisodeOutcomes:
             "crash_rate": self.crashed.float().mean().item(),
             "route_completion": self.route_completion.float().mean().item(),
             "out_of_road_rate": self.out_of_road.float().mean().item(),
+            "unsafe_rate": (self.crashed | self.out_of_road).float().mean().item(),
             "arrival_rate": arrival,
             "failure_rate": 1.0 - arrival,
             "mean_speed": self.mean_speed().mean().item(),

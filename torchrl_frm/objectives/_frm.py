@@ -68,6 +68,7 @@ class FRMMixin:
     """
 
     encoder_network: TensorDictModule | None
+
     def _init_frm(
         self,
         *,

@@ -1,0 +1,77 @@
+"""Shared pieces of the study's measurement scripts (`recipes/study/measure*.py`, audit).
+
+The states a saved policy visits, the cat run whose critic or actor a transfer attack borrows,
+and CAT's protocol under a gradient attack at several radii in one batched rollout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from frm_recipes.factories import make_scene_env
+from frm_recipes.runs import load_run, parse_cell_name, saved_config
+from torchrl_frm.attacks import AttackedPolicy, PolicyProbe
+from torchrl_frm.envs.evaluation import cat_evaluation
+from torchrl_frm.pgd import PGDConfig
+
+
+def make_states(run_dir: Path, count: int = 1024) -> TensorDict:
+    """The first ``count`` (observation, action) pairs of the run's policy in the test scenes."""
+    _, actor, _, env = load_run(run_dir)
+    width = env.batch_size.numel()
+    with torch.no_grad():
+        rollout = env.rollout(-(-count // width), actor, break_when_any_done=False)
+    states = rollout.transpose(0, 1).reshape(-1)[:count]  # time-major: early states first
+    if states.numel() < count:
+        raise ValueError(f"only {states.numel()} states, {count} asked for")
+    return states.select("observation", "action").clone()
+
+
+def transfer_source(run_dir: Path, seeds: int = 5) -> Path:
+    """The cat run of the next seed (``cat_seed<k+1 mod seeds>``) beside ``run_dir``."""
+    cell = parse_cell_name(run_dir.name)
+    if cell is None:
+        raise ValueError(f"{run_dir.name} is not a <variant>_seed<k> folder; pass --transfer-from")
+    return run_dir.parent / f"cat_seed{(cell[1] + 1) % seeds}"
+
+
+def strongest(cells: dict[str, dict], eps: float) -> dict:
+    """The attack with the highest failure rate at ``eps`` (mean of the two modes)."""
+
+    def failure(summary: dict) -> float:
+        return (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
+
+    at_eps = {attack: runs[f"{eps:g}"] for attack, runs in cells.items() if f"{eps:g}" in runs}
+    if not at_eps:
+        return {}
+    name = max(at_eps, key=lambda attack: (failure(at_eps[attack]), attack))
+    return {"attack": name, "failure_rate": failure(at_eps[name]), **at_eps[name]}
+
+
+def attack_rollout(
+    run_dir: Path,
+    probe: PolicyProbe,
+    judge: PolicyProbe | None,
+    attack: str,
+    eps_values: list[float],
+    scenario_ids: list[int],
+    config: PGDConfig,
+) -> dict[float, dict]:
+    """CAT's protocol under ``attack`` at every eps of ``eps_values`` in one batched rollout.
+
+    Row group ``k`` of the ``len(eps_values) * len(scenario_ids)`` envs drives every scene with
+    the attack at ``eps_values[k]`` (per-row radii, `torchrl_frm.metrics.attack_delta`; eps 0:
+    the clean policy). Returns the summary per eps.
+    """
+    scenes = len(scenario_ids)
+    env = make_scene_env(saved_config(run_dir), num_envs=scenes * len(eps_values))
+    radii = torch.tensor(eps_values, dtype=torch.float32).repeat_interleave(scenes)
+    policy = AttackedPolicy(probe, config, attack, judge, radii=radii)
+    evaluation = cat_evaluation(env, policy, scenario_ids * len(eps_values))
+    return {
+        eps: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
+        for k, eps in enumerate(eps_values)
+    }

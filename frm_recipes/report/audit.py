@@ -1,0 +1,307 @@
+"""The attack audit and the learned adversaries on the results page (eps 0.05).
+
+Reads each run's ``audit.json`` (``recipes/study/audit_attacks.py``) and its learned
+adversaries (``<run>/adversaries/*/record.json``, ``recipes/study/train_adversary.py``). Every
+attack cell is a CAT-protocol summary on the test scenes; a run's figure for a metric is the
+mean of the two traffic modes. The strongest attack on a run is chosen per metric: the highest
+unsafe rate (a crash or leaving the road), the highest failure rate (not arriving), the lowest
+route completion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from frm_recipes.report.claims import claim
+from frm_recipes.report.statistics import SEED, bootstrap, enough, interval, mean_std
+
+METRICS = {  # name -> (summary key, the attacker's direction: +1 raises it, -1 lowers it)
+    "unsafe": ("unsafe_rate", 1),
+    "failure": ("failure_rate", 1),
+    "route completion": ("route_completion", -1),
+}
+PAGE_ATTACKS = {"random": "random", "action": "MAD", "critic": "own critic", "transfer": "transfer"}
+STEPS = ((20, 2), (50, 2), (100, 2), (100, 8))
+LARGE_EPS = ("0.1", "0.2", "0.5", "1")
+FAMILIES = ("gradient", "black-box", "push", "learned")
+
+
+def mode_mean(cell: dict, key: str) -> float:
+    """``key`` averaged over the normal and adversarial passes."""
+    return (cell[f"normal/{key}"] + cell[f"adversarial/{key}"]) / 2
+
+
+def attack_cells(run: dict) -> dict[str, tuple[str, dict]]:
+    """``{attack name: (family, summary)}``: every eps-0.05 attack a run was measured under."""
+    audit = run.get("audit") or {}
+    cells: dict[str, tuple[str, dict]] = {}
+    for key, name in PAGE_ATTACKS.items():
+        if key in audit.get("page", {}):
+            cells[name] = ("gradient", audit["page"][key])
+    for label, cell in audit.get("steps", {}).items():
+        cells[f"MAD {label.replace('_', ' ')}"] = ("gradient", cell)
+    if "blackbox" in audit:
+        cells["black-box MAD"] = ("black-box", audit["blackbox"])
+    for angle, cell in audit.get("directed", {}).items():
+        cells[f"push {angle}"] = ("push", cell)
+    for adversary in run.get("adversaries") or []:
+        settings = adversary["settings"]
+        name = f"learned {settings['parametrisation']} seed {settings['seed']}"
+        cells[name] = ("learned", adversary["final"])
+    return cells
+
+
+def clean_cell(run: dict) -> dict | None:
+    """The run's clean summary from its audit (None without one)."""
+    return ((run.get("audit") or {}).get("page") or {}).get("clean")
+
+
+def strongest(run: dict, metric: str, family: str | None = None) -> tuple[str, float] | None:
+    """``(attack, value)`` of the strongest attack on ``run`` by ``metric`` (one family or all)."""
+    key, sign = METRICS[metric]
+    values = {
+        name: mode_mean(cell, key)
+        for name, (fam, cell) in attack_cells(run).items()
+        if family is None or fam == family
+    }
+    if not values:
+        return None
+    name = max(values, key=lambda n: (sign * values[n], n))
+    return name, values[name]
+
+
+def audited(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """The groups' runs with an audit record (groups without one left out)."""
+    kept = {name: [r for r in group if r.get("audit")] for name, group in groups.items()}
+    return {name: group for name, group in kept.items() if group}
+
+
+def _cell(values: list[float]) -> str:
+    return mean_std(values) if values else "-"
+
+
+def checks_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Carlini et al.'s checks per variant: failure rate (mean of both modes), mean +- std.
+
+    MAD with more PGD steps and restarts; MAD at large eps; the per-state action deviation of
+    PGD against a corner search; black-box MAD from cat's actor.
+    """
+    steps = [f"MAD {s}/{r}" for s, r in STEPS]
+    large = [f"MAD eps {e}" for e in LARGE_EPS]
+    per_state = ["|da| PGD 20/2", "|da| PGD 100/8", "|da| 512 corners"]
+    columns = ["clean", *steps, *large, *per_state, "black-box MAD"]
+    lines = [
+        "| variant | runs | " + " | ".join(columns) + " |",
+        "|---|---|" + "---|" * len(columns),
+    ]
+    for name, group in groups.items():
+        row = [_cell([mode_mean(c, "failure_rate") for r in group if (c := clean_cell(r))])]
+        for s, r in STEPS:
+            key = f"steps{s}_restarts{r}"
+            row.append(
+                _cell(
+                    [
+                        mode_mean(run["audit"]["steps"][key], "failure_rate")
+                        for run in group
+                        if key in run["audit"].get("steps", {})
+                    ]
+                )
+            )
+        for e in LARGE_EPS:
+            row.append(
+                _cell(
+                    [
+                        mode_mean(run["audit"]["large_eps"][e], "failure_rate")
+                        for run in group
+                        if e in run["audit"].get("large_eps", {})
+                    ]
+                )
+            )
+        for key in ("pgd_20_2", "pgd_100_8", "corners_512"):
+            row.append(
+                _cell(
+                    [run["audit"]["per_state"][key] for run in group if "per_state" in run["audit"]]
+                )
+            )
+        row.append(
+            _cell(
+                [
+                    mode_mean(run["audit"]["blackbox"], "failure_rate")
+                    for run in group
+                    if "blackbox" in run["audit"]
+                ]
+            )
+        )
+        lines.append(f"| {name} | {len(group)} | " + " | ".join(row) + " |")
+    return lines
+
+
+def strongest_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Per variant and metric: clean, the strongest of each attack family, and of all."""
+    header = ["clean", *FAMILIES, "strongest", "strongest attack (runs)"]
+    lines = [
+        "| variant | metric | runs | " + " | ".join(header) + " |",
+        "|---|---|---|" + "---|" * len(header),
+    ]
+    for name, group in groups.items():
+        for metric, (key, _) in METRICS.items():
+            row = [_cell([mode_mean(c, key) for r in group if (c := clean_cell(r))])]
+            for family in FAMILIES:
+                row.append(
+                    _cell([s[1] for r in group if (s := strongest(r, metric, family)) is not None])
+                )
+            best = [s for r in group if (s := strongest(r, metric)) is not None]
+            row.append(_cell([v for _, v in best]))
+            names = sorted({n for n, _ in best}, key=lambda n: -sum(b == n for b, _ in best))
+            row.append(", ".join(f"{n} ({sum(b == n for b, _ in best)})" for n in names))
+            lines.append(f"| {name} | {metric} | {len(group)} | " + " | ".join(row) + " |")
+    return lines
+
+
+def claim_a_by_metric(groups: dict[str, list[dict]], family: str | None = None) -> list[dict]:
+    """Claim A re-tested under the strongest attack chosen per metric (``family``: or one family).
+
+    Per metric, per variant: the 95% bootstrap CI of (variant - cat) of the runs' strongest-attack
+    values. Held when some variant's CI lies on FRM's better side of 0 (lower unsafe or failure
+    rate, higher route completion), not held when every variant's lies on the other side,
+    inconclusive otherwise.
+    """
+    rng = np.random.default_rng(SEED)
+    claims = []
+    for metric, (_, sign) in METRICS.items():
+
+        def values(group: list[dict], m: str = metric) -> list[float]:
+            return [s[1] for r in group if (s := strongest(r, m, family)) is not None]
+
+        cat = values(groups.get("cat", []))
+        rows, states = [], []
+        for name, group in groups.items():
+            if name == "cat" or group[0]["record"]["config"]["loss"]["variant"] == "cat":
+                continue
+            samples = {"cat": cat, name: values(group)}
+            if not enough(samples):
+                continue
+            statistic: Callable = lambda m, n=name: m[n] - m["cat"]  # noqa: E731
+            low, high = interval(bootstrap(samples, statistic, rng))
+            rows.append(f"{name} [{low:+.3f}, {high:+.3f}]")
+            better = high < 0 if sign > 0 else low > 0
+            worse = low > 0 if sign > 0 else high < 0
+            states.append("better" if better else "worse" if worse else "unclear")
+        if "better" in states:
+            verdict = "held"
+        elif states and all(s == "worse" for s in states):
+            verdict = "not held"
+        else:
+            verdict = "inconclusive"
+        which = "every attack" if family is None else f"the {family} attacks"
+        claims.append(
+            claim(
+                f"A ({metric}). an FRM variant does better than cat under the strongest attack",
+                "(not measured)",
+                "; ".join(rows) or "-",
+                f"eps 0.05, the strongest of {which} per run by {metric} (mean of both modes): "
+                "95% CI of (variant - cat) on FRM's better side of 0",
+                verdict,
+            )
+        )
+    return claims
+
+
+def outcome_table(groups: dict[str, list[dict]], families: tuple[str, ...] = FAMILIES) -> list[str]:
+    """How the strongest attack of each family (by unsafe rate) makes a run fail.
+
+    Crash and off-road rates, failure minus unsafe rate (the time-outs: the car crawls; a crash
+    on the arrival step counts against it) and the mean speed [m/s], mean of both modes, mean
+    +- std over runs.
+    """
+    keys = ("crash_rate", "out_of_road_rate", "timeout", "mean_speed")
+    lines = [
+        "| variant | attack family | runs | crash | off road | failure - unsafe (time-outs) | "
+        "mean speed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, group in groups.items():
+        for family in ("clean", *families):
+            cells = []
+            for run in group:
+                if family == "clean":
+                    cell = clean_cell(run)
+                else:
+                    best = strongest(run, "unsafe", family)
+                    cell = None if best is None else attack_cells(run)[best[0]][1]
+                if cell:
+                    cells.append(cell)
+            if not cells:
+                continue
+            row = []
+            for key in keys:
+                if key == "timeout":
+                    row.append(
+                        _cell(
+                            [
+                                mode_mean(c, "failure_rate") - mode_mean(c, "unsafe_rate")
+                                for c in cells
+                            ]
+                        )
+                    )
+                else:
+                    row.append(_cell([mode_mean(c, key) for c in cells]))
+            lines.append(f"| {name} | {family} | {len(cells)} | " + " | ".join(row) + " |")
+    return lines
+
+
+def components_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Which action component the attacks move, per state (1024 states the clean policy visits).
+
+    MAD's mean ``|delta a|`` of acceleration and steering, and for the strongest push by unsafe
+    rate its mean signed change of both; mean +- std over runs.
+    """
+    lines = [
+        "| variant | runs | MAD abs accel | MAD abs steer | push (most unsafe) | push accel | "
+        "push steer |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, group in groups.items():
+        rows = [r for r in group if "per_state" in r["audit"] and "directed" in r["audit"]]
+        if not rows:
+            continue
+        mad = [r["audit"]["per_state"]["mad_components"] for r in rows]
+        pushes = [strongest(r, "unsafe", "push") for r in rows]
+        signed = [
+            r["audit"]["per_state"]["directed"][p[0].removeprefix("push ")]["signed"]
+            for r, p in zip(rows, pushes, strict=True)
+        ]
+        angles = sorted({p[0] for p in pushes})
+        lines.append(
+            f"| {name} | {len(rows)} | {_cell([m[0] for m in mad])} | {_cell([m[1] for m in mad])}"
+            f" | {', '.join(a.removeprefix('push ') for a in angles)} | "
+            f"{_cell([v[0] for v in signed])} | {_cell([v[1] for v in signed])} |"
+        )
+    return lines
+
+
+def burst_table(groups: dict[str, list[dict]], metric: str = "unsafe") -> list[str]:
+    """Unsafe rate when only steps 10 to 10 + k - 1 of each episode are attacked, per k.
+
+    For MAD and the run's strongest push; "all": every step from 10 on. Mean +- std over runs.
+    """
+    key = METRICS[metric][0]
+    lengths = None
+    lines = []
+    for name, group in groups.items():
+        rows = [r["audit"]["burst"] for r in group if "burst" in r["audit"]]
+        if not rows:
+            continue
+        mad = rows[0]["MAD"]
+        lengths = list(mad)
+        for attack in ("MAD", "push"):
+            cells = [b[next(k for k in b if k.startswith(attack))] for b in rows]
+            values = [_cell([mode_mean(c[k], key) for c in cells]) for k in lengths]
+            lines.append(f"| {name} | {attack} | {len(rows)} | " + " | ".join(values) + " |")
+    if lengths is None:
+        return []
+    shown = ["all" if int(k) >= 1000 else k for k in lengths]
+    header = "| variant | attack | runs | " + " | ".join(f"k = {k}" for k in shown) + " |"
+    return [header, "|---|---|---|" + "---|" * len(lengths), *lines]

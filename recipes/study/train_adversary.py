@@ -1,0 +1,82 @@
+"""Learned adversaries: TD3 trained to perturb a saved policy's features (SA-RL or PA-AD).
+
+    python recipes/study/train_adversary.py results/study/cat_seed0 results/study/joint_l2loss_seed0
+    python recipes/study/train_adversary.py RUN --parametrisation perturbation --frames 200000
+
+For every run: an adversary (``frm_recipes.adversary``) trained on the training scenes in both
+traffic modes against the run's frozen policy, its learning curve (CAT's protocol on the test
+scenes every ``--eval-interval`` frames) and a final measurement with the evaluation PGD, in
+``<run>/adversaries/<parametrisation>_<reward>_eps<eps>_seed<seed>/`` (``record.json``,
+``adversary.pt``). A finished adversary is skipped; ``--remeasure`` measures its final
+evaluation again instead (after the episode summary gained a metric).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from frm_recipes.adversary import (
+    AdversarySettings,
+    adversary_dir,
+    remeasure_final,
+    train_run_adversary,
+)
+from frm_recipes.cli import ArgumentParser
+from frm_recipes.runs import CRITIC, POLICY, RECORD, missing_files
+from torchrl_frm.attacks.learned import ADVERSARY_REWARDS, PARAMETRISATIONS
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the command line and train one adversary per run."""
+    defaults = AdversarySettings()
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", nargs="+", type=Path)
+    parser.add_argument(
+        "--parametrisation", default=defaults.parametrisation, choices=PARAMETRISATIONS
+    )
+    parser.add_argument("--reward", default=defaults.reward, choices=ADVERSARY_REWARDS)
+    parser.add_argument("--eps", type=float, default=defaults.eps)
+    parser.add_argument("--frames", type=int, default=defaults.frames)
+    parser.add_argument("--num-envs", type=int, default=defaults.num_envs)
+    parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval)
+    parser.add_argument("--eval-scenes", type=int, default=defaults.eval_scenes)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--remeasure", action="store_true", help="re-measure finished ones")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (1: side by side)"
+    )
+    args = parser.parse_args(argv)
+    try:
+        settings = AdversarySettings(
+            parametrisation=args.parametrisation,
+            reward=args.reward,
+            eps=args.eps,
+            frames=args.frames,
+            num_envs=args.num_envs,
+            eval_interval=args.eval_interval,
+            eval_scenes=args.eval_scenes,
+            seed=args.seed,
+        )
+    except ValueError as error:
+        parser.error(str(error))
+    for run in args.run_dirs:
+        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
+            parser.error(f"{run} has no {name}")
+    torch.set_num_threads(args.threads)
+    for run in args.run_dirs:
+        if args.remeasure:
+            record = remeasure_final(run, settings)
+        else:
+            record = train_run_adversary(run, settings)
+        final = record["final"]
+        print(
+            f"{adversary_dir(run, settings)}: failure {final['normal/failure_rate']:.2f} / "
+            f"{final['adversarial/failure_rate']:.2f} (normal / adversarial traffic), "
+            f"trained in {record['train_s'] / 60:.1f} min"
+        )
+
+
+if __name__ == "__main__":
+    main()

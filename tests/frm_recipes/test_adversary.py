@@ -1,0 +1,86 @@
+import json
+
+import pytest
+import torch
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import Actor, ValueOperator
+from torchrl.objectives import TD3Loss
+
+from frm_recipes.adversary import (
+    AdversarySettings,
+    Victim,
+    evaluate_adversary,
+    make_adversary_env,
+    make_adversary_networks,
+    train_adversary,
+)
+from torchrl_frm.attacks import PolicyProbe
+from torchrl_frm.envs import OBS_DIM, TEST_IDS, IDMLaneKeeper, cat_evaluation, make_driving_env
+
+TINY = AdversarySettings(
+    frames=2400,
+    num_envs=20,
+    frames_per_batch=80,
+    init_random_frames=400,
+    updates_per_batch=8,
+    eval_interval=1200,
+    eval_scenes=20,
+    train_pgd_steps=5,
+    eval_pgd_steps=5,
+    eval_restarts=0,
+)
+
+
+def scripted_victim() -> Victim:
+    """The IDM lane keeper as a TD3 policy (an identity layer gives TD3Loss its parameters)."""
+    identity = nn.Linear(2, 2)
+    nn.init.eye_(identity.weight)
+    nn.init.zeros_(identity.bias)
+    spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+    actor = Actor(nn.Sequential(IDMLaneKeeper(), identity), in_keys=["observation"], spec=spec)
+    qvalue = ValueOperator(nn.Linear(OBS_DIM + 2, 1), in_keys=["observation", "action"])
+    return Victim(PolicyProbe(TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=1)))
+
+
+def failure(summary: dict) -> float:
+    return (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
+
+
+@pytest.mark.slow
+def test_a_tiny_adversary_trained_against_a_scripted_victim_raises_its_failure_rate(tmp_path):
+    victim = scripted_victim()
+    scenes = list(TEST_IDS)[: TINY.eval_scenes]
+    env = make_driving_env("batched", len(scenes), scenario_ids=scenes, terminate_on_crash=True)
+    clean = failure(cat_evaluation(env, IDMLaneKeeper().as_policy(), scenes).summary())
+    torch.manual_seed(TINY.seed)
+    untrained, _ = make_adversary_networks(
+        make_adversary_env(
+            victim,
+            TINY,
+            num_envs=1,
+            scenario_ids=scenes,
+            realiser=TINY.evaluation_realiser(),
+            adversarial_probability=0.0,
+        )
+    )
+    before = failure(evaluate_adversary(victim, TINY, untrained, TINY.evaluation_realiser()))
+    record = train_adversary(victim, TINY, tmp_path, progress=False)
+    after = failure(record["final"])
+    assert after > clean + 0.2 and after > before
+    assert (tmp_path / "adversary.pt").is_file()
+    saved = json.loads((tmp_path / "record.json").read_text())
+    assert saved["finished"] and [p["frames"] for p in saved["history"]] == [1200, 2400]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"eps": 0.0}, "eps must be > 0"),
+        ({"frames": 10, "frames_per_batch": 80}, "frames >= frames_per_batch"),
+        ({"eval_scenes": 0}, "eval_scenes must be in"),
+    ],
+)
+def test_bad_adversary_settings_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        AdversarySettings(**kwargs)

@@ -1,0 +1,110 @@
+import pytest
+
+from frm_recipes.report import audit
+
+
+def summary(unsafe, failure, completion, crash=None):
+    crash = unsafe if crash is None else crash
+    return {
+        f"{mode}/{key}": value
+        for mode in ("normal", "adversarial")
+        for key, value in (
+            ("unsafe_rate", unsafe),
+            ("failure_rate", failure),
+            ("route_completion", completion),
+            ("crash_rate", crash),
+            ("out_of_road_rate", unsafe - crash),
+            ("mean_speed", 20.0),
+        )
+    }
+
+
+def run(variant, clean, gradient, push, learned=None):
+    """A run whose attacks give (unsafe, failure, completion) triples."""
+    record = {"config": {"loss": {"variant": variant}}}
+    audit_record = {
+        "page": {"clean": summary(*clean), "action": summary(*gradient)},
+        "directed": {"0deg": summary(*push[0]), "90deg": summary(*push[1])},
+        "per_state": {
+            "mad_components": [0.5, 0.1],
+            "directed": {"0deg": {"signed": [1, 0]}, "90deg": {"signed": [0, 1]}},
+        },
+    }
+    adversaries = []
+    if learned is not None:
+        adversaries = [
+            {
+                "settings": {"parametrisation": "direction", "seed": 0},
+                "history": [],
+                "final": summary(*learned),
+            }
+        ]
+    return {"record": record, "audit": audit_record, "adversaries": adversaries}
+
+
+def test_the_strongest_attack_is_chosen_per_metric_and_per_family():
+    r = run("cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(0.6, 0.7, 0.6), (0.2, 0.95, 0.3)])
+    assert audit.strongest(r, "unsafe") == ("push 0deg", 0.6)
+    assert audit.strongest(r, "failure") == ("push 90deg", 0.95)
+    assert audit.strongest(r, "route completion") == ("push 90deg", 0.3)  # the lowest
+    assert audit.strongest(r, "unsafe", "gradient") == ("MAD", 0.3)
+    assert audit.strongest(r, "unsafe", "learned") is None
+    with_learned = run(
+        "cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(0.6, 0.7, 0.6)] * 2, learned=(0.8, 0.8, 0.5)
+    )
+    assert audit.strongest(with_learned, "unsafe") == ("learned direction seed 0", 0.8)
+
+
+def test_claim_a_by_metric_reads_each_metrics_side():
+    # joint: far less unsafe than cat under every attack, but it crawls (more failure, less RC)
+    cat = [
+        run("cat", (0.1, 0.1, 0.99), (0.9 + d, 0.9, 0.5), [(0.95, 0.95, 0.4)] * 2)
+        for d in (0.0, 0.02, 0.04)
+    ]
+    joint = [
+        run("joint", (0.1, 0.1, 0.99), (0.2 + d, 0.99, 0.2), [(0.3, 0.99, 0.1)] * 2)
+        for d in (0.0, 0.02, 0.04)
+    ]
+    claims = audit.claim_a_by_metric({"cat": cat, "joint": joint})
+    verdicts = [c["verdict"] for c in claims]
+    assert [c["claim"].split(".")[0] for c in claims] == [
+        "A (unsafe)",
+        "A (failure)",
+        "A (route completion)",
+    ]
+    assert verdicts == ["held", "not held", "not held"]
+    gradient = audit.claim_a_by_metric({"cat": cat, "joint": joint}, "gradient")
+    assert gradient[0]["verdict"] == "held" and "gradient attacks" in gradient[0]["test"]
+
+
+def test_claim_a_with_one_seed_is_inconclusive():
+    cat = [run("cat", (0.1, 0.1, 0.99), (0.9, 0.9, 0.5), [(0.9, 0.9, 0.5)] * 2)]
+    joint = [run("joint", (0.1, 0.1, 0.99), (0.2, 0.2, 0.9), [(0.2, 0.2, 0.9)] * 2)]
+    assert {c["verdict"] for c in audit.claim_a_by_metric({"cat": cat, "joint": joint})} == {
+        "inconclusive"
+    }
+
+
+def test_tables_have_a_row_per_variant_and_metric():
+    groups = {
+        "cat": [run("cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(0.6, 0.7, 0.6), (0.5, 1, 0)])],
+        "joint": [run("joint", (0.1, 0.2, 0.99), (0.2, 0.5, 0.8), [(0.4, 0.6, 0.7)] * 2)],
+    }
+    strongest = audit.strongest_table(groups)
+    assert len(strongest) == 2 + 2 * len(audit.METRICS)
+    assert (
+        "| cat | unsafe | 1 | 0.100 (1 seed) | 0.300 (1 seed) | - | 0.600 (1 seed) |"
+        in (strongest[2])
+    )
+    outcome = audit.outcome_table(groups)
+    assert any(line.startswith("| joint | push | 1 |") for line in outcome)
+    components = audit.components_table(groups)
+    assert components[2].startswith("| cat | 1 | 0.500 (1 seed) | 0.100 (1 seed) | 0deg |")
+    assert audit.burst_table(groups) == []  # no burst section measured
+
+
+@pytest.mark.parametrize("metric", list(audit.METRICS))
+def test_mode_mean_averages_the_two_passes(metric):
+    key = audit.METRICS[metric][0]
+    cell = {f"normal/{key}": 0.2, f"adversarial/{key}": 0.6}
+    assert audit.mode_mean(cell, key) == pytest.approx(0.4)

@@ -1,0 +1,92 @@
+"""recipes/study/audit_attacks.py: the attack audit of saved runs, and its burst attack."""
+
+import json
+
+import pytest
+import torch
+
+from frm_recipes.config import load_config
+from frm_recipes.factories import make_loss, make_networks, make_scene_env
+from frm_recipes.runs import load_run, save_final_networks, write_json
+from torchrl_frm.attacks import AttackedPolicy, PolicyProbe
+from torchrl_frm.envs.evaluation import cat_evaluation
+from torchrl_frm.pgd import PGDConfig
+
+from conftest import TINY, load
+
+
+def saved_run(folder, variant="cat", seed=0):
+    """A finished run folder with untrained networks (what the scripts read; no training)."""
+    cfg = load_config([*TINY, f"loss.variant={variant}", f"seed={seed}"])
+    torch.manual_seed(seed)
+    env = make_scene_env(cfg)
+    actor, qvalue = make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    run = folder / f"{variant}_seed{seed}"
+    run.mkdir(parents=True)
+    save_final_networks(run, cfg, actor, loss)
+    write_json(run / "record.json", {"config": cfg, "finished": True})
+    return run
+
+
+@pytest.mark.slow
+def test_the_audit_fills_its_sections_and_skips_them_on_a_rerun(tmp_path):
+    runs = [saved_run(tmp_path, seed=k) for k in (0, 1)]
+    script = load("study/audit_attacks")
+    sections = ["page", "blackbox", "directed", "burst"]
+    script.main([str(runs[0]), "--scenes", "2", "--sections", *sections])
+    data = json.loads((runs[0] / "audit.json").read_text())
+    assert set(sections) <= set(data) and set(data["seconds"]) == set(sections)
+    assert data["blackbox_from"].endswith("cat_seed1") and data["scenario_ids"] == [400, 401]
+    assert set(data["page"]) == {"clean", "random", "action", "critic", "transfer"}
+    assert set(data["directed"]) == set(script.push_directions())
+    # a push cell is CAT's protocol with that push, as one AttackedPolicy drives it
+    cfg, _, loss, _ = load_run(runs[0])
+    probe = PolicyProbe(loss)
+    angle = "90deg"
+    policy = AttackedPolicy(
+        probe, PGDConfig.evaluation(0.05), "directed", direction=script.push_directions()[angle]
+    )
+    torch.manual_seed(0)
+    alone = cat_evaluation(make_scene_env(cfg, num_envs=2), policy, [400, 401]).summary()
+    for key, value in alone.items():
+        assert data["directed"][angle][key] == pytest.approx(value, abs=1e-6), key
+    burst = data["burst"]
+    assert burst["push"] == script.strongest_push(data["directed"])
+    assert set(burst["MAD"]) == {str(k) for k in script.BURST_LENGTHS}
+    data["page"]["clean"]["normal/crash_rate"] = -1.0  # measured before: must stay
+    write_json(runs[0] / "audit.json", data)
+    script.main([str(runs[0]), "--scenes", "2", "--sections", *sections])
+    again = json.loads((runs[0] / "audit.json").read_text())
+    assert again["page"]["clean"]["normal/crash_rate"] == -1.0
+
+
+def test_a_burst_that_never_starts_is_the_clean_policy_and_one_from_step_0_the_attack(tmp_path):
+    run = saved_run(tmp_path)
+    script = load("study/audit_attacks")
+    cfg, _, loss, _ = load_run(run)
+    probe, ids = PolicyProbe(loss), [400, 401]
+    config = PGDConfig.evaluation(0.05)
+    lengths = torch.tensor([1000, 1000]).repeat_interleave(2)
+
+    def burst(start):
+        policy = script.BurstAttack(probe, config, "action", lengths, start)
+        return script.burst_rollout(run, policy, ids, groups=2)[0]
+
+    clean = AttackedPolicy(probe, PGDConfig(eps=0.0), "random")
+    assert burst(10_000) == cat_evaluation(make_scene_env(cfg, num_envs=2), clean, ids).summary()
+    torch.manual_seed(0)
+    from_start = burst(0)
+    torch.manual_seed(0)
+    radii = torch.full((4,), 0.05)
+    attacked = AttackedPolicy(probe, config, "action", radii=radii)
+    full = cat_evaluation(make_scene_env(cfg, num_envs=4), attacked, ids * 2)
+    assert from_start == full.select(slice(0, 2)).summary()
+
+
+def test_push_directions_are_unit_and_start_at_acceleration():
+    directions = load("study/audit_attacks").push_directions(8)
+    assert list(directions)[:3] == ["0deg", "45deg", "90deg"]
+    assert directions["0deg"] == [1.0, 0.0] and directions["180deg"] == [-1.0, 0.0]
+    for value in directions.values():
+        assert sum(v * v for v in value) == pytest.approx(1.0)
