@@ -69,6 +69,17 @@ ROWS = {
         0.85,
     ),
     "metrics": Row(("torchrl_frm/metrics.py",), ("tests/test_metrics.py",), 0.85),
+    "attacks": Row(
+        (
+            "torchrl_frm/attacks/probe.py",
+            "torchrl_frm/attacks/gradient.py",
+            "torchrl_frm/attacks/policy.py",
+            "torchrl_frm/attacks/search.py",
+            "torchrl_frm/attacks/learned.py",
+        ),
+        ("tests/attacks", "tests/test_metrics.py"),
+        0.85,
+    ),
     "adversary": Row(("torchrl_frm/envs/adversary.py",), ("tests/envs/test_adversary.py",), 0.75),
     "evaluation": Row(
         ("torchrl_frm/envs/evaluation.py",), ("tests/envs/test_evaluation.py",), 0.75

@@ -255,13 +255,14 @@ def outcome_table(groups: dict[str, list[dict]], families: tuple[str, ...] = FAM
 def components_table(groups: dict[str, list[dict]]) -> list[str]:
     """Which action component the attacks move, per state (1024 states the clean policy visits).
 
-    MAD's mean ``|delta a|`` of acceleration and steering, and for the strongest push by unsafe
-    rate its mean signed change of both; mean +- std over runs.
+    MAD's mean ``|delta a|`` of acceleration and steering; for the strongest push by unsafe
+    rate, and for the learned PA-AD adversaries (their ``learned`` audit section), the mean
+    signed change of both; mean +- std over runs (adversaries).
     """
     lines = [
         "| variant | runs | MAD abs accel | MAD abs steer | push (most unsafe) | push accel | "
-        "push steer |",
-        "|---|---|---|---|---|---|---|",
+        "push steer | learned accel | learned steer |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, group in groups.items():
         rows = [r for r in group if "per_state" in r["audit"] and "directed" in r["audit"]]
@@ -274,10 +275,12 @@ def components_table(groups: dict[str, list[dict]]) -> list[str]:
             for r, p in zip(rows, pushes, strict=True)
         ]
         angles = sorted({p[0] for p in pushes})
+        learned = [a["signed"] for r in rows for a in (r["audit"].get("learned") or {}).values()]
         lines.append(
             f"| {name} | {len(rows)} | {_cell([m[0] for m in mad])} | {_cell([m[1] for m in mad])}"
             f" | {', '.join(a.removeprefix('push ') for a in angles)} | "
-            f"{_cell([v[0] for v in signed])} | {_cell([v[1] for v in signed])} |"
+            f"{_cell([v[0] for v in signed])} | {_cell([v[1] for v in signed])} | "
+            f"{_cell([v[0] for v in learned])} | {_cell([v[1] for v in learned])} |"
         )
     return lines
 
@@ -297,7 +300,7 @@ def burst_table(groups: dict[str, list[dict]], metric: str = "unsafe") -> list[s
         mad = rows[0]["MAD"]
         lengths = list(mad)
         for attack in ("MAD", "push"):
-            cells = [b[next(k for k in b if k.startswith(attack))] for b in rows]
+            cells = [b["MAD"] if attack == "MAD" else b[f"push {b['push']}"] for b in rows]
             values = [_cell([mode_mean(c[k], key) for c in cells]) for k in lengths]
             lines.append(f"| {name} | {attack} | {len(rows)} | " + " | ".join(values) + " |")
     if lengths is None:
@@ -305,3 +308,70 @@ def burst_table(groups: dict[str, list[dict]], metric: str = "unsafe") -> list[s
     shown = ["all" if int(k) >= 1000 else k for k in lengths]
     header = "| variant | attack | runs | " + " | ".join(f"k = {k}" for k in shown) + " |"
     return [header, "|---|---|---|" + "---|" * len(lengths), *lines]
+
+
+def _per_state(group: list[dict], pick: Callable[[dict], float | None]) -> float | None:
+    values = [v for r in group if "per_state" in r["audit"] and (v := pick(r)) is not None]
+    return float(np.mean(values)) if values else None
+
+
+def _most_unsafe_push(run: dict) -> list[float] | None:
+    best = strongest(run, "unsafe", "push")
+    if best is None or "directed" not in run["audit"]["per_state"]:
+        return None
+    return run["audit"]["per_state"]["directed"][best[0].removeprefix("push ")]["signed"]
+
+
+def _burst(group: list[dict], attack: str, length: str) -> float | None:
+    values = []
+    for run in group:
+        burst = run["audit"].get("burst")
+        if burst:
+            cells = burst["MAD"] if attack == "MAD" else burst[f"push {burst['push']}"]
+            values.append(mode_mean(cells[length], "unsafe_rate"))
+    return float(np.mean(values)) if values else None
+
+
+def mechanism_values(
+    groups: dict[str, list[dict]], base: str = "cat", robust: str = "joint_l2loss"
+) -> dict[str, str] | None:
+    """The numbers of the page's "how the attacks make a car fail" paragraph (means over runs).
+
+    For ``base`` and ``robust``: MAD's per-state change of acceleration and steering, the most
+    unsafe push's signed steering change, and the unsafe rate under bursts of MAD and of that
+    push (1, 4 steps, and every step from 10). None unless both groups have all of it.
+    """
+    if base not in groups or robust not in groups:
+        return None
+    values: dict[str, str] = {}
+    for tag, name in (("base", base), ("robust", robust)):
+        group = groups[name]
+        numbers = {
+            "mad_accel": _per_state(group, lambda r: r["audit"]["per_state"]["mad_components"][0]),
+            "mad_steer": _per_state(group, lambda r: r["audit"]["per_state"]["mad_components"][1]),
+            "pgd": _per_state(group, lambda r: r["audit"]["per_state"]["pgd_20_2"]),
+            "push_steer": _per_state(
+                group, lambda r: None if (p := _most_unsafe_push(r)) is None else abs(p[1])
+            ),
+            "push_accel": _per_state(
+                group, lambda r: None if (p := _most_unsafe_push(r)) is None else p[0]
+            ),
+            "mad_burst1": _burst(group, "MAD", "1"),
+            "mad_burst4": _burst(group, "MAD", "4"),
+            "mad_burst_all": _burst(group, "MAD", "1000"),
+            "push_burst1": _burst(group, "push", "1"),
+            "push_burst4": _burst(group, "push", "4"),
+            "push_burst_all": _burst(group, "push", "1000"),
+            "clean": _per_state(
+                group,
+                lambda r: None if (c := clean_cell(r)) is None else mode_mean(c, "unsafe_rate"),
+            ),
+        }
+        if any(v is None for v in numbers.values()):
+            return None
+        values.update({f"{tag}_{key}": f"{v:.2f}" for key, v in numbers.items()})
+        values[f"{tag}_name"] = name
+    for key in ("mad_steer", "push_steer"):
+        ratio = float(values[f"base_{key}"]) / max(float(values[f"robust_{key}"]), 1e-9)
+        values[f"{key}_ratio"] = f"{ratio:.1f}"
+    return values

@@ -171,6 +171,7 @@ def audit_values(
         "audit_components_table": _lines(audit.components_table(measured)),
         "audit_burst_table": _lines(audit.burst_table(measured)),
     }
+    values.update(audit.mechanism_values(measured) or {})
     out = figures.strongest_figure(measured, figures_dir / "study_audit_strongest.png")
     values["audit_strongest_figure"] = None if out is None else _relative(out, page)
     learned = {n: [r for r in g if r.get("adversaries")] for n, g in measured.items()}

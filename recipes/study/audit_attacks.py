@@ -22,6 +22,9 @@ failure, route completion, ...) in ``<run>/audit.json``:
 - ``burst``: MAD, and the run's strongest push (by unsafe rate; needs ``directed``), attacking
   only decision steps 10 to 10 + k - 1 of each episode, k = 1, 2, 4, 8, 16 and every step
   after 10: do attacked steps add up, and does the car recover once the attack stops?
+- ``learned``: for each of the run's learned PA-AD adversaries (``train_adversary.py``), on the
+  same 1024 states: the mean of its unit direction and the mean signed and absolute change of
+  each action component that the evaluation PGD realises.
 
 A section already in the record is skipped; the record is written after each section, with the
 seconds each took and the machine.
@@ -38,6 +41,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from frm_recipes.adversary import AdversarySettings, load_adversary
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import attack_rollout, make_states, transfer_source
@@ -55,7 +59,7 @@ from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.evaluation import CATEvaluation, cat_evaluation, run_episodes
 from torchrl_frm.pgd import PGDConfig
 
-SECTIONS = ("page", "steps", "large_eps", "blackbox", "directed", "per_state", "burst")
+SECTIONS = ("page", "steps", "large_eps", "blackbox", "directed", "per_state", "burst", "learned")
 EPS = 0.05
 PGD_GRID = ((20, 2), (50, 2), (100, 2), (100, 8))
 LARGE_EPS = (0.1, 0.2, 0.5, 1.0)
@@ -178,6 +182,36 @@ def strongest_push(directed: dict[str, dict]) -> str:
     )
 
 
+def learned_per_state(run_dir: Path, probe: PolicyProbe) -> dict:
+    """Per learned direction adversary of the run: what it asks for and what it moves."""
+    states = make_states(run_dir)
+    features = probe.features(states)
+    with torch.no_grad():
+        clean = probe.action(states, features)
+    out = {}
+    for path in sorted((run_dir / "adversaries").glob("*/record.json")):
+        record = json.loads(path.read_text())
+        settings = AdversarySettings(**record["settings"])
+        if not record.get("finished") or settings.parametrisation != "direction":
+            continue
+        adversary = load_adversary(run_dir, settings)
+        with torch.no_grad():
+            direction = adversary(states.clone()).get("action")
+        unit = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        delta = attack_delta(
+            probe, states, settings.evaluation_realiser(), "directed", direction=direction
+        )
+        with torch.no_grad():
+            moved = probe.action(states, features + delta) - clean
+        out[settings.name] = {
+            "unit_direction_mean": unit.mean(0).tolist(),
+            "signed": moved.mean(0).tolist(),
+            "components": moved.abs().mean(0).tolist(),
+            "deviation": moved.norm(dim=-1).mean().item(),
+        }
+    return out
+
+
 def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) -> dict:
     """Fill ``<run>/audit.json`` with every missing section; returns its content."""
     out_path = run_dir / "audit.json"
@@ -229,6 +263,10 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
             result = directed_rollout(run_dir, probe, directions, scenario_ids, evaluation)
         elif section == "per_state":
             result = per_state(run_dir, probe, directions)
+        elif section == "learned":
+            result = learned_per_state(run_dir, probe)
+            if not result:
+                continue  # no finished adversary yet: nothing to record
         else:
             if "directed" not in data:
                 raise ValueError(f"{run_dir}: the burst section needs the directed one first")

@@ -25,9 +25,14 @@ def linear_victim(seed=0, scale=0.1):
     return W, PolicyProbe(td3_linear(W, torch.randn(OBS_DIM, generator=g), torch.randn(2)))
 
 
-def driving_env(num_envs=3, seed=1):
+def driving_env(num_envs=3, seed=1, adversarial_probability=0.0):
+    # a few scenes: CAT's adversary rolls its candidates out once per scene, not per reset
     env = make_driving_env(
-        "batched", num_envs, adversarial_probability=0.5, terminate_on_crash=True
+        "batched",
+        num_envs,
+        scenario_ids=range(4),
+        adversarial_probability=adversarial_probability,
+        terminate_on_crash=True,
     )
     env.set_seed(seed)
     return env
@@ -35,12 +40,14 @@ def driving_env(num_envs=3, seed=1):
 
 @pytest.mark.parametrize("parametrisation", ["perturbation", "direction"])
 def test_at_eps_0_the_wrapped_env_steps_as_the_plain_env_with_the_victim(parametrisation):
-    _, victim = linear_victim()
-    plain = driving_env()
-    wrapped = FeatureAdversaryEnv(driving_env(), victim, 0.0, parametrisation=parametrisation)
+    _, victim = linear_victim(scale=1.0)  # leaves the road within a few steps: resets too
+    plain = driving_env(adversarial_probability=0.5)  # both traffic modes
+    wrapped = FeatureAdversaryEnv(
+        driving_env(adversarial_probability=0.5), victim, 0.0, parametrisation=parametrisation
+    )
     clean = AttackedPolicy(victim, PGDConfig(eps=0.0), "random")
-    expected = plain.rollout(60, clean, break_when_any_done=False)  # resets along the way
-    got = wrapped.rollout(60, break_when_any_done=False)  # random adversary actions
+    expected = plain.rollout(25, clean, break_when_any_done=False)
+    got = wrapped.rollout(25, break_when_any_done=False)  # random adversary actions
     assert expected["next", "done"].any()
     for key in ("observation", "crashed", "out_of_road", "route_completion", "scenario_id"):
         torch.testing.assert_close(got["next", key], expected["next", key], rtol=0, atol=0)
@@ -116,8 +123,10 @@ def test_the_adversary_env_passes_check_env_specs(parametrisation, mask):
 
 def test_the_failure_reward_counts_episodes_that_end_without_arriving():
     _, victim = linear_victim(scale=2.0)  # a wild driver: it leaves the road
-    env = FeatureAdversaryEnv(driving_env(4), victim, EPS, reward="failure")
-    rollout = env.rollout(40, break_when_any_done=False)
+    env = FeatureAdversaryEnv(
+        driving_env(4), victim, EPS, parametrisation="perturbation", reward="failure"
+    )
+    rollout = env.rollout(25, break_when_any_done=False)
     nxt = rollout["next"]
     failed = nxt["done"] & ~nxt["arrived"]
     assert failed.any()

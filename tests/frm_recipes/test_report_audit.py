@@ -108,3 +108,34 @@ def test_mode_mean_averages_the_two_passes(metric):
     key = audit.METRICS[metric][0]
     cell = {f"normal/{key}": 0.2, f"adversarial/{key}": 0.6}
     assert audit.mode_mean(cell, key) == pytest.approx(0.4)
+
+
+def test_mechanism_values_compare_steering_and_bursts_of_the_two_variants():
+    def with_burst(r, push_unsafe, mad_steer):
+        r["audit"]["per_state"].update({"mad_components": [1.0, mad_steer], "pgd_20_2": 1.2})
+        lengths = ("1", "4", "1000")
+        r["audit"]["burst"] = {
+            "push": "0deg",
+            "MAD": {k: summary(0.1, 0.1, 1.0) for k in lengths},
+            "push 0deg": {k: summary(u, u, 0.5) for k, u in zip(lengths, push_unsafe, strict=True)},
+        }
+        return r
+
+    cat = with_burst(
+        run("cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(0.9, 0.9, 0.4), (0.2, 0.2, 0.9)]),
+        (0.2, 0.6, 0.9),
+        0.4,
+    )
+    joint = with_burst(
+        run("joint", (0.1, 0.1, 0.99), (0.2, 0.5, 0.8), [(0.5, 0.6, 0.7), (0.1, 0.1, 0.9)]),
+        (0.1, 0.2, 0.5),
+        0.1,
+    )
+    values = audit.mechanism_values({"cat": [cat], "joint": [joint]}, robust="joint")
+    assert values["base_mad_steer"] == "0.40" and values["robust_mad_steer"] == "0.10"
+    assert values["mad_steer_ratio"] == "4.0"
+    # the most unsafe push is 0deg for both, whose signed steering change is 0 ([1, 0])
+    assert values["base_push_steer"] == "0.00" and values["base_push_accel"] == "1.00"
+    assert values["robust_push_burst4"] == "0.20" and values["base_push_burst_all"] == "0.90"
+    assert values["base_clean"] == "0.10"
+    assert audit.mechanism_values({"cat": [cat]}, robust="joint") is None

@@ -34,9 +34,10 @@ def test_the_audit_fills_its_sections_and_skips_them_on_a_rerun(tmp_path):
     runs = [saved_run(tmp_path, seed=k) for k in (0, 1)]
     script = load("study/audit_attacks")
     sections = ["page", "blackbox", "directed", "burst"]
-    script.main([str(runs[0]), "--scenes", "2", "--sections", *sections])
+    script.main([str(runs[0]), "--scenes", "2", "--sections", *sections, "learned"])
     data = json.loads((runs[0] / "audit.json").read_text())
     assert set(sections) <= set(data) and set(data["seconds"]) == set(sections)
+    assert "learned" not in data  # no adversary trained against this run: nothing to record
     assert data["blackbox_from"].endswith("cat_seed1") and data["scenario_ids"] == [400, 401]
     assert set(data["page"]) == {"clean", "random", "action", "critic", "transfer"}
     assert set(data["directed"]) == set(script.push_directions())
