@@ -40,7 +40,7 @@ def attack_cells(run: dict) -> dict[str, tuple[str, dict]]:
     for key, name in PAGE_ATTACKS.items():
         if key in audit.get("page", {}):
             cells[name] = ("gradient", audit["page"][key])
-    for label, cell in audit.get("steps", {}).items():
+    for label, cell in {**audit.get("steps", {}), **audit.get("restarts", {})}.items():
         cells[f"MAD {label.replace('_', ' ')}"] = ("gradient", cell)
     if "blackbox" in audit:
         cells["black-box MAD"] = ("black-box", audit["blackbox"])
@@ -100,15 +100,11 @@ def checks_table(groups: dict[str, list[dict]]) -> list[str]:
         row = [_cell([mode_mean(c, "failure_rate") for r in group if (c := clean_cell(r))])]
         for s, r in STEPS:
             key = f"steps{s}_restarts{r}"
-            row.append(
-                _cell(
-                    [
-                        mode_mean(run["audit"]["steps"][key], "failure_rate")
-                        for run in group
-                        if key in run["audit"].get("steps", {})
-                    ]
-                )
-            )
+            grids = [
+                {**run["audit"].get("steps", {}), **run["audit"].get("restarts", {})}
+                for run in group
+            ]
+            row.append(_cell([mode_mean(g[key], "failure_rate") for g in grids if key in g]))
         for e in LARGE_EPS:
             row.append(
                 _cell(

@@ -2,7 +2,9 @@
 
 One row per trained variant (the study's four and the robust presets) from the committed
 records: clean closed-loop crash rates and route completion (``record.json``), the failure rate
-clean and under the strongest attack at eps 0.05 (``attacks.json``), and the cost of one update
+clean and under the strongest gradient attack at eps 0.05 (``attacks.json``), the unsafe and
+failure rates under the strongest of every audited attack, learned adversaries included
+(``audit.json``, ``adversaries/``; "-" where a variant is not audited), and the cost of one update
 of its FRM side(s) against TD3Loss (``results/benchmarks/frm_update.json``, TD3, compiled when
 that record has compiled rows). The prose, with the recommendation, is ``choosing.md.tmpl``.
 """
@@ -13,6 +15,7 @@ import json
 from pathlib import Path
 from string import Template
 
+from frm_recipes.report.audit import strongest
 from frm_recipes.report.claims import ATTACK_EPS
 from frm_recipes.report.loading import MODES, VARIANTS, closed_loop, describe, under_attack
 from frm_recipes.report.statistics import mean_std
@@ -44,8 +47,9 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
     """
     lines = [
         "| variant | seeds | crash normal / adversarial | route completion | failure clean "
-        f"| failure under attack (eps {ATTACK_EPS:g}) | update cost |",
-        "|---|---|---|---|---|---|---|",
+        f"| failure under gradient attacks (eps {ATTACK_EPS:g}) | unsafe / failure under every "
+        "attack (audit) | update cost |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     settings = ["| variant | what it trains |", "|---|---|"]
     mode = "fused"
@@ -58,10 +62,15 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
         completion = mean_std([closed_loop(r, "normal", "route_completion") for r in group])
         clean = mean_std([under_attack(r, 0.0, "failure_rate") for r in measured])
         attacked = mean_std([under_attack(r, ATTACK_EPS, "failure_rate") for r in measured])
+        worst = [
+            [s[1] for r in group if r.get("audit") and (s := strongest(r, metric))]
+            for metric in ("unsafe", "failure")
+        ]
+        audited = " / ".join(mean_std(v) for v in worst) if all(worst) else "-"
         cost, mode = update_cost(costs, config["loss"]["variant"])
         lines.append(
             f"| {name} | {len(group)} | {crash[0]} / {crash[1]} | {completion} | {clean} "
-            f"| {attacked} | {cost} |"
+            f"| {attacked} | {audited} | {cost} |"
         )
         settings.append(f"| {name} | {describe(config)} |")
     return lines, settings, mode

@@ -10,8 +10,8 @@ failure, route completion, ...) in ``<run>/audit.json``:
 
 - ``page``: the results page's four attacks (random, MAD, own critic, transfer critic) with the
   evaluation PGD (20 steps, 2 restarts), re-measured with the unsafe rate;
-- ``steps``: MAD with 20, 50 and 100 PGD steps and 2 restarts, and 100 steps with 8 (does
-  failure stop growing?);
+- ``steps``: MAD with 20, 50 and 100 PGD steps and 2 restarts (does failure stop growing?);
+- ``restarts``: MAD with 100 steps and 8 restarts (three times the cost of 100 steps with 2);
 - ``large_eps``: MAD at eps 0.1, 0.2, 0.5 and 1 (a sound attack reaches about 100% failure);
 - ``blackbox``: MAD computed on another policy (``cat_seed<k+1 mod 5>`` beside the run) and
   applied to this one;
@@ -59,9 +59,20 @@ from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.evaluation import CATEvaluation, cat_evaluation, run_episodes
 from torchrl_frm.pgd import PGDConfig
 
-SECTIONS = ("page", "steps", "large_eps", "blackbox", "directed", "per_state", "burst", "learned")
+SECTIONS = (
+    "page",
+    "steps",
+    "restarts",
+    "large_eps",
+    "blackbox",
+    "directed",
+    "per_state",
+    "burst",
+    "learned",
+)
 EPS = 0.05
-PGD_GRID = ((20, 2), (50, 2), (100, 2), (100, 8))
+PGD_GRID = ((20, 2), (50, 2), (100, 2))
+MORE_RESTARTS = (100, 8)
 LARGE_EPS = (0.1, 0.2, 0.5, 1.0)
 DIRECTIONS = 8
 BURST_START = 10  # decision steps (5 s) into each episode
@@ -245,6 +256,11 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
                 config = PGDConfig.evaluation(EPS, steps, restarts)
                 cells = attack_rollout(run_dir, probe, None, "action", [EPS], scenario_ids, config)
                 result[f"steps{steps}_restarts{restarts}"] = cells[EPS]
+        elif section == "restarts":
+            steps, restarts = MORE_RESTARTS
+            config = PGDConfig.evaluation(EPS, steps, restarts)
+            cells = attack_rollout(run_dir, probe, None, "action", [EPS], scenario_ids, config)
+            result = {f"steps{steps}_restarts{restarts}": cells[EPS]}
         elif section == "large_eps":
             unit = PGDConfig.evaluation(max(LARGE_EPS))
             cells = attack_rollout(

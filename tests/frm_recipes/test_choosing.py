@@ -62,7 +62,19 @@ def test_each_measured_group_gets_its_figures_and_unmeasured_ones_are_left_out()
     assert cat[2].startswith("0.200 +- 0.141 / 0.300 +- 0.141")
     # failure: the mean of both traffic modes, clean and under the strongest attack
     assert cat[4].startswith("0.300 +- ") and cat[5].startswith("1.000 +- ")
-    assert lines[3].endswith("| 2.50x |") and "unmeasured" not in "\n".join(lines)
+    assert lines[3].endswith("| - | 2.50x |") and "unmeasured" not in "\n".join(lines)  # no audit
+    audited = run("cat", 0.1, 0.1, 0.8)
+    audited["audit"] = {
+        "page": {
+            "action": {
+                f"{m}/{k}": v
+                for m in ("normal", "adversarial")
+                for k, v in (("unsafe_rate", 0.4), ("failure_rate", 0.9))
+            }
+        }
+    }
+    row = choosing_rows({"cat": [audited]}, COSTS)[0][2].split(" | ")
+    assert row[6] == "0.400 (1 seed) / 0.900 (1 seed)"  # unsafe / failure, strongest of all
     page = render_choosing(groups, COSTS, "costs.json")
     assert "`costs.json`" in page and "eager TD3Loss step 15.00 ms" in page
     assert page.index("| cat |") < page.index("| joint_l2loss |")
