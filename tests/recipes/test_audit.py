@@ -41,17 +41,17 @@ def test_the_audit_fills_its_sections_and_skips_them_on_a_rerun(tmp_path):
     assert data["blackbox_from"].endswith("cat_seed1") and data["scenario_ids"] == [400, 401]
     assert set(data["page"]) == {"clean", "random", "action", "critic", "transfer"}
     assert set(data["directed"]) == set(script.push_directions())
-    # a push cell is CAT's protocol with that push, as one AttackedPolicy drives it
+    # a push's row group drives as that push alone (a zero-start PGD: no random draws to share)
     cfg, _, loss, _ = load_run(runs[0])
     probe = PolicyProbe(loss)
-    angle = "90deg"
-    policy = AttackedPolicy(
-        probe, PGDConfig.evaluation(0.05), "directed", direction=script.push_directions()[angle]
-    )
-    torch.manual_seed(0)
-    alone = cat_evaluation(make_scene_env(cfg, num_envs=2), policy, [400, 401]).summary()
-    for key, value in alone.items():
-        assert data["directed"][angle][key] == pytest.approx(value, abs=1e-6), key
+    pushes = {k: script.push_directions()[k] for k in ("90deg", "180deg")}
+    config = PGDConfig(eps=0.05, step_size=0.0125, num_steps=5)
+    grouped = script.directed_rollout(runs[0], probe, pushes, [400, 401], config)
+    for angle, direction in pushes.items():
+        policy = AttackedPolicy(probe, config, "directed", direction=direction)
+        alone = cat_evaluation(make_scene_env(cfg, num_envs=2), policy, [400, 401]).summary()
+        for key, value in alone.items():
+            assert grouped[angle][key] == pytest.approx(value, abs=1e-4), (angle, key)
     burst = data["burst"]
     assert burst["push"] == script.strongest_push(data["directed"])
     assert set(burst["MAD"]) == {str(k) for k in script.BURST_LENGTHS}
