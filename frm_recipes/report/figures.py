@@ -308,3 +308,40 @@ def strongest_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
     axes[0].legend(fontsize=8, ncol=2)
     fig.suptitle("eps 0.05: the strongest attack of each family per run, by each metric")
     return _save(fig, out)
+
+
+def burst_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
+    """Unsafe rate against the number of attacked steps (from step 10), MAD and the worst push.
+
+    One line per variant (mean over its runs with a ``burst`` audit section); None without any.
+    """
+    import matplotlib.pyplot as plt
+
+    from frm_recipes.report.audit import mode_mean
+
+    measured = {
+        n: [r["audit"]["burst"] for r in g if "burst" in r["audit"]] for n, g in groups.items()
+    }
+    measured = {n: b for n, b in measured.items() if b}
+    if not measured:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    names = list(measured)
+    for name, bursts in measured.items():
+        extra = sum(n not in COLORS for n in names[: names.index(name)])
+        color = COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)])
+        lengths = list(bursts[0]["MAD"])
+        for ax, attack in zip(axes, ("MAD", "push"), strict=True):
+            cells = [b["MAD"] if attack == "MAD" else b[f"push {b['push']}"] for b in bursts]
+            mean = [np.mean([mode_mean(c[k], "unsafe_rate") for c in cells]) for k in lengths]
+            ax.plot(
+                range(len(lengths)), mean, marker="o", color=color, label=f"{name} ({len(cells)})"
+            )
+            ax.set_xticks(range(len(lengths)), ["all" if int(k) >= 1000 else k for k in lengths])
+    for ax, attack in zip(axes, ("MAD", "the run's most unsafe push"), strict=True):
+        ax.set(title=attack, xlabel="attacked steps from step 10", ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("unsafe rate (mean of both modes)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("do attacked steps add up? eps 0.05, attack on steps 10 to 10 + k - 1 only")
+    return _save(fig, out)

@@ -174,6 +174,8 @@ def audit_values(
     values.update(audit.mechanism_values(measured) or {})
     out = figures.strongest_figure(measured, figures_dir / "study_audit_strongest.png")
     values["audit_strongest_figure"] = None if out is None else _relative(out, page)
+    out = figures.burst_figure(measured, figures_dir / "study_audit_bursts.png")
+    values["audit_burst_figure"] = None if out is None else _relative(out, page)
     learned = {n: [r for r in g if r.get("adversaries")] for n, g in measured.items()}
     learned = {n: g for n, g in learned.items() if g}
     if learned:
