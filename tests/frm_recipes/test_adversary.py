@@ -19,6 +19,7 @@ from torchrl_frm.attacks import PolicyProbe
 from torchrl_frm.envs import OBS_DIM, TEST_IDS, IDMLaneKeeper, cat_evaluation, make_driving_env
 
 TINY = AdversarySettings(
+    eps=0.02,
     frames=2400,
     num_envs=20,
     frames_per_batch=80,
@@ -67,6 +68,8 @@ def test_a_tiny_adversary_trained_against_a_scripted_victim_raises_its_failure_r
     before = failure(evaluate_adversary(victim, TINY, untrained, TINY.evaluation_realiser()))
     record = train_adversary(victim, TINY, tmp_path, progress=False)
     after = failure(record["final"])
+    # an untrained direction net is already a near-constant push (0.88 here, against 0.30
+    # clean); training finds a stronger one (0.95)
     assert after > clean + 0.2 and after > before
     assert (tmp_path / "adversary.pt").is_file()
     saved = json.loads((tmp_path / "record.json").read_text())

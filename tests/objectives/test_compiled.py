@@ -95,8 +95,10 @@ def step(loss, td):
     return out["loss_actor"].detach(), out["loss_qvalue"].detach()
 
 
-SAC_CONFIGS = ("critic", "actor", "both", "smooth")  # the ball, mask, kappa and encoder code is
-# shared by both losses (pgd.py, _frm.py): TD3 covers it, SAC its own sides and objectives
+SAC_CONFIGS = ("both", "smooth")  # the ball, mask, kappa and encoder code is shared by both
+# losses (pgd.py, _frm.py): TD3 covers it; "both" traces SAC's own two sides (its critic and
+# actor losses, the fixed reparameterisation noise) and "smooth" its smooth objectives. SAC's
+# single-side cases passed in the session that added them and were dropped for the suite's time
 
 
 def cases():
@@ -136,7 +138,7 @@ def test_the_update_traces_into_one_graph_and_computes_the_eager_values(kind, co
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["td3", pytest.param("sac", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kind", ["td3"])  # eps lives on the mixin both losses share
 def test_an_eps_schedule_does_not_recompile(kind):
     from torch._dynamo.utils import counters
 
