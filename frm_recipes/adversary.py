@@ -19,8 +19,7 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvBase
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, Actor, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 from tqdm.auto import tqdm
@@ -31,6 +30,7 @@ from torchrl_frm.attacks import FeatureAdversaryEnv, PolicyProbe
 from torchrl_frm.envs import TEST_IDS, TRAIN_IDS, make_driving_env
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.observation import OBS_DIM
+from torchrl_frm.envs.specs import ACTION_DIM
 from torchrl_frm.pgd import PGDConfig
 
 ADVERSARY = "adversary.pt"
@@ -151,10 +151,18 @@ def make_adversary_env(
     )
 
 
-def make_adversary_networks(env: EnvBase, hidden: tuple[int, ...] = (256, 256)):
-    """``(actor, qvalue)``: CAT-sized MLPs from the clean observation to the adversary's action."""
-    size = env.action_spec.shape[-1]
-    spec = env.action_spec_unbatched
+def adversary_action_spec(settings: AdversarySettings) -> Bounded:
+    """The adversary's unbatched action spec: a victim action direction or the perturbation."""
+    size = ACTION_DIM if settings.parametrisation == "direction" else OBS_DIM
+    return Bounded(-1.0, 1.0, (size,), dtype=torch.float32)
+
+
+def make_adversary_networks(spec: Bounded, hidden: tuple[int, ...] = (256, 256)):
+    """``(actor, qvalue)``: CAT-sized MLPs from the clean observation to an action of ``spec``.
+
+    ``spec``: the adversary's unbatched action spec (`adversary_action_spec`).
+    """
+    size = spec.shape[-1]
     body = nn.Sequential(
         MLP(
             in_features=OBS_DIM, out_features=size, num_cells=list(hidden), activation_class=nn.ReLU
@@ -198,15 +206,7 @@ def _ended_failures(batch) -> tuple[int, int]:
 
 def load_adversary(victim_run: Path, settings: AdversarySettings) -> TensorDictModule:
     """The trained adversary actor of ``settings`` against ``victim_run`` (CPU)."""
-    env = make_adversary_env(
-        Victim.from_run(victim_run),
-        settings,
-        num_envs=1,
-        scenario_ids=TRAIN_IDS,
-        realiser=settings.training_realiser(),
-        adversarial_probability=0.0,
-    )
-    actor, _ = make_adversary_networks(env)
+    actor, _ = make_adversary_networks(adversary_action_spec(settings))
     actor.load_state_dict(safe_load(adversary_dir(victim_run, settings) / ADVERSARY))
     return actor
 
@@ -244,10 +244,7 @@ def train_run_adversary(victim_run: Path, settings: AdversarySettings) -> dict:
         record = json.loads(record_path.read_text())
         if record.get("finished"):
             return record
-    record = train_adversary(Victim.from_run(victim_run), settings, out, name=Path(victim_run).name)
-    record["victim"] = str(victim_run)
-    write_json(out / "record.json", record)
-    return record
+    return train_adversary(Victim.from_run(victim_run), settings, out, name=str(victim_run))
 
 
 def train_adversary(
@@ -260,7 +257,8 @@ def train_adversary(
 ) -> dict:
     """Train the adversary of ``settings`` against ``victim``: ``out/adversary.pt`` and its record.
 
-    Returns the record (also written to ``out/record.json``): ``settings``, ``history`` (the
+    ``name``: the victim as the record names it (its run folder). Returns the record (also
+    written to ``out/record.json``): ``victim``, ``settings``, ``history`` (the
     learning curve: frames, updates, the failure rate of the training episodes since the last
     point and CAT's protocol on the test scenes with the training realiser), ``final`` (CAT's
     protocol with the evaluation realiser), ``train_s`` and the machine.
@@ -277,7 +275,7 @@ def train_adversary(
         adversarial_probability=settings.adversarial_probability,
     )
     env.set_seed(settings.seed)
-    actor, qvalue = make_adversary_networks(env)
+    actor, qvalue = make_adversary_networks(env.action_spec_unbatched)
     loss = TD3Loss(
         actor,
         qvalue,
@@ -324,7 +322,10 @@ def train_adversary(
     next_eval = settings.eval_interval
     start = time.perf_counter()
     bar = tqdm(
-        total=settings.frames, desc=f"{name}/{settings.name}", disable=not progress, mininterval=5.0
+        total=settings.frames,
+        desc=f"{Path(name).name}/{settings.name}",
+        disable=not progress,
+        mininterval=5.0,
     )
     for batch in collector:
         frames += batch.numel()
@@ -358,6 +359,7 @@ def train_adversary(
     torch.manual_seed(settings.seed)
     final = evaluate_adversary(victim, settings, actor, settings.evaluation_realiser())
     record = {
+        "victim": name,
         "settings": asdict(settings),
         "history": history,
         "final": final,

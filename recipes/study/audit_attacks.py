@@ -238,8 +238,9 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
         torch.manual_seed(0)
         start = time.perf_counter()
         if section == "page":
-            judge = PolicyProbe(load_run(transfer_source(run_dir))[2])
-            data["transfer_from"] = str(transfer_source(run_dir))
+            transfer = transfer_source(run_dir)
+            judge = PolicyProbe(load_run(transfer)[2])
+            data["transfer_from"] = str(transfer)
             result = {
                 "clean": attack_rollout(
                     run_dir, probe, None, "random", [0.0], scenario_ids, evaluation

@@ -63,7 +63,7 @@ def test_a_tiny_adversary_trained_against_a_scripted_victim_raises_its_failure_r
             scenario_ids=scenes,
             realiser=TINY.evaluation_realiser(),
             adversarial_probability=0.0,
-        )
+        ).action_spec_unbatched
     )
     before = failure(evaluate_adversary(victim, TINY, untrained, TINY.evaluation_realiser()))
     record = train_adversary(victim, TINY, tmp_path, progress=False)
