@@ -150,7 +150,7 @@ def strongest_table(groups: dict[str, list[dict]]) -> list[str]:
                 )
             best = [s for r in group if (s := strongest(r, metric)) is not None]
             row.append(_cell([v for _, v in best]))
-            names = sorted({n for n, _ in best}, key=lambda n: -sum(b == n for b, _ in best))
+            names = sorted({n for n, _ in best}, key=lambda n: (-sum(b == n for b, _ in best), n))
             row.append(", ".join(f"{n} ({sum(b == n for b, _ in best)})" for n in names))
             lines.append(f"| {name} | {metric} | {len(group)} | " + " | ".join(row) + " |")
     return lines
