@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import functools
+from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -14,6 +15,7 @@ import yaml
 from torch import nn
 
 from torchrl_frm.envs import BACKENDS, TEST_IDS
+from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.envs.rules import RewardConfig
 
@@ -44,6 +46,12 @@ LATER_LOSS_KEYS = {
 behaviour, TorchRL's Huber TD loss; the default TD loss is l2 since): a saved config without
 them means these values, and a config at these values hashes to the run name it had before
 they existed."""
+LATER_ENV_KEYS = {
+    "faults": {f.name: f.default for f in fields(SensorFaults)},
+    "fault_split": False,
+}
+"""Env keys added after the study (sensor faults in training), at their fault-free defaults: as
+`LATER_LOSS_KEYS`, a saved config without them means these values and hashes as before."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 """The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
@@ -180,6 +188,20 @@ def _check_known_keys(config: dict, base: dict, where: str, prefix: str = "") ->
             _check_known_keys(value, base[key], where, f"{prefix}{key}.")
 
 
+def training_faults(env_cfg: dict) -> SensorFaults | None:
+    """The training env's sensor faults from the ``env`` section (None: none, or an old config).
+
+    ``env.fault_split``: each env carries one fault (`SensorFaults.one_per_env`) over
+    ``env.num_envs`` envs.
+    """
+    faults = SensorFaults.from_dict(env_cfg.get("faults"))
+    if not faults.active:
+        return None
+    if env_cfg.get("fault_split", False):
+        faults = faults.one_per_env(env_cfg["num_envs"])
+    return faults
+
+
 def validate_config(cfg: dict) -> None:
     """Every check that can fail before training starts, with a message naming the key."""
     env, col, loss = cfg["env"], cfg["collector"], cfg["loss"]
@@ -312,6 +334,10 @@ def validate_config(cfg: dict) -> None:
         if not ok:
             raise ValueError(message)
     RewardConfig.from_dict(env["reward"])  # unknown reward terms raise, naming them
+    try:
+        training_faults(env)
+    except ValueError as error:
+        raise ValueError(f"env.faults: {error}") from None
     device = resolve_device(env["device"])  # raises on an unavailable device
     mode = cfg["compile"]["compile_mode"]
     if cfg["compile"]["compile"] and mode in CUDA_GRAPH_MODES and device.type != "cuda":

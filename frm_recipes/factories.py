@@ -25,16 +25,20 @@ from torchrl.modules import (
 )
 from torchrl.objectives import SoftUpdate
 
-from frm_recipes.config import ACTIVATIONS, LATER_LOSS_KEYS, VARIANTS
+from frm_recipes.config import ACTIVATIONS, LATER_LOSS_KEYS, VARIANTS, training_faults
 from frm_recipes.schedules import step_size_at
 from torchrl_frm import FRMSACLoss, FRMTD3Loss
 from torchrl_frm.envs import OBS_DIM, TEST_IDS, make_driving_env
+from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.envs.specs import ACTION_DIM
 
 
 def make_env(cfg: dict, device: torch.device) -> EnvBase:
-    """The training env: the configured backend over the training scenarios (0-399)."""
+    """The training env: the configured backend over the training scenarios (0-399).
+
+    With the configured sensor faults (``env.faults``); the evaluation env has none.
+    """
     env_cfg = cfg["env"]
     return make_driving_env(
         env_cfg["backend"],
@@ -43,6 +47,7 @@ def make_env(cfg: dict, device: torch.device) -> EnvBase:
         reward=env_cfg["reward"],
         bank_seed=env_cfg["bank_seed"],
         device=device if env_cfg["backend"] == "batched" else "cpu",
+        faults=training_faults(env_cfg),
     )
 
 
@@ -66,12 +71,16 @@ def eval_scenarios(cfg: dict) -> list[int]:
     return list(TEST_IDS)[: cfg["eval"]["num_scenarios"]]
 
 
-def make_scene_env(cfg: dict, num_envs: int | None = None) -> EnvBase:
+def make_scene_env(
+    cfg: dict, num_envs: int | None = None, faults: SensorFaults | None = None
+) -> EnvBase:
     """One batched env per test scene, each reset to its own scene (normal traffic), on the CPU.
 
     Where a saved run's policy is measured state by state (``recipes/study/measure.py``).
     ``num_envs``: the batch size (default: one per test scene); CAT's protocol resets each env
     to the scene it is given, so a wider env runs several copies of the scenes at once.
+    ``faults``: sensor faults (per-env severities allowed; default none, whatever the run
+    trained with).
     """
     return make_driving_env(
         "batched",
@@ -81,6 +90,7 @@ def make_scene_env(cfg: dict, num_envs: int | None = None) -> EnvBase:
         terminate_on_crash=True,
         reward=cfg["env"]["reward"],
         bank_seed=cfg["env"]["bank_seed"],
+        faults=faults,
     )
 
 

@@ -1,11 +1,13 @@
 """Shared pieces of the study's measurement scripts (`recipes/study/measure*.py`, audit).
 
 The states a saved policy visits, the cat run whose critic or actor a transfer attack borrows,
-and CAT's protocol under a gradient attack at several radii in one batched rollout.
+CAT's protocol under a gradient attack at several radii in one batched rollout, and under sensor
+faults at graded severities in one batched rollout.
 """
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -15,6 +17,7 @@ from frm_recipes.factories import make_scene_env
 from frm_recipes.runs import load_run, parse_cell_name, saved_config
 from torchrl_frm.attacks import AttackedPolicy, PolicyProbe
 from torchrl_frm.envs.evaluation import cat_evaluation
+from torchrl_frm.envs.faults import SensorFaults, fault
 from torchrl_frm.pgd import PGDConfig
 
 
@@ -74,4 +77,46 @@ def attack_rollout(
     return {
         eps: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
         for k, eps in enumerate(eps_values)
+    }
+
+
+SEVERITIES = {
+    "lidar_dropout": (0.25, 0.5, 0.75, 1.0),
+    "lidar_noise": (2.0, 4.0, 8.0, 16.0),
+    "missed_detection": (0.25, 0.5, 0.65, 0.75),
+    "detector_noise": (2.0, 4.0, 8.0, 16.0),
+    "latency": (0.1, 0.2, 0.3, 0.4),
+    "speed_bias": (-2.0, -4.0, -8.0, -16.0),
+    "heading_noise": (0.05, 0.1, 0.2, 0.4),
+}
+"""The graded severities of each fault (`torchrl_frm.envs.faults.FAULT_UNITS`), graded on cat seed 0
+so that the highest makes it fail clearly (lidar range noise never does: at 16 m it fails 0.14
+against 0.12 clean). A negative speed bias: the car believes it drives slower than it does."""
+MIDDLE = {name: values[1] for name, values in SEVERITIES.items()}
+"""The middle severity of each fault: the page's table, and the fault-trained baseline's
+(``recipes/robust/faults_l2loss.yaml``)."""
+
+
+def grouped_faults(groups: list[tuple[str, float]], scenes: int) -> SensorFaults:
+    """Per-env faults: row group ``k`` of ``scenes`` envs carries fault ``groups[k]`` alone."""
+    columns = {f.name: [] for f in fields(SensorFaults)}
+    for name, severity in groups:
+        values = fault(name, severity).scalars() if name != "clean" else SensorFaults().scalars()
+        for key, value in values.items():
+            columns[key] += [value] * scenes
+    return SensorFaults(**columns)
+
+
+def fault_rollout(cfg: dict, actor, groups: list[tuple[str, float]], scenario_ids: list[int]):
+    """CAT's protocol with each ``(fault, severity)`` of ``groups`` in one batched rollout.
+
+    ``("clean", 0)`` is the fault-free group. Returns ``{(fault, severity): summary}``.
+    """
+    scenes = len(scenario_ids)
+    faults = grouped_faults(groups, scenes)
+    env = make_scene_env(cfg, num_envs=scenes * len(groups), faults=faults)
+    evaluation = cat_evaluation(env, actor, scenario_ids * len(groups))
+    return {
+        group: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
+        for k, group in enumerate(groups)
     }

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor
 from torchrl.envs import EnvBase
 
-from frm_recipes.config import LATER_LOSS_KEYS
+from frm_recipes.config import LATER_ENV_KEYS, LATER_LOSS_KEYS
 from frm_recipes.factories import make_loss, make_networks, make_scene_env
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 
@@ -109,9 +109,10 @@ def run_name(cfg: dict) -> str:
     relevant["output"].pop("name")
     if relevant.get("robust") is None:
         relevant.pop("robust", None)
-    for key, default in LATER_LOSS_KEYS.items():
-        if relevant["loss"].get(key, default) == default:
-            relevant["loss"].pop(key, None)
+    for section, later in (("loss", LATER_LOSS_KEYS), ("env", LATER_ENV_KEYS)):
+        for key, default in later.items():
+            if relevant[section].get(key, default) == default:
+                relevant[section].pop(key, None)
     digest = hashlib.sha1(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:8]
     loss = cfg["loss"]
     return f"{loss['algorithm']}_{loss['variant']}_eps{loss['eps']}_seed{cfg['seed']}_{digest}"

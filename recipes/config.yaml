@@ -46,6 +46,18 @@ env:
   timeout_terminal: true    # CAT's. The TD target treats running out of the time budget as the
                             # task's end (no bootstrap); the env still reports a truncation
   bank_seed: 0
+  faults:                   # sensor faults of the training env (torchrl_frm.envs.faults; 0: none)
+    lidar_dropout: 0.0      # fraction of lidar beams that return nothing
+    lidar_noise: 0.0        # std of the lidar's range noise [m]
+    miss_probability: 0.0   # chance that a vehicle goes unperceived at a step
+    miss_duration: 1.0      # mean length of a miss [decisions]
+    position_noise: 0.0     # std of perceived vehicles' x, y [m]
+    speed_noise: 0.0        # std of perceived vehicles' speed [m/s]
+    latency: 0              # the observation of this many decisions ago
+    speed_bias: 0.0         # added to the ego's perceived speed [m/s]
+    heading_noise: 0.0      # std of the ego's perceived heading [rad]
+  fault_split: false        # true: each env carries one of the active faults, a share none
+                            # (domain randomisation; SensorFaults.one_per_env)
   reward:                   # per decision step (CAT: 1 per metre, +10 arrival, -10 off road, -1 crash)
     progress: 0.1           # per metre of route progress
     arrival: 10.0

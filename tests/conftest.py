@@ -113,3 +113,21 @@ def load(name):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def saved_run(folder: Path, variant: str = "cat", seed: int = 0) -> Path:
+    """A finished run folder with untrained networks (what the scripts read; no training)."""
+    from frm_recipes.config import load_config
+    from frm_recipes.factories import make_loss, make_networks, make_scene_env
+    from frm_recipes.runs import save_final_networks, write_json
+
+    cfg = load_config([*TINY, f"loss.variant={variant}", f"seed={seed}"])
+    torch.manual_seed(seed)
+    env = make_scene_env(cfg)
+    actor, qvalue = make_networks(cfg, env, torch.device("cpu"))
+    loss, _ = make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
+    run = folder / f"{variant}_seed{seed}"
+    run.mkdir(parents=True)
+    save_final_networks(run, cfg, actor, loss)
+    write_json(run / "record.json", {"config": cfg, "finished": True})
+    return run

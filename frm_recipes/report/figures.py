@@ -345,3 +345,44 @@ def burst_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
     axes[0].legend(fontsize=8)
     fig.suptitle("do attacked steps add up? eps 0.05, attack on steps 10 to 10 + k - 1 only")
     return _save(fig, out)
+
+
+def fault_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
+    """Failure rate against severity, one panel per sensor fault, one line per variant.
+
+    Mean of both traffic modes, mean over the group's runs with a fault record (band: std);
+    severity 0 is the clean policy. None without any fault record.
+    """
+    import matplotlib.pyplot as plt
+
+    from frm_recipes.measurement import SEVERITIES
+    from frm_recipes.report.faults import fault_value
+    from torchrl_frm.envs.faults import FAULT_UNITS
+
+    if not groups:
+        return None
+    fig, axes = plt.subplots(2, 4, figsize=(15, 7), sharey=True)
+    for i, (name, group) in enumerate(groups.items()):
+        extra = sum(n not in COLORS for n in list(groups)[:i])
+        color = COLORS.get(name, EXTRA_COLORS[extra % len(EXTRA_COLORS)])
+        for ax, (fault, severities) in zip(axes.flat, SEVERITIES.items(), strict=False):
+            x = [0.0, *(abs(s) for s in severities)]
+            rows = [[fault_value(r, fault, s) for s in (0.0, *severities)] for r in group]
+            rows = [row for row in rows if None not in row]
+            if not rows:
+                continue
+            values = np.array(rows)
+            mean, std = values.mean(0), values.std(0)
+            ax.plot(x, mean, marker="o", color=color, label=f"{name} ({len(rows)})")
+            ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.12)
+    for ax, (fault, severities) in zip(axes.flat, SEVERITIES.items(), strict=False):
+        sign = "-" if severities[0] < 0 else ""
+        ax.set(title=fault, xlabel=f"{sign}severity ({FAULT_UNITS[fault]})", ylim=(0, 1.02))
+        ax.grid(alpha=0.3)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    axes.flat[-1].axis("off")
+    axes.flat[-1].legend(handles, labels, fontsize=8, loc="center")
+    axes[0, 0].set_ylabel("failure rate (both modes)")
+    axes[1, 0].set_ylabel("failure rate (both modes)")
+    fig.suptitle("CAT's protocol under sensor faults, 100 test scenes; band: std over runs")
+    return _save(fig, out)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from frm_recipes.config import VARIANTS as RECIPE_VARIANTS
 from frm_recipes.runs import RECORD, load_record, parse_cell_name
+from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.observation import NAVIGATION_ENTRIES, OBSERVATION_LAYOUT
 
 VARIANTS = tuple(RECIPE_VARIANTS)
@@ -30,22 +31,23 @@ EVAL_EPS = 0.05  # Table II's attack (measure.py --eps)
 
 
 def run_files(folder: Path, record: dict) -> dict:
-    """A run folder's records: ``record``, ``robustness``, ``attacks``, ``audit``, ``adversaries``.
+    """A run folder's records; None for each one not measured (``adversaries``: empty).
 
-    None for what is not measured (``adversaries``: an empty list).
-
+    ``record``; ``robustness``: ``robustness.json`` of ``recipes/study/measure.py``;
     ``attacks``: ``attacks.json`` of ``recipes/study/measure_attacks.py``; ``audit``:
-    ``audit.json`` of ``recipes/study/audit_attacks.py``; ``adversaries``: the records of the
-    run's finished learned adversaries (``adversaries/*/record.json``, a list).
+    ``audit.json`` of ``recipes/study/audit_attacks.py``; ``faults``: ``faults.json`` of
+    ``recipes/study/measure_faults.py``; ``adversaries``: the records of the run's finished
+    learned adversaries (``adversaries/*/record.json``, a list).
     """
     robustness, attacks = folder / "robustness.json", folder / "attacks.json"
-    audit = folder / "audit.json"
+    audit, faults = folder / "audit.json", folder / "faults.json"
     adversaries = sorted((folder / "adversaries").glob("*/record.json"))
     return {
         "record": record,
         "robustness": json.loads(robustness.read_text()) if robustness.exists() else None,
         "attacks": json.loads(attacks.read_text()) if attacks.exists() else None,
         "audit": json.loads(audit.read_text()) if audit.exists() else None,
+        "faults": json.loads(faults.read_text()) if faults.exists() else None,
         "adversaries": [
             r for path in adversaries if (r := json.loads(path.read_text())).get("finished")
         ],
@@ -138,7 +140,13 @@ def describe(config: dict) -> str:
     loss = config["loss"]
     side = {"cat": "no FRM", "actor": "actor side", "critic": "critic side", "joint": "both sides"}
     parts = [side[loss["variant"]]]
-    if loss["variant"] != "cat":
+    noise = loss.get("num_steps", 3) == 0 and loss.get("start", "zero") == "random"
+    if loss["variant"] != "cat" and noise:
+        parts = [
+            f"{side[loss['variant']]} read uniform noise in the {loss.get('ball', 'linf')} "
+            f"{float(loss['eps']):g} ball (no PGD step)"
+        ]
+    elif loss["variant"] != "cat":
         objectives = []
         if loss["variant"] in ("critic", "joint"):
             objective = loss.get("critic_objective", "worst")
@@ -155,6 +163,10 @@ def describe(config: dict) -> str:
         blocks = loss.get("perturb_blocks")
         parts.append("all features" if blocks is None else "perception blocks only")
     parts.append(f"TD loss {loss.get('loss_function', 'smooth_l1')}")
+    faults = SensorFaults.from_dict(config.get("env", {}).get("faults"))
+    if faults.active:
+        split = "one fault per env" if config["env"].get("fault_split") else "all at once"
+        parts.append(f"trained with sensor faults ({split})")
     return "; ".join(parts)
 
 

@@ -15,7 +15,7 @@ from string import Template
 import numpy as np
 
 from frm_recipes.curves import plot as plot_curves
-from frm_recipes.report import audit, figures, tables
+from frm_recipes.report import audit, faults, figures, tables
 from frm_recipes.report.claims import ATTACK_EPS, attack_claims, claim_rows, claims
 from frm_recipes.report.loading import VARIANTS, load_sweep, value_bias_of
 from frm_recipes.report.statistics import SEED
@@ -111,10 +111,10 @@ def beyond_values(
         return {}
     rng = np.random.default_rng(SEED)
     groups = {"cat": runs.get("cat", []), "critic": runs.get("critic", []), **beyond}
-    candidates = {  # a preset without FRM (cat_l2loss) is a baseline, not a candidate
+    candidates = {  # a preset without FRM (cat_l2loss, noise or fault training) is a baseline
         name: group
         for name, group in beyond.items()
-        if group[0]["record"]["config"]["loss"]["variant"] != "cat"
+        if group[0]["record"]["config"]["loss"]["variant"] != "cat" and name not in faults.BASELINES
     }
     values: dict[str, str | None] = {
         "settings_table": _lines(tables.settings_table(groups)),
@@ -185,6 +185,25 @@ def audit_values(
     return values
 
 
+def fault_values(
+    groups: dict[str, list[dict]], figures_dir: Path, page: Path
+) -> dict[str, str | None]:
+    """The sensor-fault section's values, over the runs with a fault record."""
+    order = [v for v in VARIANTS if v in groups] + [n for n in groups if n not in VARIANTS]
+    measured = faults.measured({n: groups[n] for n in order})
+    if not measured:
+        return {}
+    out = figures.fault_figure(measured, figures_dir / "study_faults.png")
+    return {
+        "fault_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
+        "fault_severities": faults.severity_header(),
+        "fault_figure": None if out is None else _relative(out, page),
+        "fault_middle_table": _lines(faults.middle_table(measured)),
+        "fault_summary_table": _lines(faults.summary_table(measured)),
+        "fault_claims_rows": claim_rows(faults.fault_claims(measured)),
+    }
+
+
 def render(
     runs: dict[str, list[dict]],
     figures_dir: Path,
@@ -198,5 +217,6 @@ def render(
     values.update(beyond_values(runs, beyond or {}, figures_dir, page))
     values.update(attack_values({**runs, **(beyond or {})}, figures_dir, page))
     values.update(audit_values({**runs, **(beyond or {})}, figures_dir, page))
+    values.update(fault_values({**runs, **(beyond or {})}, figures_dir, page))
     present = {name: value for name, value in values.items() if value is not None}
     return fill(template_blocks(TEMPLATE.read_text()), present)

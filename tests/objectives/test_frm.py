@@ -299,6 +299,20 @@ def test_random_starts_differ_between_global_seeds():
     assert len(starts) == 40
 
 
+def test_zero_steps_from_a_random_start_is_uniform_noise_in_the_ball():
+    # noise training (recipes/robust/noise_l2loss.yaml): both sides read f + U(-eps, eps)
+    loss = frm("td3", frm_side="both", start="random", num_steps=0, eps=0.05)
+    recorder = Recorder(loss)
+    torch.manual_seed(1)
+    loss(make_batch(batch=512))
+    assert len(recorder.calls) == 2  # the critic's and the actor's
+    for _, delta in recorder.calls:
+        assert delta.abs().max() <= 0.05
+        assert delta.mean().abs() < 0.002
+        assert delta.std().item() == pytest.approx(0.05 / 3**0.5, rel=0.02)
+    assert not torch.equal(recorder.calls[0][1], recorder.calls[1][1])  # drawn per side
+
+
 # ------------------------------------------------------------------ diagnostics and shapes
 
 SIDES = {

@@ -5,28 +5,13 @@ import json
 import pytest
 import torch
 
-from frm_recipes.config import load_config
-from frm_recipes.factories import make_loss, make_networks, make_scene_env
-from frm_recipes.runs import load_run, save_final_networks, write_json
+from frm_recipes.factories import make_scene_env
+from frm_recipes.runs import load_run, write_json
 from torchrl_frm.attacks import AttackedPolicy, PolicyProbe
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.pgd import PGDConfig
 
-from conftest import TINY, load
-
-
-def saved_run(folder, variant="cat", seed=0):
-    """A finished run folder with untrained networks (what the scripts read; no training)."""
-    cfg = load_config([*TINY, f"loss.variant={variant}", f"seed={seed}"])
-    torch.manual_seed(seed)
-    env = make_scene_env(cfg)
-    actor, qvalue = make_networks(cfg, env, torch.device("cpu"))
-    loss, _ = make_loss(cfg, actor, qvalue, env, torch.device("cpu"))
-    run = folder / f"{variant}_seed{seed}"
-    run.mkdir(parents=True)
-    save_final_networks(run, cfg, actor, loss)
-    write_json(run / "record.json", {"config": cfg, "finished": True})
-    return run
+from conftest import load, saved_run
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ import yaml
 from tensordict import TensorDict
 
 from frm_recipes.config import (
+    LATER_ENV_KEYS,
     LATER_LOSS_KEYS,
     PERCEPTION_BLOCKS,
     grid_points,
@@ -25,10 +26,18 @@ from frm_recipes.config import (
     profiles,
     robust_presets,
 )
-from frm_recipes.factories import make_env, make_loss, make_networks, make_optimizers
+from frm_recipes.factories import (
+    make_env,
+    make_eval_env,
+    make_loss,
+    make_networks,
+    make_optimizers,
+)
+from frm_recipes.measurement import MIDDLE
 from frm_recipes.runs import run_name
 from frm_recipes.schedules import eps_at, lr_at, set_lr, step_size_at
 from torchrl_frm.envs import OBS_DIM
+from torchrl_frm.envs.faults import FAULTS, SensorFaults, fault
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 
 from conftest import RECIPES, TINY, load
@@ -595,6 +604,26 @@ def test_keys_added_after_the_study_keep_old_run_names():
     legacy.pop("robust")
     for key in LATER_LOSS_KEYS:
         legacy["loss"].pop(key)
+    for key in LATER_ENV_KEYS:
+        legacy["env"].pop(key)
     assert run_name(cfg) == run_name(legacy)
     changed = load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
     assert run_name(changed) != run_name(cfg)
+    faulty = load_config(["profile=driver", "loss.variant=joint", "seed=2", "env.faults.latency=1"])
+    assert run_name(faulty) != run_name(cfg)
+
+
+def test_the_fault_trained_preset_trains_on_every_fault_at_its_middle_severity():
+    cfg = load_config(["profile=driver", "robust=faults_l2loss"])
+    expected = SensorFaults().scalars()
+    for name, severity in MIDDLE.items():
+        for key in FAULTS[name]:  # the fields this fault sets
+            expected[key] = fault(name, severity).scalars()[key]
+    assert cfg["env"]["faults"] == pytest.approx(expected)
+    env = make_env(cfg, torch.device("cpu"))
+    carried = env.sensors.severity  # one fault per env: 7 faults and a clean share of 10 envs
+    active = torch.stack([carried[k] != 0 for k in ("lidar_dropout", "latency", "speed_bias")])
+    assert active.sum(1).tolist() == [10, 10, 10] and not active.any(0)[7::8].any()
+    assert make_eval_env(cfg, torch.device("cpu")).sensors is None
+    with pytest.raises(ValueError, match="env.faults: lidar_dropout"):
+        load_config(["env.faults.lidar_dropout=2"])

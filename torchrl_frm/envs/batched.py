@@ -9,7 +9,7 @@ models
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
 import torch
@@ -26,6 +26,7 @@ from torchrl_frm.envs.adversary import (
     EgoMemory,
     reference_trajectory,
 )
+from torchrl_frm.envs.faults import FaultySensors, SensorFaults
 from torchrl_frm.envs.observation import OBS_DIM, observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
 from torchrl_frm.envs.scenarios import MAX_BACKGROUND, TRAIN_IDS, ScenarioBatch, scenario_bank
@@ -80,6 +81,9 @@ class BatchedDrivingEnv(EnvBase):
             waits for no host sync (`torchrl_frm.envs.traffic.Selection`): the same bits,
             more arithmetic. None (default): dense on every device but the CPU, where compacting
             the few vehicles and pairs that need work is faster.
+        faults: sensor faults ([`SensorFaults`][torchrl_frm.envs.faults.SensorFaults] or a
+            mapping of its fields; per-env severities allowed): what the ego perceives. None or
+            every severity 0: the fault-free observation.
 
     Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
     `torchrl_frm.envs.specs`.
@@ -99,6 +103,7 @@ class BatchedDrivingEnv(EnvBase):
         dtype: torch.dtype = torch.float32,
         lane_changes: bool = True,
         dense: bool | None = None,
+        faults: SensorFaults | Mapping | None = None,
     ) -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -130,6 +135,13 @@ class BatchedDrivingEnv(EnvBase):
         self._candidate_cache: CandidateSamples | None = None  # per bank scenario, filled lazily
         self._cached: torch.Tensor | None = None
         self._bank_cached = False  # dense: every scenario's candidates are in the cache
+        if faults is not None and not isinstance(faults, SensorFaults):
+            faults = SensorFaults.from_dict(faults)
+        self.sensors = (
+            FaultySensors(faults, int(num_envs), self.device)
+            if faults is not None and faults.active
+            else None
+        )
         set_driving_specs(self, self.batch_size, self.device)
 
     @property
@@ -155,20 +167,28 @@ class BatchedDrivingEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
+        if self.sensors is not None:
+            self.sensors.seed(seed)
 
     def draw_state(self) -> dict:
         """What the env's next scenario and adversary draws depend on, for a checkpoint.
 
-        ``{"generator": bytes, "cycle": int}``: plain Python values, so loading a checkpoint
-        with ``map_location`` onto any device leaves them as they were.
+        ``{"generator": bytes, "cycle": int}`` (and ``"faults": bytes``, the sensor faults'
+        draws, when there are faults): plain Python values, so loading a checkpoint with
+        ``map_location`` onto any device leaves them as they were.
         """
-        return {"generator": self._generator.get_state().numpy().tobytes(), "cycle": self._cycle}
+        state = {"generator": self._generator.get_state().numpy().tobytes(), "cycle": self._cycle}
+        if self.sensors is not None:
+            state["faults"] = self.sensors.get_state()
+        return state
 
     def set_draw_state(self, state: dict) -> None:
         """Continue the draws from `draw_state`'s ``state``."""
         generator = torch.frombuffer(bytearray(state["generator"]), dtype=torch.uint8)
         self._generator.set_state(generator)
         self._cycle = int(state["cycle"])
+        if self.sensors is not None and "faults" in state:
+            self.sensors.set_state(state["faults"])
 
     # ----------------------------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -359,8 +379,13 @@ class BatchedDrivingEnv(EnvBase):
             [action[:, 0] * ACCELERATION_RANGE, action[:, 1] * STEERING_RANGE], -1
         )
         traffic.action = torch.cat([ego_action.unsqueeze(1), traffic.action[:, 1:]], 1)
-        for _ in range(FRAMES_PER_STEP):
+        frames = []  # the world after each frame but the last, for a sub-decision latency
+        for frame in range(FRAMES_PER_STEP):
             simulate_frame(traffic, SIM_DT, self.lane_changes, self.dense)
+            if self.sensors is not None and self.sensors.needs_frames:
+                if frame < FRAMES_PER_STEP - 1:
+                    state, present = traffic.state, traffic.present
+                    frames.append((state[:, 0].clone(), state[:, 1:].clone(), present[:, 1:]))
         episode.last_action = action
         episode.time = episode.time + SAMPLE_PERIOD
         episode.steps = episode.steps + 1
@@ -382,7 +407,7 @@ class BatchedDrivingEnv(EnvBase):
         )
         episode.prev_x, episode.was_crashed = ego[:, 0], crashed
         self._record(outcome.terminated | outcome.truncated)
-        out = self._output(outcome)
+        out = self._output(outcome, frames=frames)
         out["reward"] = outcome.reward.float().unsqueeze(-1)
         out["terminated"] = outcome.terminated.unsqueeze(-1)
         out["truncated"] = outcome.truncated.unsqueeze(-1)
@@ -410,29 +435,38 @@ class BatchedDrivingEnv(EnvBase):
             )
         episode.over = episode.over | ends
 
-    def _output(self, outcome=None, rows: torch.Tensor | None = None) -> TensorDict:
+    def _output(
+        self, outcome=None, rows: torch.Tensor | None = None, frames: list | None = None
+    ) -> TensorDict:
         """The output TensorDict of every env.
 
         With ``rows``, only those envs' observations are recomputed: the others have not moved
-        since the last output.
+        since the last output. ``frames``: the step's intermediate worlds, for sensor latency.
         """
         traffic, episode = self.traffic, self.episode
         ego = traffic.state[:, 0]
         if rows is None or self._observation is None:
             rows = slice(None)
             self._observation = torch.empty(self.num_envs, OBS_DIM, device=self.device)
-        self._observation[rows] = observe(
-            ego[rows],
-            episode.last_action[rows],
-            traffic.state[rows, 1:],
-            traffic.present[rows, 1:],
-            traffic.lanes[rows],
-            episode.start_x[rows],
-            episode.route_length[rows],
-            episode.time[rows],
-            episode.time_budget[rows],
-            dense=self.dense,
-        ).float()
+        world = {
+            "ego": ego[rows],
+            "last_action": episode.last_action[rows],
+            "others": traffic.state[rows, 1:],
+            "present": traffic.present[rows, 1:],
+            "lanes": traffic.lanes[rows],
+            "start_x": episode.start_x[rows],
+            "route_length": episode.route_length[rows],
+            "time": episode.time[rows],
+            "time_budget": episode.time_budget[rows],
+            "dense": self.dense,
+        }
+        if self.sensors is None:
+            observation = observe(**world)
+        else:  # an output without an outcome is a reset's
+            observation = self.sensors.observe(
+                rows, reset=outcome is None, frames=frames or (), **world
+            )
+        self._observation[rows] = observation.float()
         n = self.num_envs
         false = torch.zeros(n, dtype=torch.bool, device=self.device)
         completion = (

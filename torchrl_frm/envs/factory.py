@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from functools import partial
 
 import torch
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 
+from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.scenarios import TRAIN_IDS
 
 BACKENDS = ("batched", "highway")
@@ -33,6 +34,7 @@ def make_driving_env(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
     dense: bool | None = None,
+    faults: SensorFaults | Mapping | None = None,
 ) -> EnvBase:
     """A TorchRL driving env ready for a ``Collector``.
 
@@ -59,6 +61,8 @@ def make_driving_env(
         dtype: the batched backend's float dtype.
         dense: the batched backend steps without data-dependent shapes (no host sync on a GPU;
             the same bits); None: on every device but the CPU (``BatchedDrivingEnv``'s ``dense``).
+        faults: sensor faults, [`SensorFaults`][torchrl_frm.envs.faults.SensorFaults] or a
+            mapping of its fields (per-env severities: the batched backend only). None: none.
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway
@@ -87,12 +91,22 @@ def make_driving_env(
         "reward": dict(reward or {}),
         "bank_seed": int(bank_seed),
     }
+    if faults is not None and not isinstance(faults, SensorFaults):
+        faults = SensorFaults.from_dict(faults)
     if backend == "batched":
         from torchrl_frm.envs.batched import BatchedDrivingEnv
 
         return BatchedDrivingEnv(
-            num_envs, scenario_ids=ids, device=device, dtype=dtype, dense=dense, **base
+            num_envs,
+            scenario_ids=ids,
+            device=device,
+            dtype=dtype,
+            dense=dense,
+            faults=faults,
+            **base,
         )
+    if faults is not None:
+        base["faults"] = faults.scalars()
     configs = [{**base, "scenario_ids": ids[w::num_envs]} for w in range(num_envs)]
     first = _make_highway(configs[0])  # builds here, so a bad config fails in this process
     if num_envs == 1:

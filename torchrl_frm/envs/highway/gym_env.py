@@ -23,6 +23,7 @@ from torchrl_frm.envs.adversary import (
     EgoMemory,
     reference_trajectory,
 )
+from torchrl_frm.envs.faults import FaultySensors, SensorFaults
 from torchrl_frm.envs.highway.vehicles import ReplayVehicle
 from torchrl_frm.envs.observation import OBS_DIM, observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
@@ -65,6 +66,7 @@ class CATHighwayEnv(AbstractEnv):
         terminate_on_crash: end the episode at a crash (CAT: True in evaluation, False in training).
         reward: [`RewardConfig`][torchrl_frm.envs.rules.RewardConfig] fields.
         bank_seed: which scenario bank.
+        faults: [`SensorFaults`][torchrl_frm.envs.faults.SensorFaults] fields (``{}``: none).
 
     ``info`` after every reset and step: ``crashed`` (vehicle-vehicle), ``out_of_road``,
     ``arrived``, ``route_completion`` in [0, 1], ``adversarial``, ``scenario_id``, ``speed``
@@ -93,6 +95,7 @@ class CATHighwayEnv(AbstractEnv):
                 "terminate_on_crash": False,
                 "reward": {},
                 "bank_seed": 0,
+                "faults": {},
             }
         )
         return config
@@ -133,6 +136,15 @@ class CATHighwayEnv(AbstractEnv):
         self.bank = scenario_bank(int(cfg["bank_seed"]))
         self.bank.check_ids(cfg["scenario_ids"])
         self.reward_config = RewardConfig.from_dict(cfg["reward"])
+        faults = SensorFaults.from_dict(cfg["faults"])
+        if faults != getattr(self, "_faults", None):  # configure() also runs mid-episode
+            self._faults = faults
+            self.sensors = FaultySensors(faults, 1) if faults.active else None
+            if self.sensors is not None and self.sensors.needs_frames:
+                raise ValueError(
+                    "the highway backend's latency is a whole number of 0.5 s decisions; "
+                    "part of a decision needs the batched backend"
+                )
 
     def define_spaces(self) -> None:
         """Continuous 2-D actions, the 101-dim observation."""
@@ -161,6 +173,8 @@ class CATHighwayEnv(AbstractEnv):
                 f"unknown reset options {sorted(unknown)}; known: {sorted(RESET_OPTIONS)}"
             )
         self._options = options
+        if seed is not None and self.sensors is not None:
+            self.sensors.seed(seed)
         return super().reset(seed=seed, options=options)
 
     def _next_scenario_id(self) -> int:
@@ -199,6 +213,7 @@ class CATHighwayEnv(AbstractEnv):
         self.executed = np.zeros((MAX_SAMPLES, 3))
         self.executed_valid = np.zeros(MAX_SAMPLES, dtype=bool)
         self._last_outcome = None
+        self._sensors_reset = True
 
     def _opponent_plan(self, options: dict) -> np.ndarray:
         if "target_ego_poses" in options:
@@ -246,19 +261,24 @@ class CATHighwayEnv(AbstractEnv):
             1, -1, 4
         )
         batch = self.scenario_batch
-        obs = observe(
-            torch.tensor([to_row(ego)], dtype=torch.float64),
-            torch.as_tensor(
+        world = {
+            "ego": torch.tensor([to_row(ego)], dtype=torch.float64),
+            "last_action": torch.as_tensor(
                 np.clip(self.action_type.last_action, -1, 1), dtype=torch.float64
             ).reshape(1, 2),
-            other_states,
-            torch.ones(other_states.shape[:2], dtype=torch.bool),
-            batch.lanes,
-            batch.ego[:, 0],
-            batch.route_length,
-            torch.tensor([float(self.time)], dtype=torch.float64),
-            batch.time_budget,
-        )
+            "others": other_states,
+            "present": torch.ones(other_states.shape[:2], dtype=torch.bool),
+            "lanes": batch.lanes,
+            "start_x": batch.ego[:, 0],
+            "route_length": batch.route_length,
+            "time": torch.tensor([float(self.time)], dtype=torch.float64),
+            "time_budget": batch.time_budget,
+        }
+        if self.sensors is None:
+            obs = observe(**world)
+        else:
+            obs = self.sensors.observe(slice(None), reset=self._sensors_reset, **world)
+            self._sensors_reset = False
         return obs[0].numpy().astype(np.float32)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:

@@ -1,0 +1,195 @@
+"""The sensor-fault section: each run's failure under graded sensor faults, and its verdicts.
+
+A run's fault record is ``faults.json`` of ``recipes/study/measure_faults.py`` (``run["faults"]``):
+CAT's protocol on the test scenes per fault and severity. A run's *fault failure* is its failure
+rate (mean of both traffic modes) averaged over the seven faults at their middle severity
+(`frm_recipes.measurement.MIDDLE`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from frm_recipes.measurement import MIDDLE, SEVERITIES
+from frm_recipes.report.audit import mode_mean, strongest
+from frm_recipes.report.claims import claim
+from frm_recipes.report.loading import cat_baselines, td_loss, under_attack
+from frm_recipes.report.statistics import (
+    SEED,
+    bootstrap,
+    correlation_interval,
+    enough,
+    interval,
+    mean_std,
+    verdict_above,
+)
+from torchrl_frm.envs.faults import FAULT_UNITS
+
+BASELINES = ("noise_l2loss", "faults_l2loss")
+"""The robustness baselines without FRM: noise training and fault training (domain
+randomisation)."""
+METRICS = {"failure": "failure_rate", "crash": "crash_rate", "route completion": "route_completion"}
+
+
+def fault_value(run: dict, fault: str, severity: float, key: str = "failure_rate") -> float | None:
+    """``key`` (mean of both modes) of a run under ``fault`` at ``severity`` (0: clean), or None."""
+    record = run.get("faults") or {}
+    cell = (
+        record.get("clean")
+        if severity == 0
+        else record.get("cells", {}).get(fault, {}).get(f"{severity:g}")
+    )
+    return None if cell is None else mode_mean(cell, key)
+
+
+def fault_score(run: dict, key: str = "failure_rate") -> float | None:
+    """``key`` averaged over every fault at its middle severity; None unless all are measured."""
+    values = [fault_value(run, name, severity, key) for name, severity in MIDDLE.items()]
+    return None if any(v is None for v in values) else float(np.mean(values))
+
+
+def measured(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """The groups' runs with a complete middle-severity fault record (empty groups dropped)."""
+    kept = {n: [r for r in group if fault_score(r) is not None] for n, group in groups.items()}
+    return {name: group for name, group in kept.items() if group}
+
+
+def _candidates(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """The FRM variants: groups that are neither a cat run nor a baseline."""
+    return {
+        name: group
+        for name, group in groups.items()
+        if name not in BASELINES and group[0]["record"]["config"]["loss"]["variant"] != "cat"
+    }
+
+
+def middle_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Failure rate per fault at its middle severity, per variant (mean +- std over runs)."""
+    header = " | ".join(f"{name} {MIDDLE[name]:g} {FAULT_UNITS[name]}" for name in MIDDLE)
+    lines = [
+        f"| variant (runs) | clean | {header} | mean of the faults |",
+        "|---" * (len(MIDDLE) + 3) + "|",
+    ]
+    for name, group in groups.items():
+        cells = [mean_std([fault_value(r, "clean", 0) for r in group])]
+        cells += [mean_std([fault_value(r, f, s) for r in group]) for f, s in MIDDLE.items()]
+        cells.append(mean_std([fault_score(r) for r in group]))
+        lines.append(f"| {name} ({len(group)}) | " + " | ".join(cells) + " |")
+    return lines
+
+
+def summary_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Failure, crash rate and route completion, clean and averaged over the faults at middle."""
+    lines = [
+        "| variant (runs) | failure, clean | failure | crash rate | route completion |"
+        " s per policy |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, group in groups.items():
+        cells = [mean_std([fault_value(r, "clean", 0) for r in group])]
+        cells += [mean_std([fault_score(r, key) for r in group]) for key in METRICS.values()]
+        seconds = [sum(x["seconds"] for x in r["faults"].get("rollouts", [])) for r in group]
+        cells.append(f"{np.median(seconds):.0f}")
+        lines.append(f"| {name} ({len(group)}) | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _difference_states(
+    groups: dict[str, list[dict]], pairs: list[tuple[str, str]], rng: np.random.Generator
+) -> tuple[list[str], dict[tuple[str, str], str]]:
+    """95% CI of (a - b) of the fault failure for each pair; ``better`` when it lies below 0."""
+    rows, states = [], {}
+    for a, b in pairs:
+        samples = {a: [fault_score(r) for r in groups[a]], b: [fault_score(r) for r in groups[b]]}
+        if not enough(samples):
+            continue
+        statistic: Callable = lambda m, x=a, y=b: m[x] - m[y]  # noqa: E731
+        low, high = interval(bootstrap(samples, statistic, rng))
+        rows.append(f"{a} - {b} [{low:+.3f}, {high:+.3f}]")
+        states[(a, b)] = "better" if high < 0 else "worse" if low > 0 else "unclear"
+    return rows, states
+
+
+def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
+    """The section's three verdicts (F1-F3) over the runs with a fault record."""
+    rng = np.random.default_rng(SEED)
+    candidates = _candidates(groups)
+    cats = cat_baselines({n: g for n, g in groups.items() if n not in BASELINES})
+    claims = []
+
+    pairs = [(n, cats[td_loss(g)]) for n, g in candidates.items() if td_loss(g) in cats]
+    rows, states = _difference_states(groups, pairs, rng)
+    claims.append(
+        claim(
+            "F1. an FRM variant fails less than cat under sensor faults",
+            "(future work)",
+            "; ".join(rows) or "-",
+            "fault failure (the seven faults at their middle severity, both modes): 95% CI of "
+            "(variant - cat of the same TD loss) below 0",
+            _verdict(list(states.values())),
+        )
+    )
+
+    baselines = [b for b in BASELINES if b in groups]
+    pairs = [(n, b) for n in candidates for b in baselines]
+    rows, states = _difference_states(groups, pairs, rng)
+    per_variant = [
+        "better"
+        if all(states.get((n, b)) == "better" for b in baselines) and baselines
+        else "worse"
+        if any(states.get((n, b)) == "worse" for b in baselines)
+        else "unclear"
+        for n in candidates
+        if all((n, b) in states for b in baselines)
+    ]
+    claims.append(
+        claim(
+            "F2. an FRM variant fails less than the noise- and fault-trained baselines",
+            "(not measured)",
+            "; ".join(rows) or "-",
+            "fault failure: 95% CI of (variant - baseline) below 0 for both baselines",
+            _verdict(per_variant) if len(baselines) == len(BASELINES) else "inconclusive",
+        )
+    )
+
+    for label, attack in (
+        ("the gradient attacks", lambda r: under_attack(r, 0.05, "failure_rate")),
+        ("every attack", lambda r: (s := strongest(r, "failure")) and s[1]),
+    ):
+        pairs_xy = [
+            (fault_score(r), a) for g in groups.values() for r in g if (a := attack(r)) is not None
+        ]
+        if len(pairs_xy) < 3:
+            continue
+        x, y = zip(*pairs_xy, strict=True)
+        rho, low, high = correlation_interval(list(x), list(y), rng)
+        claims.append(
+            claim(
+                f"F3. faults and feature attacks rank the runs alike ({label})",
+                "(not measured)",
+                f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(x)} runs",
+                f"Spearman's rho of fault failure and failure under the strongest of {label} "
+                "at eps 0.05: 95% CI (bootstrap over runs) above 0",
+                verdict_above(low, high, 0.0),
+            )
+        )
+    return claims
+
+
+def _verdict(states: list[str]) -> str:
+    """Held when one comparison is better, not held when all are worse, else inconclusive."""
+    if "better" in states:
+        return "held"
+    if states and all(s == "worse" for s in states):
+        return "not held"
+    return "inconclusive"
+
+
+def severity_header() -> str:
+    """The graded severities of each fault, for the page's prose."""
+    return "; ".join(
+        f"{name} {', '.join(f'{s:g}' for s in values)} {FAULT_UNITS[name]}"
+        for name, values in SEVERITIES.items()
+    )

@@ -1,0 +1,118 @@
+"""frm_recipes.report.faults: fault failure per run, the section's tables and verdicts."""
+
+import numpy as np
+import pytest
+
+from frm_recipes.measurement import MIDDLE, SEVERITIES
+from frm_recipes.report import faults
+from frm_recipes.report.loading import describe
+
+
+def summary(failure, crash=None, completion=None):
+    crash = failure if crash is None else crash
+    completion = 1 - failure if completion is None else completion
+    return {
+        f"{mode}/{key}": value
+        for mode in ("normal", "adversarial")
+        for key, value in (
+            ("failure_rate", failure),
+            ("crash_rate", crash),
+            ("route_completion", completion),
+        )
+    }
+
+
+def run(variant, clean, middle, attack=None, loss="smooth_l1", seconds=40.0):
+    """A run failing ``clean`` without faults and ``middle[k]`` under fault k at its middle
+    severity (other severities: the middle's value + 0.1 per grade above it)."""
+    cells = {
+        name: {
+            f"{s:g}": summary(min(1.0, middle[k] + 0.1 * (grade - 1)))
+            for grade, s in enumerate(SEVERITIES[name])
+        }
+        for k, name in enumerate(SEVERITIES)
+    }
+    record = {"config": {"loss": {"variant": variant, "loss_function": loss}}}
+    out = {
+        "record": record,
+        "faults": {"clean": summary(clean), "cells": cells, "rollouts": [{"seconds": seconds}]},
+    }
+    if attack is not None:
+        out["attacks"] = {"strongest": {"0.05": summary(attack)}, "clean": summary(clean)}
+    return out
+
+
+def uniform(value):
+    return [value] * len(MIDDLE)
+
+
+def test_fault_failure_is_the_mean_over_the_faults_at_their_middle_severity():
+    middle = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
+    r = run("cat", 0.05, middle)
+    assert faults.fault_score(r) == pytest.approx(np.mean(middle))
+    assert faults.fault_value(r, "latency", 0) == 0.05  # severity 0: the clean policy
+    assert faults.fault_value(r, "latency", SEVERITIES["latency"][2]) == pytest.approx(0.6)
+    del r["faults"]["cells"]["latency"][f"{MIDDLE['latency']:g}"]
+    assert faults.fault_score(r) is None
+    assert faults.measured({"cat": [r]}) == {}
+
+
+def test_the_verdicts_follow_the_bootstrap_rule():
+    # joint_l2loss fails less than its cat and both baselines; the paper's joint fails like cat
+    groups = {
+        "cat": [run("cat", 0.1, uniform(0.6 + 0.01 * k), attack=0.8) for k in range(3)],
+        "joint": [run("joint", 0.1, uniform(0.61 + 0.01 * k), attack=0.7) for k in range(3)],
+        "cat_l2loss": [run("cat", 0.1, uniform(0.5 + 0.01 * k), 0.6, "l2") for k in range(3)],
+        "joint_l2loss": [run("joint", 0.1, uniform(0.2 + 0.01 * k), 0.3, "l2") for k in range(3)],
+        "noise_l2loss": [run("joint", 0.1, uniform(0.4 + 0.01 * k), 0.5, "l2") for k in range(2)],
+        "faults_l2loss": [run("cat", 0.1, uniform(0.3 + 0.01 * k), 0.55, "l2") for k in range(2)],
+    }
+    f1, f2, f3_gradient = faults.fault_claims(groups)
+    assert f1["verdict"] == "held"
+    assert "joint_l2loss - cat_l2loss" in f1["ours"] and "joint - cat [" in f1["ours"]
+    assert f2["verdict"] == "held"
+    assert "joint_l2loss - faults_l2loss" in f2["ours"]
+    assert f3_gradient["verdict"] == "held"  # the order under faults is the order under attack
+    # the FRM variants are no better than the fault-trained baseline: F2 is not held
+    groups["faults_l2loss"] = [
+        run("cat", 0.1, uniform(0.05 + 0.01 * k), 0.55, "l2") for k in range(2)
+    ]
+    assert faults.fault_claims(groups)[1]["verdict"] == "not held"
+    # without a baseline F2 cannot be decided
+    del groups["noise_l2loss"]
+    assert faults.fault_claims(groups)[1]["verdict"] == "inconclusive"
+
+
+def test_the_tables_have_a_row_per_variant_and_a_cell_per_fault():
+    groups = {"cat": [run("cat", 0.1, uniform(0.5), seconds=s) for s in (30.0, 50.0)]}
+    middle = faults.middle_table(groups)
+    assert len(middle) == 3 and middle[2].startswith("| cat (2) | 0.100 +- 0.000 |")
+    assert middle[2].count("0.500 +- 0.000") == len(MIDDLE) + 1  # the faults and their mean
+    row = faults.summary_table(groups)[2].split(" | ")
+    assert row[-1] == "40 |"  # median seconds per policy
+
+
+def test_describe_names_noise_and_fault_training():
+    noise = {
+        "loss": {
+            "variant": "joint",
+            "num_steps": 0,
+            "start": "random",
+            "eps": 0.05,
+            "step_size": 0.01,
+            "loss_function": "l2",
+        },
+        "env": {},
+    }
+    assert describe(noise).startswith("both sides read uniform noise in the linf 0.05 ball")
+    trained = {
+        "loss": {
+            "variant": "cat",
+            "num_steps": 3,
+            "eps": 0.05,
+            "step_size": 0.01,
+            "loss_function": "l2",
+        },
+        "env": {"faults": {"latency": 0.2}, "fault_split": True},
+    }
+    assert describe(trained).endswith("trained with sensor faults (one fault per env)")
