@@ -4,9 +4,10 @@ One row per trained variant (the study's four and the robust presets) from the c
 records: clean closed-loop crash rates and route completion (``record.json``), the failure rate
 clean and under the strongest gradient attack at eps 0.05 (``attacks.json``), the unsafe and
 failure rates under the strongest of every audited attack, learned adversaries included
-(``audit.json``, ``adversaries/``; "-" where a variant is not audited), and the cost of one update
-of its FRM side(s) against TD3Loss (``results/benchmarks/frm_update.json``, TD3, compiled when
-that record has compiled rows). The prose, with the recommendation, is ``choosing.md.tmpl``.
+(``audit.json``, ``adversaries/``; "-" where a variant is not audited), the failure rate under
+sensor faults (``faults.json``: the seven faults at their middle severity), and the cost of one
+update of its FRM side(s) against TD3Loss (``results/benchmarks/frm_update.json``, TD3, compiled
+when that record has compiled rows). The prose, with the recommendation, is ``choosing.md.tmpl``.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from string import Template
 
 from frm_recipes.report.audit import strongest
 from frm_recipes.report.claims import ATTACK_EPS
+from frm_recipes.report.faults import fault_score
 from frm_recipes.report.loading import MODES, VARIANTS, closed_loop, describe, under_attack
 from frm_recipes.report.statistics import mean_std
 
@@ -48,8 +50,8 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
     lines = [
         "| variant | seeds | crash normal / adversarial | route completion | failure clean "
         f"| failure under gradient attacks (eps {ATTACK_EPS:g}) | unsafe / failure under every "
-        "attack (audit) | update cost |",
-        "|---|---|---|---|---|---|---|---|",
+        "attack (audit) | failure under sensor faults | update cost |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     settings = ["| variant | what it trains |", "|---|---|"]
     mode = "fused"
@@ -67,10 +69,11 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
             for metric in ("unsafe", "failure")
         ]
         audited = " / ".join(mean_std(v) for v in worst) if all(worst) else "-"
+        faulty = [score for r in group if (score := fault_score(r)) is not None]
         cost, mode = update_cost(costs, config["loss"]["variant"])
         lines.append(
             f"| {name} | {len(group)} | {crash[0]} / {crash[1]} | {completion} | {clean} "
-            f"| {attacked} | {audited} | {cost} |"
+            f"| {attacked} | {audited} | {mean_std(faulty)} | {cost} |"
         )
         settings.append(f"| {name} | {describe(config)} |")
     return lines, settings, mode

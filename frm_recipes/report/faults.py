@@ -83,15 +83,12 @@ def middle_table(groups: dict[str, list[dict]]) -> list[str]:
 def summary_table(groups: dict[str, list[dict]]) -> list[str]:
     """Failure, crash rate and route completion, clean and averaged over the faults at middle."""
     lines = [
-        "| variant (runs) | failure, clean | failure | crash rate | route completion |"
-        " s per policy |",
-        "|---|---|---|---|---|---|",
+        "| variant (runs) | failure, clean | failure | crash rate | route completion |",
+        "|---|---|---|---|---|",
     ]
     for name, group in groups.items():
         cells = [mean_std([fault_value(r, "clean", 0) for r in group])]
         cells += [mean_std([fault_score(r, key) for r in group]) for key in METRICS.values()]
-        seconds = [sum(x["seconds"] for x in r["faults"].get("rollouts", [])) for r in group]
-        cells.append(f"{np.median(seconds):.0f}")
         lines.append(f"| {name} ({len(group)}) | " + " | ".join(cells) + " |")
     return lines
 

@@ -89,7 +89,7 @@ def test_the_tables_have_a_row_per_variant_and_a_cell_per_fault():
     assert len(middle) == 3 and middle[2].startswith("| cat (2) | 0.100 +- 0.000 |")
     assert middle[2].count("0.500 +- 0.000") == len(MIDDLE) + 1  # the faults and their mean
     row = faults.summary_table(groups)[2].split(" | ")
-    assert row[-1] == "40 |"  # median seconds per policy
+    assert row[1:] == ["0.100 +- 0.000", "0.500 +- 0.000", "0.500 +- 0.000", "0.500 +- 0.000 |"]
 
 
 def test_describe_names_noise_and_fault_training():
