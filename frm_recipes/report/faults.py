@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from frm_recipes.measurement import MIDDLE, SEVERITIES
-from frm_recipes.report.audit import mode_mean, strongest
+from frm_recipes.report.audit import clean_cell, mode_mean, strongest
 from frm_recipes.report.claims import claim
 from frm_recipes.report.loading import cat_baselines, td_loss, under_attack
 from frm_recipes.report.statistics import (
@@ -110,24 +110,34 @@ def _difference_states(
 
 
 def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
-    """The section's three verdicts (F1-F3) over the runs with a fault record."""
+    """The section's verdicts over the runs with a fault record.
+
+    F1 against cat and against the cat of the same TD loss (the squared loss alone moves the
+    fault failure), F2 against both baselines, F3 per attack set (the gradient attacks, every
+    attack) on the failure rates and on their rise over the clean failure (which takes out how
+    well a run drives unattacked).
+    """
     rng = np.random.default_rng(SEED)
     candidates = _candidates(groups)
     cats = cat_baselines({n: g for n, g in groups.items() if n not in BASELINES})
     claims = []
 
-    pairs = [(n, cats[td_loss(g)]) for n, g in candidates.items() if td_loss(g) in cats]
-    rows, states = _difference_states(groups, pairs, rng)
-    claims.append(
-        claim(
-            "F1. an FRM variant fails less than cat under sensor faults",
-            "(future work)",
-            "; ".join(rows) or "-",
-            "fault failure (the seven faults at their middle severity, both modes): 95% CI of "
-            "(variant - cat of the same TD loss) below 0",
-            _verdict(list(states.values())),
+    for label, baseline in (
+        ("cat", lambda g: "cat" if "cat" in groups else None),
+        ("cat of the same TD loss", lambda g: cats.get(td_loss(g))),
+    ):
+        pairs = [(n, b) for n, g in candidates.items() if (b := baseline(g)) is not None]
+        rows, states = _difference_states(groups, pairs, rng)
+        claims.append(
+            claim(
+                f"F1. an FRM variant fails less than {label} under sensor faults",
+                "(future work)",
+                "; ".join(rows) or "-",
+                "fault failure (the seven faults at their middle severity, both modes): 95% CI "
+                f"of (variant - {label}) below 0",
+                _verdict(list(states.values())),
+            )
         )
-    )
 
     baselines = [b for b in BASELINES if b in groups]
     pairs = [(n, b) for n in candidates for b in baselines]
@@ -151,27 +161,47 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
         )
     )
 
-    for label, attack in (
-        ("the gradient attacks", lambda r: under_attack(r, 0.05, "failure_rate")),
-        ("every attack", lambda r: (s := strongest(r, "failure")) and s[1]),
-    ):
-        pairs_xy = [
-            (fault_score(r), a) for g in groups.values() for r in g if (a := attack(r)) is not None
-        ]
-        if len(pairs_xy) < 3:
-            continue
-        x, y = zip(*pairs_xy, strict=True)
-        rho, low, high = correlation_interval(list(x), list(y), rng)
-        claims.append(
-            claim(
-                f"F3. faults and feature attacks rank the runs alike ({label})",
-                "(not measured)",
-                f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(x)} runs",
-                f"Spearman's rho of fault failure and failure under the strongest of {label} "
-                "at eps 0.05: 95% CI (bootstrap over runs) above 0",
-                verdict_above(low, high, 0.0),
+    attack_sets = (
+        (
+            "the gradient attacks",
+            lambda r: under_attack(r, 0.05, "failure_rate"),
+            lambda r: under_attack(r, 0.0, "failure_rate"),
+        ),
+        (
+            "every attack",
+            lambda r: (s := strongest(r, "failure")) and s[1],
+            lambda r: (c := clean_cell(r)) and mode_mean(c, "failure_rate"),
+        ),
+    )
+    for label, attacked, clean in attack_sets:
+        for measure, fault_of, attack_of in (
+            ("failure", fault_score, attacked),
+            (
+                "rise over clean",
+                lambda r: fault_score(r) - fault_value(r, "clean", 0),
+                lambda r, a=attacked, c=clean: a(r) - c(r),
+            ),
+        ):
+            pairs_xy = [
+                (fault_of(r), attack_of(r))
+                for g in groups.values()
+                for r in g
+                if attacked(r) is not None and clean(r) is not None
+            ]
+            if len(pairs_xy) < 3:
+                continue
+            x, y = zip(*pairs_xy, strict=True)
+            rho, low, high = correlation_interval(list(x), list(y), rng)
+            claims.append(
+                claim(
+                    f"F3. faults and feature attacks rank the runs alike ({measure}, {label})",
+                    "(not measured)",
+                    f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(x)} runs",
+                    f"Spearman's rho of the {measure} under faults and under the strongest of "
+                    f"{label} at eps 0.05: 95% CI (bootstrap over runs) above 0",
+                    verdict_above(low, high, 0.0),
+                )
             )
-        )
     return claims
 
 
@@ -182,6 +212,28 @@ def _verdict(states: list[str]) -> str:
     if states and all(s == "worse" for s in states):
         return "not held"
     return "inconclusive"
+
+
+def fault_numbers(groups: dict[str, list[dict]]) -> dict[str, str]:
+    """The section's numbers paragraph: each group's mean fault failure and its rise over clean.
+
+    ``{"fault_means": "cat 0.333 (+0.245 over clean), ...", "fault_lowest": name}``, groups in
+    order of their mean fault failure (ties by name).
+    """
+    means = {
+        name: (
+            float(np.mean([fault_score(r) for r in group])),
+            float(np.mean([fault_score(r) - fault_value(r, "clean", 0) for r in group])),
+        )
+        for name, group in groups.items()
+    }
+    order = sorted(means, key=lambda n: (means[n][0], n))
+    return {
+        "fault_means": ", ".join(
+            f"{n} {means[n][0]:.3f} ({means[n][1]:+.3f} over clean)" for n in order
+        ),
+        "fault_lowest": order[0],
+    }
 
 
 def severity_header() -> str:

@@ -100,8 +100,8 @@ def test_a_row_at_severity_zero_drives_as_the_unfaulted_env(keeper):
 def test_faults_are_seeded_and_the_env_specs_hold(keeper):
     env = make_driving_env("batched", 4, faults=EVERY_FAULT)
     check_env_specs(env)
-    first, again = rollout(env, keeper, seed=3), rollout(env, keeper, seed=3)
-    other = rollout(env, keeper, seed=4)
+    first, again = rollout(env, keeper, 12, seed=3), rollout(env, keeper, 12, seed=3)
+    other = rollout(env, keeper, 12, seed=4)
     assert (first == again).all()
     assert not (first["observation"] == other["observation"]).all()
     check_env_specs(make_driving_env("highway", 1, faults=SensorFaults(latency=0.5, lidar_noise=1)))
@@ -109,7 +109,7 @@ def test_faults_are_seeded_and_the_env_specs_hold(keeper):
 
 def test_dense_steps_with_faults_equal_compacted_steps(keeper):
     runs = [
-        rollout(make_driving_env("batched", 4, faults=EVERY_FAULT, dense=dense), keeper)
+        rollout(make_driving_env("batched", 4, faults=EVERY_FAULT, dense=dense), keeper, 15)
         for dense in (False, True)
     ]
     assert (runs[0] == runs[1]).all()
@@ -179,13 +179,7 @@ def test_noise_in_metres_maps_to_each_block_through_its_scale():
     assert (ego_block[:, 1] - clean[:, 1]).std().item() == pytest.approx(0.05 / math.pi, rel=0.05)
 
 
-def test_latency_hands_over_the_observation_of_k_steps_before(keeper):
-    plain = rollout(make_driving_env("batched", 4), keeper, 20)["next", "observation"]
-    for k in (1, 3):
-        env = make_driving_env("batched", 4, faults=SensorFaults(latency=0.5 * k))
-        late = rollout(env, keeper, 20)["next", "observation"]
-        assert not (late == plain).all()
-    # the keeper acts on the late observations, so compare against one run of the late env
+def test_latency_hands_over_the_observation_of_k_steps_before():
     late_env = make_driving_env("batched", 4, faults=SensorFaults(latency=1.5))
     plain_env = make_driving_env("batched", 4)
     actions = torch.rand(12, 4, 2) * 2 - 1

@@ -67,20 +67,26 @@ def test_the_verdicts_follow_the_bootstrap_rule():
         "noise_l2loss": [run("joint", 0.1, uniform(0.4 + 0.01 * k), 0.5, "l2") for k in range(2)],
         "faults_l2loss": [run("cat", 0.1, uniform(0.3 + 0.01 * k), 0.55, "l2") for k in range(2)],
     }
-    f1, f2, f3_gradient = faults.fault_claims(groups)
-    assert f1["verdict"] == "held"
+    f1_cat, f1, f2, f3_gradient, f3_rise = faults.fault_claims(groups)
+    assert f1_cat["verdict"] == f1["verdict"] == "held"
+    assert "joint_l2loss - cat [" in f1_cat["ours"] and "joint - cat [" in f1_cat["ours"]
     assert "joint_l2loss - cat_l2loss" in f1["ours"] and "joint - cat [" in f1["ours"]
     assert f2["verdict"] == "held"
     assert "joint_l2loss - faults_l2loss" in f2["ours"]
     assert f3_gradient["verdict"] == "held"  # the order under faults is the order under attack
+    assert f3_rise["verdict"] == "held" and "rise over clean" in f3_rise["claim"]
     # the FRM variants are no better than the fault-trained baseline: F2 is not held
     groups["faults_l2loss"] = [
         run("cat", 0.1, uniform(0.05 + 0.01 * k), 0.55, "l2") for k in range(2)
     ]
-    assert faults.fault_claims(groups)[1]["verdict"] == "not held"
+    assert faults.fault_claims(groups)[2]["verdict"] == "not held"
     # without a baseline F2 cannot be decided
     del groups["noise_l2loss"]
-    assert faults.fault_claims(groups)[1]["verdict"] == "inconclusive"
+    assert faults.fault_claims(groups)[2]["verdict"] == "inconclusive"
+    # the squared loss explains joint_l2loss's edge: better than cat, not than cat_l2loss
+    groups["cat_l2loss"] = [run("cat", 0.1, uniform(0.2 + 0.01 * k), 0.6, "l2") for k in range(3)]
+    f1_cat, f1 = faults.fault_claims(groups)[:2]
+    assert (f1_cat["verdict"], f1["verdict"]) == ("held", "inconclusive")
 
 
 def test_the_tables_have_a_row_per_variant_and_a_cell_per_fault():
@@ -116,3 +122,16 @@ def test_describe_names_noise_and_fault_training():
         "env": {"faults": {"latency": 0.2}, "fault_split": True},
     }
     assert describe(trained).endswith("trained with sensor faults (one fault per env)")
+
+
+def test_the_numbers_list_the_groups_lowest_fault_failure_first():
+    groups = {
+        "cat": [run("cat", 0.1, uniform(0.5))],
+        "joint_l2loss": [run("joint", 0.2, uniform(0.3)), run("joint", 0.0, uniform(0.4))],
+    }
+    numbers = faults.fault_numbers(groups)
+    assert numbers["fault_lowest"] == "joint_l2loss"
+    assert (
+        numbers["fault_means"]
+        == "joint_l2loss 0.350 (+0.250 over clean), cat 0.500 (+0.400 over clean)"
+    )
