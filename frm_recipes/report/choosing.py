@@ -71,6 +71,8 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
         audited = " / ".join(mean_std(v) for v in worst) if all(worst) else "-"
         faulty = [score for r in group if (score := fault_score(r)) is not None]
         cost, mode = update_cost(costs, config["loss"]["variant"])
+        if config["loss"]["variant"] != "cat" and config["loss"].get("num_steps", 3) == 0:
+            cost = "-"  # noise training: no PGD step, a cost the benchmark does not measure
         lines.append(
             f"| {name} | {len(group)} | {crash[0]} / {crash[1]} | {completion} | {clean} "
             f"| {attacked} | {audited} | {mean_std(faulty)} | {cost} |"

@@ -113,24 +113,25 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
     """The section's verdicts over the runs with a fault record.
 
     F1 against cat and against the cat of the same TD loss (the squared loss alone moves the
-    fault failure), F2 against both baselines, F3 per attack set (the gradient attacks, every
-    attack) on the failure rates and on their rise over the clean failure (which takes out how
-    well a run drives unattacked).
+    fault failure); F2a against both baselines; F2b against both baselines under the feature
+    attacks (what noise training must match for FRM's PGD to buy nothing); F3 per attack set
+    (the gradient attacks, every attack) on the failure rates and on their rise over the clean
+    failure (which takes out how well a run drives unattacked).
     """
     rng = np.random.default_rng(SEED)
     candidates = _candidates(groups)
     cats = cat_baselines({n: g for n, g in groups.items() if n not in BASELINES})
     claims = []
 
-    for label, baseline in (
-        ("cat", lambda g: "cat" if "cat" in groups else None),
-        ("cat of the same TD loss", lambda g: cats.get(td_loss(g))),
+    for number, label, baseline in (
+        ("F1a", "cat", lambda g: "cat" if "cat" in groups else None),
+        ("F1b", "cat of the same TD loss", lambda g: cats.get(td_loss(g))),
     ):
         pairs = [(n, b) for n, g in candidates.items() if (b := baseline(g)) is not None]
         rows, states = _difference_states(groups, pairs, rng)
         claims.append(
             claim(
-                f"F1. an FRM variant fails less than {label} under sensor faults",
+                f"{number}. an FRM variant fails less than {label} under sensor faults",
                 "(future work)",
                 "; ".join(rows) or "-",
                 "fault failure (the seven faults at their middle severity, both modes): 95% CI "
@@ -153,11 +154,46 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
     ]
     claims.append(
         claim(
-            "F2. an FRM variant fails less than the noise- and fault-trained baselines",
+            "F2a. an FRM variant fails less than the noise- and fault-trained baselines",
             "(not measured)",
             "; ".join(rows) or "-",
             "fault failure: 95% CI of (variant - baseline) below 0 for both baselines",
             _verdict(per_variant) if len(baselines) == len(BASELINES) else "inconclusive",
+        )
+    )
+
+    rows, per_variant = [], []
+    for name in candidates:
+        states = []
+        for baseline in baselines:
+            samples = {
+                n: [
+                    v for r in groups[n] if (v := under_attack(r, 0.05, "failure_rate")) is not None
+                ]
+                for n in (name, baseline)
+            }
+            if not enough(samples):
+                continue
+            statistic: Callable = lambda m, x=name, y=baseline: m[x] - m[y]  # noqa: E731
+            low, high = interval(bootstrap(samples, statistic, rng))
+            rows.append(f"{name} - {baseline} [{low:+.3f}, {high:+.3f}]")
+            states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
+        if len(states) == len(BASELINES):
+            per_variant.append(
+                "better"
+                if all(s == "better" for s in states)
+                else "worse"
+                if "worse" in states
+                else "unclear"
+            )
+    claims.append(
+        claim(
+            "F2b. an FRM variant fails less than both baselines under the feature attacks",
+            "(not measured)",
+            "; ".join(rows) or "-",
+            "failure under the strongest gradient attack at eps 0.05 (both modes): 95% CI of "
+            "(variant - baseline) below 0 for both baselines",
+            _verdict(per_variant),
         )
     )
 

@@ -376,8 +376,10 @@ def fault_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
             ax.plot(x, mean, marker="o", color=color, label=f"{name} ({len(rows)})")
             ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.12)
     for ax, (fault, severities) in zip(axes.flat, SEVERITIES.items(), strict=False):
-        sign = "-" if severities[0] < 0 else ""
-        ax.set(title=fault, xlabel=f"{sign}severity ({FAULT_UNITS[fault]})", ylim=(0, 1.02))
+        label = f"severity ({FAULT_UNITS[fault]})"
+        if severities[0] < 0:
+            label = f"|severity| ({FAULT_UNITS[fault]}; the severities are negative)"
+        ax.set(title=fault, xlabel=label, ylim=(0, 1.02))
         ax.grid(alpha=0.3)
     handles, labels = axes.flat[0].get_legend_handles_labels()
     axes.flat[-1].axis("off")

@@ -67,7 +67,8 @@ def test_the_verdicts_follow_the_bootstrap_rule():
         "noise_l2loss": [run("joint", 0.1, uniform(0.4 + 0.01 * k), 0.5, "l2") for k in range(2)],
         "faults_l2loss": [run("cat", 0.1, uniform(0.3 + 0.01 * k), 0.55, "l2") for k in range(2)],
     }
-    f1_cat, f1, f2, f3_gradient, f3_rise = faults.fault_claims(groups)
+    f1_cat, f1, f2, f4, f3_gradient, f3_rise = faults.fault_claims(groups)
+    assert f4["verdict"] == "held" and "joint_l2loss - noise_l2loss" in f4["ours"]
     assert f1_cat["verdict"] == f1["verdict"] == "held"
     assert "joint_l2loss - cat [" in f1_cat["ours"] and "joint - cat [" in f1_cat["ours"]
     assert "joint_l2loss - cat_l2loss" in f1["ours"] and "joint - cat [" in f1["ours"]

@@ -99,7 +99,8 @@ def test_the_study_cells_compose_the_config_they_trained_with():
     saved = json.loads((RECIPES.parent / "results/study/cat_seed1/record.json").read_text())
     cfg = load_config(["profile=driver", "loss.variant=cat", "seed=1", "logger.backend=none"])
     for section in ("env", "collector", "replay_buffer", "optim", "network", "eval"):
-        assert cfg[section] == saved["config"][section], section
+        later = LATER_ENV_KEYS if section == "env" else {}  # keys added since, at their default
+        assert cfg[section] == {**later, **saved["config"][section]}, section
     assert cfg["output"]["checkpoint_interval_frames"] == 5000
     loss = {k: v for k, v in cfg["loss"].items() if k in saved["config"]["loss"]}
     assert loss == saved["config"]["loss"]
