@@ -272,6 +272,32 @@ def fault_numbers(groups: dict[str, list[dict]]) -> dict[str, str]:
     }
 
 
+def measurement_cost(groups: dict[str, list[dict]]) -> dict[str, str]:
+    """The cost of one policy's fault measurement, from the records' rollout wall times.
+
+    ``{"fault_cost": "29 cells of 100 scenes in median 41 s (16-125 s over 41 policies; x86_64,
+    1 threads)"}``: each policy's rollouts summed, then the median over policies, with the
+    machines the records name.
+    """
+    seconds, machines, cells, scenes = [], set(), set(), set()
+    for group in groups.values():
+        for run in group:
+            record = run["faults"]
+            if record.get("rollouts"):
+                seconds.append(sum(rollout["seconds"] for rollout in record["rollouts"]))
+                cells.add(sum(rollout["cells"] for rollout in record["rollouts"]))
+                scenes.add(len(record["scenario_ids"]))
+                machines.add(record.get("machine", "machine not recorded"))
+    if not seconds:
+        return {"fault_cost": "not recorded"}
+    cells_text, scenes_text = ("/".join(map(str, sorted(v))) for v in (cells, scenes))
+    return {
+        "fault_cost": f"{cells_text} cells of {scenes_text} scenes in median"
+        f" {np.median(seconds):.0f} s ({min(seconds):.0f}-{max(seconds):.0f} s over"
+        f" {len(seconds)} policies; {', '.join(sorted(machines))})"
+    }
+
+
 def severity_header() -> str:
     """The graded severities of each fault, for the page's prose."""
     return "; ".join(

@@ -202,6 +202,7 @@ def fault_values(
         "fault_summary_table": _lines(faults.summary_table(measured)),
         "fault_claims_rows": claim_rows(faults.fault_claims(measured)),
         **faults.fault_numbers(measured),
+        **faults.measurement_cost(measured),
     }
 
 

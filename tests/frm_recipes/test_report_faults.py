@@ -35,7 +35,13 @@ def run(variant, clean, middle, attack=None, loss="smooth_l1", seconds=40.0):
     record = {"config": {"loss": {"variant": variant, "loss_function": loss}}}
     out = {
         "record": record,
-        "faults": {"clean": summary(clean), "cells": cells, "rollouts": [{"seconds": seconds}]},
+        "faults": {
+            "clean": summary(clean),
+            "cells": cells,
+            "scenario_ids": list(range(100)),
+            "rollouts": [{"cells": 29, "seconds": seconds}],
+            "machine": "x86_64, 1 threads",
+        },
     }
     if attack is not None:
         out["attacks"] = {"strongest": {"0.05": summary(attack)}, "clean": summary(clean)}
@@ -136,3 +142,13 @@ def test_the_numbers_list_the_groups_lowest_fault_failure_first():
         numbers["fault_means"]
         == "joint_l2loss 0.350 (+0.250 over clean), cat 0.500 (+0.400 over clean)"
     )
+
+
+def test_the_cost_of_a_measurement_is_the_median_over_policies_of_their_rollouts():
+    groups = {"cat": [run("cat", 0.1, uniform(0.3), seconds=s) for s in (10.0, 30.0, 50.0)]}
+    groups["cat"][0]["faults"]["rollouts"].append({"cells": 0, "seconds": 100.0})  # a resume
+    cost = faults.measurement_cost(groups)["fault_cost"]
+    assert cost == (
+        "29 cells of 100 scenes in median 50 s (30-110 s over 3 policies; x86_64, 1 threads)"
+    )
+    assert faults.measurement_cost({"cat": []}) == {"fault_cost": "not recorded"}
