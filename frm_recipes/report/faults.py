@@ -294,7 +294,7 @@ def measurement_cost(groups: dict[str, list[dict]]) -> dict[str, str]:
     return {
         "fault_cost": f"{cells_text} cells of {scenes_text} scenes in median"
         f" {np.median(seconds):.0f} s ({min(seconds):.0f}-{max(seconds):.0f} s over"
-        f" {len(seconds)} policies; {', '.join(sorted(machines))})"
+        f" {len(seconds)} policies; {' or '.join(sorted(machines))})"
     }
 
 
