@@ -181,15 +181,6 @@ def run_state(record: Path, checkpoint: Path) -> str:
     return "partial" if checkpoint.is_file() else "todo"
 
 
-def state_lines(states: list[tuple[str, str]]) -> list[str]:
-    """``done (n): names``, then ``partial`` and ``todo``, from ``(name, state)`` pairs."""
-    lines = []
-    for state in ("done", "partial", "todo"):
-        names = [name for name, s in states if s == state]
-        lines.append(f"{state} ({len(names)}): {' '.join(names) or '-'}")
-    return lines
-
-
 def rng_state(env: EnvBase) -> dict:
     """The random state a resumed run continues from, as plain bytes.
 

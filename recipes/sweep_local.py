@@ -2,27 +2,31 @@
 
     python recipes/sweep_local.py                                   # recipes/sweep_eps.yaml
     python recipes/sweep_local.py --sweep my.yaml collector.total_frames=20000
-    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --jobs 2 threads=1
-    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --status threads=1
+    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --jobs 2
+    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --status
+    python recipes/sweep_local.py --launcher submitit_slurm --jobs 8   # trials as SLURM jobs
 
 ``sweeps.next_run`` (the engine behind ``wandb sweep``) proposes the next point from the finished
 trials; each trial is ``recipes/cat_frm.py`` with the proposed ``key=value`` overrides plus the
-extra ones given here, in W&B offline mode unless ``WANDB_MODE`` says otherwise. A summary of
-every trial goes to ``<output.dir>/sweep_<name>.json``, beside the trials' runs (``output.dir``
-may be a sweep parameter, as in ``study/sweep_eps.yaml``).
+extra ones given here, in W&B offline mode unless ``WANDB_MODE`` says otherwise. The trials run on
+a Hydra launcher (`frm_recipes.grid`; ``--launcher joblib``, the default: ``--jobs`` at once on
+this machine, one torch thread each), a grid sweep's trials in one launch, a random or Bayesian
+one's ``--jobs`` at a time (each batch proposed from the trials finished before it). Each trial's
+output goes to ``<output.dir>/<run name>.log``. A summary of every trial goes to
+``<output.dir>/sweep_<name>.json``, beside the trials' runs (``output.dir`` may be a sweep
+parameter, as in ``study/sweep_eps.yaml``).
 """
 
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import sweeps
 import yaml
 
+from frm_recipes import grid
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.config import CONFIG_DIR, ROOT, load_config
 from frm_recipes.runs import (
@@ -31,11 +35,8 @@ from frm_recipes.runs import (
     load_record,
     run_name,
     run_state,
-    state_lines,
     write_json,
 )
-
-POLL_SECONDS = 1.0
 
 
 def trial_overrides(proposal: sweeps.SweepRun) -> list[str]:
@@ -60,13 +61,14 @@ def grid_trials(sweep_config: dict, extra: list[str]) -> list[list[str]]:
 
 
 def status_lines(sweep_path: Path, extra: list[str]) -> list[str]:
-    """One line per state of a grid sweep's trials (done, partial, left): their run names."""
+    """One line per state of a grid sweep's trials (`frm_recipes.grid.STATES`): run names."""
     states = []
     for overrides in grid_trials(yaml.safe_load(sweep_path.read_text()), extra):
         cfg = load_config(overrides)
         run_dir = Path(cfg["output"]["dir"]) / run_name(cfg)
-        states.append((run_dir.name, run_state(run_dir / RECORD, run_dir / CHECKPOINT)))
-    return state_lines(states)
+        own = run_state(run_dir / RECORD, run_dir / CHECKPOINT)
+        states.append((run_dir.name, *grid.cell_state(run_dir.parent, run_dir.name, own)))
+    return grid.status_lines(states)
 
 
 def trial_summary(
@@ -93,69 +95,94 @@ def trial_summary(
 
 
 def run_sweep(
-    sweep_path: Path, extra: list[str], max_trials: int | None = None, jobs: int = 1
+    sweep_path: Path,
+    extra: list[str],
+    max_trials: int | None = None,
+    jobs: int = 1,
+    launcher: str = "joblib",
+    hydra_overrides: list[str] = (),
 ) -> list[dict]:
-    """Run the sweep's trials, ``jobs`` at a time; returns one summary dict per trial, in order.
+    """Run the sweep's trials on ``launcher``, ``jobs`` at a time; one summary dict per trial.
 
-    A trial proposed while others run sees them as running (the grid skips their points). A
-    trial whose run already finished is skipped by the recipe, and an interrupted one resumes
-    from its checkpoint, so a stopped sweep goes on when started again.
+    A grid's trials are proposed at once and launched together; other methods propose
+    ``jobs`` trials per batch, each seeing the earlier batches' results (and the trials of its
+    own batch as running). A trial whose run already finished is skipped by the recipe, and an
+    interrupted one resumes from its checkpoint, so a stopped sweep goes on when started again.
     """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    grid.launcher_overrides(launcher, jobs)  # fails here on a bad launcher or jobs
     sweep_config = yaml.safe_load(sweep_path.read_text())
     violations = sweeps.schema_violations_from_proposed_config(sweep_config)
     if violations:
         raise ValueError(f"{sweep_path} is not a valid sweep config: {violations}")
     metric = sweep_config.get("metric", {}).get("name")
     program = ROOT / sweep_config["program"]
-    env = {**os.environ, "WANDB_MODE": os.environ.get("WANDB_MODE", "offline")}
+    env = {"WANDB_MODE": os.environ.get("WANDB_MODE", "offline")}
+    batch_size = None if sweep_config.get("method") == "grid" else jobs
     finished: list[sweeps.SweepRun] = []
-    summaries: dict[int, dict] = {}
-    running: dict[int, tuple[subprocess.Popen, sweeps.SweepRun, dict, list[str]]] = {}
-    exhausted = False
-    while running or not exhausted:
-        while not exhausted and len(running) < jobs:
-            if max_trials is not None and len(finished) + len(running) >= max_trials:
-                exhausted = True
+    summaries: list[dict] = []
+    while max_trials is None or len(finished) < max_trials:
+        batch: list[tuple[sweeps.SweepRun, dict, list[str]]] = []
+        while batch_size is None or len(batch) < batch_size:
+            if max_trials is not None and len(finished) + len(batch) >= max_trials:
                 break
             pending = [
                 sweeps.SweepRun(name=str(i), config=p.config, state=sweeps.RunState.running)
-                for i, (_, p, _, _) in running.items()
+                for i, (p, _, _) in enumerate(batch)
             ]
             proposal = sweeps.next_run(sweep_config, finished + pending)
             if proposal is None:
-                exhausted = True
                 break
             overrides = trial_overrides(proposal) + list(extra)
-            cfg = load_config(overrides)  # fails here, before the trial, on a bad key or value
-            index = len(finished) + len(running)
-            print(f"trial {index + 1}: {' '.join(overrides)}", flush=True)
-            process = subprocess.Popen([sys.executable, str(program), *overrides], env=env)
-            running[index] = (process, proposal, cfg, overrides)
-        done = [i for i, (process, *_) in running.items() if process.poll() is not None]
-        if not done:
-            time.sleep(POLL_SECONDS)
-        for index in done:
-            process, proposal, cfg, overrides = running.pop(index)
-            run, summaries[index] = trial_summary(
-                proposal, cfg, overrides, process.returncode, metric
+            cfg = load_config(overrides)  # fails here, before any trial, on a bad key or value
+            print(f"trial {len(finished) + len(batch) + 1}: {' '.join(overrides)}", flush=True)
+            batch.append((proposal, cfg, overrides))
+        if not batch:
+            break
+        states = _launch_trials(batch, program, env, launcher, jobs, hydra_overrides)
+        for proposal, cfg, overrides in batch:
+            state = states[run_name(cfg)]
+            run, summary = trial_summary(
+                proposal, cfg, overrides, state.get("exit_code", -1), metric
             )
             finished.append(run)
-    ordered = [summaries[i] for i in sorted(summaries)]
+            summaries.append(summary)
     name = sweep_config.get("name", sweep_path.stem)
     # beside the trials' runs (output.dir may be a sweep parameter), else in the default folder
-    trial_dirs = {Path(summary["record"]).parents[1] for summary in ordered}
+    trial_dirs = {Path(summary["record"]).parents[1] for summary in summaries}
     out_dir = (
         trial_dirs.pop()
         if len(trial_dirs) == 1
         else Path(load_config(list(extra))["output"]["dir"])
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / f"sweep_{name}.json", {"sweep": sweep_config, "trials": ordered})
-    for summary in ordered:
+    write_json(out_dir / f"sweep_{name}.json", {"sweep": sweep_config, "trials": summaries})
+    for summary in summaries:
         print(f"{metric}={summary[metric]}  {' '.join(summary['overrides'])}")
-    return ordered
+    return summaries
+
+
+def _launch_trials(
+    batch: list[tuple[sweeps.SweepRun, dict, list[str]]],
+    program: Path,
+    env: dict[str, str],
+    launcher: str,
+    jobs: int,
+    hydra_overrides: list[str],
+) -> dict[str, dict]:
+    """Launch a batch of trials; returns each run name's final state.
+
+    Each trial's log and state go beside its run, in its ``output.dir``.
+    """
+    by_folder: dict[Path, list[grid.Cell]] = {}
+    for _, cfg, overrides in batch:
+        cell = grid.Cell(name=run_name(cfg), command=[str(program), *overrides], env=env)
+        by_folder.setdefault(Path(cfg["output"]["dir"]), []).append(cell)
+    states = {}
+    for folder, cells in by_folder.items():
+        states.update(
+            grid.launch(cells, folder, launcher=launcher, jobs=jobs, extra=hydra_overrides)
+        )
+    return states
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -164,7 +191,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sweep", type=Path, default=CONFIG_DIR / "sweep_eps.yaml")
     parser.add_argument("--max-trials", type=int, default=None)
     parser.add_argument(
-        "--jobs", type=int, default=1, help="trials at once (with threads=1: one per core)"
+        "--jobs", type=int, default=1, help="trials at once (one torch thread each if > 1)"
+    )
+    parser.add_argument("--launcher", default="joblib", choices=grid.LAUNCHERS)
+    parser.add_argument(
+        "--hydra",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
     )
     parser.add_argument(
         "--status", action="store_true", help="print which trials are done, partial, left; run none"
@@ -187,7 +222,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     failed = [
         s
-        for s in run_sweep(args.sweep, args.overrides, args.max_trials, args.jobs)
+        for s in run_sweep(
+            args.sweep, args.overrides, args.max_trials, args.jobs, args.launcher, args.hydra
+        )
         if s["exit_code"] != 0
     ]
     sys.exit(1 if failed else 0)

@@ -2,8 +2,10 @@
 
     python recipes/study/train.py                  # run what is left of the grid, two at a time
     python recipes/study/train.py --variants cat --seeds 0 1 --jobs 1
-    python recipes/study/train.py --status         # what is done, running and left; no training
+    python recipes/study/train.py --status         # what is done, running, failed and left
     python recipes/study/train.py --variants critic_smooth_l2 cat_l2loss --seeds 0 1  # presets
+    python recipes/study/train.py --launcher submitit_slurm --jobs 20  # a SLURM job array
+    python recipes/study/train.py --launcher submitit_slurm --hydra hydra.launcher.partition=cpu
 
 Each cell is an ordinary recipe run, ``python recipes/cat_frm.py profile=<profile>
 loss.variant=<v> seed=<k>`` (eps 0.05, PGD step 0.01, 3 steps: the recipe's defaults), trained in
@@ -12,31 +14,24 @@ loss.variant=<v> seed=<k>`` (eps 0.05, PGD step 0.01, 3 steps: the recipe's defa
 checkpoint). A variant is one of the paper's four (``loss.variant``) or a robust-FRM preset of
 ``recipes/robust/`` (``robust=<name>``, the screening of variants beyond the paper); its name is
 the cell's. A finished cell is skipped; an interrupted one resumes from its checkpoint (the recipe
-does that when the same command is run again). ``--jobs 2`` runs two cells at once with one torch
-thread each (``benchmarks/parallel_runs.py`` measures whether that beats one two-thread run).
+does that when the same command is run again). The cells run on a Hydra launcher
+(`frm_recipes.grid`): ``--launcher joblib`` (the default) runs ``--jobs`` cells at once on this
+machine with one torch thread each (``benchmarks/parallel_runs.py`` measures whether that beats
+one two-thread run), ``submitit_slurm`` submits them as a SLURM job array of ``--jobs`` at a time.
+Each cell's output goes to ``runs/study/<cell>.log``; a failed cell is listed by ``--status`` with
+its error and does not stop the others.
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
-import subprocess
 import sys
-import time
 from pathlib import Path
 
+from frm_recipes import grid
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.config import CONFIG_DIR, ROOT, VARIANTS, load_config, profiles, robust_presets
-from frm_recipes.runs import (
-    CHECKPOINT,
-    CRITIC,
-    POLICY,
-    RECORD,
-    cell_name,
-    load_record,
-    run_state,
-    state_lines,
-)
+from frm_recipes.runs import CHECKPOINT, CRITIC, POLICY, RECORD, cell_name, run_state
 
 ARTIFACTS = (RECORD, POLICY, CRITIC)
 
@@ -61,28 +56,41 @@ def grid_cells(variants: list[str], seeds: list[int]) -> list[tuple[str, int]]:
     return [(variant, seed) for seed in seeds for variant in variants]
 
 
-def cell_state(variant: str, seed: int, work: Path, results: Path) -> str:
-    """``done`` (a finished record in ``results``), ``partial`` (a checkpoint) or ``todo``."""
-    name = cell_name(variant, seed)
-    return run_state(results / name / RECORD, work / name / CHECKPOINT)
+def cell_state(variant: str, seed: int, work: Path, results: Path) -> tuple[str, str | None]:
+    """The cell's state (`frm_recipes.grid.STATES`) and its error (None unless ``failed``).
 
-
-def publish(variant: str, seed: int, work: Path, results: Path) -> Path:
-    """Copy a finished run's small files into ``results``; returns the folder."""
+    ``done``: a finished record in ``results``; ``running``; ``failed``: its last job;
+    ``partial``: a checkpoint to resume from; ``todo``.
+    """
     name = cell_name(variant, seed)
-    source, target = work / name, results / name
-    if not load_record(source).get("finished"):
-        raise RuntimeError(f"{source} did not finish")
-    target.mkdir(parents=True, exist_ok=True)
-    for artifact in ARTIFACTS:
-        if (source / artifact).is_file():
-            shutil.copy2(source / artifact, target / artifact)
-    return target
+    return grid.cell_state(work, name, run_state(results / name / RECORD, work / name / CHECKPOINT))
 
 
 def status_lines(cells: list[tuple[str, int]], work: Path, results: Path) -> list[str]:
-    """One line per state: which cells are done, partial (resumable) and left."""
-    return state_lines([(cell_name(*cell), cell_state(*cell, work, results)) for cell in cells])
+    """One line per state: which cells are done, running, failed (with errors), partial, left."""
+    return grid.status_lines([(cell_name(*c), *cell_state(*c, work, results)) for c in cells])
+
+
+def grid_cell(
+    profile: str,
+    variant: str,
+    seed: int,
+    work: Path,
+    results: Path,
+    threads: int | None,
+    extra: list[str],
+) -> grid.Cell:
+    """One cell as a grid job: the recipe run, then its small files copied into ``results``."""
+    name = cell_name(variant, seed)
+    return grid.Cell(
+        name=name,
+        command=[
+            str(CONFIG_DIR / "cat_frm.py"),
+            *cell_overrides(profile, variant, seed, work, threads),
+            *extra,
+        ],
+        publish=(str(work / name), str(results / name), list(ARTIFACTS)),
+    )
 
 
 def run_grid(
@@ -93,34 +101,20 @@ def run_grid(
     results: Path,
     jobs: int,
     extra: list[str],
+    launcher: str = "joblib",
+    launcher_overrides: list[str] = (),
 ) -> int:
-    """Train every cell not yet done, ``jobs`` at a time; returns the number of failures."""
-    pending = [c for c in cells if cell_state(*c, work, results) != "done"]
-    threads = 1 if jobs > 1 else None
-    running: dict[tuple[str, int], subprocess.Popen] = {}
-    failures = 0
-    while pending or running:
-        while pending and len(running) < jobs:
-            variant, seed = pending.pop(0)
-            overrides = cell_overrides(profile, variant, seed, work, threads)
-            log = (work / f"{cell_name(variant, seed)}.log").open("a")
-            print(f"start {cell_name(variant, seed)}", flush=True)
-            running[(variant, seed)] = subprocess.Popen(
-                [sys.executable, str(CONFIG_DIR / "cat_frm.py"), *overrides, *extra],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        time.sleep(2)
-        for cell, process in list(running.items()):
-            if process.poll() is None:
-                continue
-            del running[cell]
-            if process.returncode == 0:
-                print(f"done {cell_name(*cell)} -> {publish(*cell, work, results)}", flush=True)
-            else:
-                failures += 1
-                print(f"failed {cell_name(*cell)} (exit {process.returncode}); see the log")
-    return failures
+    """Train every cell not yet done on ``launcher``, ``jobs`` at a time; returns the failures."""
+    threads = grid.default_threads(launcher, jobs)
+    pending = [
+        grid_cell(profile, *cell, work, results, threads, extra)
+        for cell in cells
+        if cell_state(*cell, work, results)[0] != "done"
+    ]
+    states = grid.launch(
+        pending, work, launcher=launcher, jobs=jobs, threads=threads, extra=launcher_overrides
+    )
+    return sum(state["state"] != "done" for state in states.values())
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -130,6 +124,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--profile", default="driver")
     parser.add_argument("--jobs", type=int, default=2, help="cells at once (1 thread each if > 1)")
+    parser.add_argument("--launcher", default="joblib", choices=grid.LAUNCHERS)
+    parser.add_argument(
+        "--hydra",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
+    )
     parser.add_argument("--work", type=Path, default=ROOT / "runs" / "study")
     parser.add_argument("--results", type=Path, default=ROOT / "results" / "study")
     parser.add_argument("--status", action="store_true", help="print the grid's state and stop")
@@ -168,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         results=args.results,
         jobs=args.jobs,
         extra=args.overrides,
+        launcher=args.launcher,
+        launcher_overrides=args.hydra,
     )
     for line in status_lines(cells, args.work, args.results):
         print(line)

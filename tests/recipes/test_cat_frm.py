@@ -17,6 +17,7 @@ import torch
 import yaml
 from tensordict import TensorDict
 
+from frm_recipes import grid
 from frm_recipes.config import (
     LATER_ENV_KEYS,
     LATER_LOSS_KEYS,
@@ -330,7 +331,6 @@ def test_local_sweep_runs_jobs_trials_at_once_and_each_grid_point_once(tmp_path,
     sweep_local = load("sweep_local")
     (tmp_path / "paired.py").write_text(PAIRED_TRIAL)  # exits 3 unless a partner runs beside it
     monkeypatch.setattr(sweep_local, "ROOT", tmp_path)
-    monkeypatch.setattr(sweep_local, "POLL_SECONDS", 0.02)
     sweep = {
         "program": "paired.py",
         "method": "grid",
@@ -380,8 +380,11 @@ def test_local_sweep_status_sorts_trials_into_done_partial_and_todo(tmp_path):
     (tmp_path / names[1] / "checkpoint.pt").write_bytes(b"")
     (tmp_path / names[1] / "record.json").write_text(json.dumps({"finished": False}))
     lines = sweep_local.status_lines(path, extra)
-    assert lines[0] == f"done (1): {names[0]}" and lines[1] == f"partial (1): {names[1]}"
-    assert lines[2].startswith("todo (1): td3_") and "_eps0.05_seed0_" in lines[2]
+    assert lines[0] == f"done (1): {names[0]}" and lines[3] == f"partial (1): {names[1]}"
+    assert lines[4].startswith("todo (1): td3_") and "_eps0.05_seed0_" in lines[4]
+    # a trial whose last job failed says so, with the error of its log's last line
+    grid.state_path(tmp_path, names[1]).write_text(json.dumps({"state": "failed", "error": "x"}))
+    assert sweep_local.status_lines(path, extra)[2] == f"failed (1): {names[1]} (x)"
     path.write_text(yaml.safe_dump({**sweep, "method": "random"}))
     with pytest.raises(ValueError, match="grid"):
         sweep_local.status_lines(path, extra)

@@ -8,6 +8,9 @@ import sys
 import time
 
 import pytest
+import torch
+
+from frm_recipes import grid
 
 from conftest import RECIPES, TINY, load
 
@@ -88,3 +91,60 @@ def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     again = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "start" not in again.stdout
     assert "done (1): cat_seed1" in again.stdout
+
+
+def without_timings(value):
+    """A record without what a rerun changes: wall times, timers and the run's own folder."""
+    if isinstance(value, dict):
+        return {
+            k: without_timings(v)
+            for k, v in value.items()
+            if not (k.startswith("time/") or k in ("wall_s", "segments", "dir", "updates_per_s"))
+        }
+    if isinstance(value, list):
+        return [without_timings(v) for v in value]
+    return value
+
+
+@pytest.mark.slow
+def test_cells_side_by_side_on_the_engine_equal_sequential_runs_bit_for_bit(study, tmp_path):
+    work, results, alone = tmp_path / "w", tmp_path / "r", tmp_path / "alone"
+    cells = [("cat", 0), ("joint", 1)]
+    assert (
+        study.run_grid(cells, profile="driver", work=work, results=results, jobs=2, extra=TINY) == 0
+    )
+    states = [json.loads(grid.state_path(work, f"{v}_seed{s}").read_text()) for v, s in cells]
+    (a, b) = states
+    assert a["start"] < b["start"] + b["seconds"] and b["start"] < a["start"] + a["seconds"]
+    for variant, seed in cells:
+        overrides = study.cell_overrides("driver", variant, seed, alone, threads=1)
+        command = [sys.executable, str(RECIPES / "cat_frm.py"), *overrides, *TINY]
+        subprocess.run(command, check=True, capture_output=True, timeout=300)
+        name = f"{variant}_seed{seed}"
+        published = json.loads((results / name / "record.json").read_text())
+        sequential = json.loads((alone / name / "record.json").read_text())
+        assert without_timings(published) == without_timings(sequential)
+        for artifact in ("policy.pt", "critic.pt"):  # state dicts: tensors by name
+            ours = torch.load(results / name / artifact, weights_only=True)
+            theirs = torch.load(alone / name / artifact, weights_only=True)
+            assert ours.keys() == theirs.keys() and len(ours) > 0
+            assert all(torch.equal(ours[key], theirs[key]) for key in ours)
+
+
+def test_a_failed_cell_is_listed_with_its_error_and_the_others_finish(study, tmp_path, capfd):
+    dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
+    # a checkpoint that cannot be read: the cell fails when the recipe resumes it; the other
+    # cell is finished already and published, so it is skipped
+    (tmp_path / "w" / "cat_seed0").mkdir(parents=True)
+    (tmp_path / "w" / "cat_seed0" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    (tmp_path / "r" / "cat_seed1").mkdir(parents=True)
+    (tmp_path / "r" / "cat_seed1" / "record.json").write_text(json.dumps({"finished": True}))
+    args = ["--variants", "cat", "--seeds", "0", "1", "--jobs", "2", *dirs, *TINY]
+    assert study.main(args) == 1
+    out = capfd.readouterr().out
+    assert "start cat_seed0" in out and "start cat_seed1" not in out
+    status = [line for line in out.splitlines() if line.startswith("failed (1): cat_seed0 (")]
+    assert status, out
+    study.main(["--status", *args])
+    lines = capfd.readouterr().out.splitlines()
+    assert lines[0] == "done (1): cat_seed1" and lines[2].startswith("failed (1): cat_seed0 (")
