@@ -2,15 +2,16 @@
 
     python recipes/sweep_local.py                                   # recipes/sweep_eps.yaml
     python recipes/sweep_local.py --sweep my.yaml collector.total_frames=20000
-    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --jobs 2
-    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --status
+    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --jobs 2 threads=1
+    python recipes/sweep_local.py --sweep recipes/study/sweep_eps.yaml --status threads=1
     python recipes/sweep_local.py --launcher submitit_slurm --jobs 8   # trials as SLURM jobs
 
 ``sweeps.next_run`` (the engine behind ``wandb sweep``) proposes the next point from the finished
 trials; each trial is ``recipes/cat_frm.py`` with the proposed ``key=value`` overrides plus the
 extra ones given here, in W&B offline mode unless ``WANDB_MODE`` says otherwise. The trials run on
 a Hydra launcher (`frm_recipes.grid`; ``--launcher joblib``, the default: ``--jobs`` at once on
-this machine, one torch thread each), a grid sweep's trials in one launch, a random or Bayesian
+this machine, one torch thread each: ``threads=1`` says so in the run's config and name too, as
+the study's sweep did), a grid sweep's trials in one launch, a random or Bayesian
 one's ``--jobs`` at a time (each batch proposed from the trials finished before it). Each trial's
 output goes to ``<output.dir>/<run name>.log``. A summary of every trial goes to
 ``<output.dir>/sweep_<name>.json``, beside the trials' runs (``output.dir`` may be a sweep
