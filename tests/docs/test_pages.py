@@ -41,4 +41,5 @@ def test_every_ci_step_is_in_ci_run():
         "\nOMP_NUM_THREADS=1 python -m pytest -q -m slow -n 2\n",
     ):
         assert step in script, step
-    assert re.search(r'pip install -q -c constraints.txt -e "\.\[test,recipes,docs\]"', script)
+    extras = r"test,recipes,docs,cluster"  # cluster: the grid's tests of submitit's executor
+    assert re.search(rf'pip install -q -c constraints.txt -e "\.\[{extras}\]"', script)
