@@ -6,6 +6,8 @@ import argparse
 import sys
 from typing import NoReturn
 
+from frm_recipes.grid import LAUNCHERS
+
 
 class ArgumentParser(argparse.ArgumentParser):
     """``argparse.ArgumentParser`` whose errors are ``error: <message>`` and exit status 2.
@@ -18,3 +20,18 @@ class ArgumentParser(argparse.ArgumentParser):
         """Print ``error: <message>`` to stderr and exit with status 2."""
         print(f"error: {message} (see {self.prog} --help)", file=sys.stderr)
         sys.exit(2)
+
+
+def add_grid_arguments(parser: argparse.ArgumentParser, jobs: int, what: str = "cells") -> None:
+    """``--jobs``, ``--launcher`` and ``--hydra`` of a grid on `frm_recipes.grid`'s engine."""
+    parser.add_argument(
+        "--jobs", type=int, default=jobs, help=f"{what} at once (1 torch thread each if > 1)"
+    )
+    parser.add_argument("--launcher", default="joblib", choices=LAUNCHERS)
+    parser.add_argument(
+        "--hydra",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
+    )

@@ -28,7 +28,7 @@ import sweeps
 import yaml
 
 from frm_recipes import grid
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, add_grid_arguments
 from frm_recipes.config import CONFIG_DIR, ROOT, load_config
 from frm_recipes.runs import (
     CHECKPOINT,
@@ -191,17 +191,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweep", type=Path, default=CONFIG_DIR / "sweep_eps.yaml")
     parser.add_argument("--max-trials", type=int, default=None)
-    parser.add_argument(
-        "--jobs", type=int, default=1, help="trials at once (one torch thread each if > 1)"
-    )
-    parser.add_argument("--launcher", default="joblib", choices=grid.LAUNCHERS)
-    parser.add_argument(
-        "--hydra",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
-    )
+    add_grid_arguments(parser, jobs=1, what="trials")
     parser.add_argument(
         "--status", action="store_true", help="print which trials are done, partial, left; run none"
     )

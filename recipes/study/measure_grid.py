@@ -27,7 +27,7 @@ import sys
 from pathlib import Path
 
 from frm_recipes import grid
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, add_grid_arguments
 from frm_recipes.config import ROOT
 from frm_recipes.runs import CRITIC, POLICY, RECORD, missing_files
 
@@ -82,15 +82,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.add_argument(
             f"--{name}-args", default="", metavar="ARGS", help=f"extra arguments of {script}"
         )
-    parser.add_argument("--jobs", type=int, default=2, help="cells at once (1 thread each if > 1)")
-    parser.add_argument("--launcher", default="joblib", choices=grid.LAUNCHERS)
-    parser.add_argument(
-        "--hydra",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
-    )
+    add_grid_arguments(parser, jobs=2)
     parser.add_argument("--work", type=Path, default=ROOT / "runs" / "measure")
     parser.add_argument("--status", action="store_true", help="print the grid's state and stop")
     args = parser.parse_args(argv)

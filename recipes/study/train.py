@@ -29,7 +29,7 @@ import sys
 from pathlib import Path
 
 from frm_recipes import grid
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, add_grid_arguments
 from frm_recipes.config import CONFIG_DIR, ROOT, VARIANTS, load_config, profiles, robust_presets
 from frm_recipes.runs import CHECKPOINT, CRITIC, POLICY, RECORD, cell_name, run_state
 
@@ -123,15 +123,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), metavar="VARIANT")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--profile", default="driver")
-    parser.add_argument("--jobs", type=int, default=2, help="cells at once (1 thread each if > 1)")
-    parser.add_argument("--launcher", default="joblib", choices=grid.LAUNCHERS)
-    parser.add_argument(
-        "--hydra",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
-    )
+    add_grid_arguments(parser, jobs=2)
     parser.add_argument("--work", type=Path, default=ROOT / "runs" / "study")
     parser.add_argument("--results", type=Path, default=ROOT / "results" / "study")
     parser.add_argument("--status", action="store_true", help="print the grid's state and stop")
