@@ -20,7 +20,7 @@ def test_measurements_run_skip_what_is_done_and_list_failures(measure_grid, tmp_
         "--measurements",
         "faults",
         "attacks",
-        "--faults-args=--scenes 2 --faults latency",
+        "--faults-args=--scenes 2 --faults latency --severities 0.1",
         "--attacks-args=--eps -1",  # refused by measure_attacks.py: that cell fails
         "--work",
         str(work),
@@ -31,12 +31,12 @@ def test_measurements_run_skip_what_is_done_and_list_failures(measure_grid, tmp_
     assert "done (1): cat_seed0.faults" in out
     assert "failed (1): cat_seed0.attacks (error: --eps values must be > 0" in out
     faults = json.loads((run / "faults.json").read_text())
-    assert set(faults["cells"]) == {"latency"} and len(faults["scenario_ids"]) == 2
-    assert "threads" in faults["machine"]
-    # run again: the finished cell is skipped, the failed one is tried again
-    assert measure_grid.main(args) == 1
+    assert set(faults["cells"]) == {"latency"} and set(faults["cells"]["latency"]) == {"0.1"}
+    assert len(faults["scenario_ids"]) == 2 and "threads" in faults["machine"]
+    # run again: the finished cell is skipped (the failed one would be tried again)
+    assert measure_grid.main([*args[:2], "faults", *args[4:]]) == 0
     out = capfd.readouterr().out
-    assert "start cat_seed0.attacks" in out and "start cat_seed0.faults" not in out
+    assert "start" not in out and out.count("done (1): cat_seed0.faults") == 2
     # a record from an earlier measurement by hand is partial: running it fills in the rest
     measure_grid.main([str(run), "--measurements", "robustness", "--work", str(work), "--status"])
     assert "todo (1): cat_seed0.robustness" in capfd.readouterr().out

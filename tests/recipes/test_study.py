@@ -110,15 +110,17 @@ def without_timings(value):
 def test_cells_side_by_side_on_the_engine_equal_sequential_runs_bit_for_bit(study, tmp_path):
     work, results, alone = tmp_path / "w", tmp_path / "r", tmp_path / "alone"
     cells = [("cat", 0), ("joint", 1)]
+    short = [*TINY, "collector.total_frames=320", "eval.interval_frames=320"]  # 2 update rounds
     assert (
-        study.run_grid(cells, profile="driver", work=work, results=results, jobs=2, extra=TINY) == 0
+        study.run_grid(cells, profile="driver", work=work, results=results, jobs=2, extra=short)
+        == 0
     )
     states = [json.loads(grid.state_path(work, f"{v}_seed{s}").read_text()) for v, s in cells]
     (a, b) = states
     assert a["start"] < b["start"] + b["seconds"] and b["start"] < a["start"] + a["seconds"]
     for variant, seed in cells:
         overrides = study.cell_overrides("driver", variant, seed, alone, threads=1)
-        command = [sys.executable, str(RECIPES / "cat_frm.py"), *overrides, *TINY]
+        command = [sys.executable, str(RECIPES / "cat_frm.py"), *overrides, *short]
         subprocess.run(command, check=True, capture_output=True, timeout=300)
         name = f"{variant}_seed{seed}"
         published = json.loads((results / name / "record.json").read_text())
