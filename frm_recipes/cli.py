@@ -22,10 +22,20 @@ class ArgumentParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def _jobs(text: str) -> int:
+    try:
+        jobs = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1, got {text!r}") from None
+    if jobs < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {jobs}")
+    return jobs
+
+
 def add_grid_arguments(parser: argparse.ArgumentParser, jobs: int, what: str = "cells") -> None:
-    """``--jobs``, ``--launcher`` and ``--hydra`` of a grid on `frm_recipes.grid`'s engine."""
+    """``--jobs`` (>= 1), ``--launcher`` and ``--hydra`` of a grid on `frm_recipes.grid`."""
     parser.add_argument(
-        "--jobs", type=int, default=jobs, help=f"{what} at once (1 torch thread each if > 1)"
+        "--jobs", type=_jobs, default=jobs, help=f"{what} at once (1 torch thread each if > 1)"
     )
     parser.add_argument("--launcher", default="joblib", choices=LAUNCHERS)
     parser.add_argument(

@@ -199,8 +199,6 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not args.sweep.is_file():
         parser.error(f"no sweep file at {args.sweep}")
-    if args.jobs < 1:
-        parser.error(f"--jobs must be >= 1, got {args.jobs}")
     try:
         load_config(args.overrides)
     except ValueError as error:

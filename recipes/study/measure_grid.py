@@ -86,8 +86,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--work", type=Path, default=ROOT / "runs" / "measure")
     parser.add_argument("--status", action="store_true", help="print the grid's state and stop")
     args = parser.parse_args(argv)
-    if args.jobs < 1:
-        parser.error("--jobs must be >= 1")
     for run in args.run_dirs:
         for name in missing_files(run, (RECORD, POLICY, CRITIC)):
             parser.error(f"{run} has no {name}")

@@ -137,8 +137,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("--seeds must be >= 0")
     if args.profile not in profiles():
         parser.error(f"--profile must be one of {profiles()}, got {args.profile!r}")
-    if args.jobs < 1:
-        parser.error("--jobs must be >= 1")
     try:
         load_config([f"profile={args.profile}", *args.overrides])
     except ValueError as error:
