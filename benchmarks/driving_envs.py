@@ -1,7 +1,10 @@
 """Driving envs: frames/s per backend, a batched frame's parts, the adversary's cost, crash rates.
 
-Prints one JSON object. Frames are decision steps (0.5 s of driving each). All timings of one
-run come from the same process on the same machine; medians over repeats.
+Also the MetaDrive backend's frames/s (one process, a worker process), the IDM keeper under CAT's
+protocol on every backend (MetaDrive with both traffic modes; seconds include making the env) and
+the dynamics limits of the kinematic bicycle against MetaDrive's car. Prints one JSON object.
+Frames are decision steps (0.5 s of driving each). All timings of one run come from the same
+process on the same machine; medians over repeats.
 
     python benchmarks/driving_envs.py            # full run (about 6 min on 2 cores)
     python benchmarks/driving_envs.py --quick    # fewer scenarios and frames
@@ -31,6 +34,7 @@ from torchrl_frm.envs.factory import make_driving_env
 from torchrl_frm.envs.highway import CATHighwayEnv
 from torchrl_frm.envs.scenarios import TEST_IDS
 from torchrl_frm.envs.scripted import IDMLaneKeeper
+from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
 
 
 def gym_frames_per_second(scenario_ids, keeper) -> tuple[float, list[float]]:
@@ -170,6 +174,88 @@ def frame_breakdown(num_envs: int, keeper, repeats: int) -> dict:
     }
 
 
+def metadrive_frames_per_second(num_envs: int, keeper, steps: int, parallel: bool) -> float:
+    """Frames/s of ``num_envs`` MetaDrive envs (one engine) stepping with auto-resets."""
+    env = make_driving_env("metadrive", num_envs, adversarial_probability=0.5, parallel=parallel)
+    policy = keeper.as_policy()
+    with torch.no_grad():
+        env.rollout(2, policy, break_when_any_done=False)  # warm-up
+        start = time.perf_counter()
+        env.rollout(steps, policy, break_when_any_done=False)
+        rate = num_envs * steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def _kinematic_drive(speed: float, action: tuple[float, float], frames: int) -> list[tuple]:
+    """highway-env's kinematic bicycle (`traffic.move`, both other backends) from rest pose."""
+    zeros = torch.zeros(1, 1, dtype=torch.float64)
+    scene = traffic.Traffic(
+        state=torch.tensor([[[100.0, 4.0, 0.0, speed]]], dtype=torch.float64),
+        action=torch.tensor([[[action[0] * ACCELERATION_RANGE, action[1] * STEERING_RANGE]]]),
+        present=torch.ones(1, 1, dtype=torch.bool),
+        is_idm=torch.zeros(1, 1, dtype=torch.bool),
+        is_replay=torch.zeros(1, 1, dtype=torch.bool),
+        crashed=torch.zeros(1, 1, dtype=torch.bool),
+        has_impact=torch.zeros(1, 1, dtype=torch.bool),
+        impact=torch.zeros(1, 1, 2, dtype=torch.float64),
+        target_speed=zeros.clone(),
+        lane=torch.ones(1, 1, dtype=torch.int64),
+        target_lane=torch.ones(1, 1, dtype=torch.int64),
+        timer=zeros.clone(),
+        lanes=torch.tensor([3]),
+        plan=torch.zeros(1, 2, 4, dtype=torch.float64),
+        plan_frame=torch.zeros(1, dtype=torch.int64),
+    )
+    states = []
+    for _ in range(frames):
+        command = scene.action.clone()
+        traffic.move(scene, SIM_DT)
+        scene.action = command
+        states.append(tuple(scene.state[0, 0].tolist()))
+    return states
+
+
+def dynamics_limits() -> dict:
+    """Yaw rate and acceleration limits at full commands: kinematic bicycle against MetaDrive.
+
+    Each test holds one action from a straight start: full steering (action [0, 1]) at 10 and
+    25 m/s for 2 s (the peak yaw rate), full throttle for 1 s from 10 and 20 m/s, full brake
+    for 0.5 s from 20 m/s, no pedal for 2 s from 25 m/s (the mean accelerations).
+    """
+    from torchrl_frm.envs.metadrive import MetaDriveCars
+
+    tests = {
+        "yaw_rate_rad_s_steer_full_at_10": (10.0, (0.0, 1.0), 20, "yaw"),
+        "yaw_rate_rad_s_steer_full_at_25": (25.0, (0.0, 1.0), 20, "yaw"),
+        "accel_m_s2_throttle_full_from_10": (10.0, (1.0, 0.0), 10, "accel"),
+        "accel_m_s2_throttle_full_from_20": (20.0, (1.0, 0.0), 10, "accel"),
+        "accel_m_s2_brake_full_from_20": (20.0, (-1.0, 0.0), 5, "accel"),
+        "accel_m_s2_coast_from_25": (25.0, (0.0, 0.0), 20, "accel"),
+    }
+
+    def measure(start_speed, states, kind):
+        if kind == "yaw":
+            headings = [0.0] + [state[2] for state in states]
+            return max(abs(b - a) / SIM_DT for a, b in zip(headings, headings[1:], strict=False))
+        return (states[-1][3] - start_speed) / (len(states) * SIM_DT)
+
+    cars = MetaDriveCars(len(tests))
+    rows = list(range(len(tests)))
+    cars.place(rows, [(100.0, 4.0, 0.0, speed) for speed, *_ in tests.values()])
+    commands = [(a * ACCELERATION_RANGE, s * STEERING_RANGE) for _, (a, s), *_ in tests.values()]
+    trace = [cars.step(rows, commands) for _ in range(max(t[2] for t in tests.values()))]
+    cars.close()
+    out = {}
+    for row, (name, (speed, action, frames, kind)) in enumerate(tests.items()):
+        metadrive = [frame[row] for frame in trace[:frames]]
+        out[name] = {
+            "kinematic": round(measure(speed, _kinematic_drive(speed, action, frames), kind), 3),
+            "metadrive": round(measure(speed, metadrive, kind), 3),
+        }
+    return out
+
+
 def _leaders(table, scene) -> tuple[torch.Tensor, torch.Tensor]:
     front, has_front = table.ahead(scene.lane)
     return traffic.take(scene.state, front), has_front
@@ -209,14 +295,34 @@ def main() -> None:
 
     breakdown = frame_breakdown(256, keeper, repeats=20 if args.quick else 200)
 
+    metadrive = {}
+    for num_envs in (1, 16, 100):
+        steps = 10 if args.quick else max(10, min(60, 2000 // num_envs))
+        metadrive[f"N={num_envs}"] = {
+            "frames_per_s": round(metadrive_frames_per_second(num_envs, keeper, steps, False), 1)
+        }
+    steps = 10 if args.quick else 20
+    metadrive["N=100, worker process"] = {
+        "frames_per_s": round(metadrive_frames_per_second(100, keeper, steps, True), 1)
+    }
+
     protocol = {}
-    for backend in ("highway", "batched"):
-        width = 1 if backend == "highway" else 100
-        env = make_driving_env(backend, num_envs=width, terminate_on_crash=True)
+    for backend, traffic_mode in (
+        ("highway", "reactive"),
+        ("batched", "reactive"),
+        ("metadrive", "reactive"),
+        ("metadrive", "replay"),
+    ):
+        width = 1 if backend == "highway" else len(test_ids)
+        name = backend if backend != "metadrive" else f"metadrive ({traffic_mode} traffic)"
         start = time.perf_counter()
+        env = make_driving_env(
+            backend, num_envs=width, terminate_on_crash=True, traffic=traffic_mode
+        )
         summary = cat_evaluation(env, keeper.as_policy(), test_ids).summary()
-        protocol[backend] = {key: round(value, 3) for key, value in summary.items()}
-        protocol[backend]["seconds"] = round(time.perf_counter() - start, 1)
+        env.close()
+        protocol[name] = {key: round(value, 3) for key, value in summary.items()}
+        protocol[name]["seconds"] = round(time.perf_counter() - start, 1)
 
     median_episode = statistics.median(episode_seconds)
     median_generation = statistics.median(generation)
@@ -245,7 +351,9 @@ def main() -> None:
             "generation_over_episode": round(median_generation / median_episode, 4),
             "target_generation_over_episode": 0.10,
         },
+        "metadrive": metadrive,
         "scripted_ego_cat_protocol": {"scenarios": len(test_ids), **protocol},
+        "dynamics_limits": dynamics_limits(),
     }
     print(json.dumps(report, indent=2))
 

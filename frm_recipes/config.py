@@ -16,6 +16,7 @@ from torch import nn
 
 from torchrl_frm.envs import BACKENDS, TEST_IDS
 from torchrl_frm.envs.faults import SensorFaults
+from torchrl_frm.envs.metadrive.scene import TRAFFIC_MODES
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.envs.rules import RewardConfig
 
@@ -49,9 +50,11 @@ they existed."""
 LATER_ENV_KEYS = {
     "faults": {f.name: f.default for f in fields(SensorFaults)},
     "fault_split": False,
+    "traffic": "reactive",
 }
-"""Env keys added after the study (sensor faults in training), at their fault-free defaults: as
-`LATER_LOSS_KEYS`, a saved config without them means these values and hashes as before."""
+"""Env keys added after the study (sensor faults in training, MetaDrive's traffic), at their
+study values: as `LATER_LOSS_KEYS`, a saved config without them means these values and hashes
+as before."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 """The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
@@ -209,6 +212,12 @@ def validate_config(cfg: dict) -> None:
         (
             env["backend"] in BACKENDS,
             f"env.backend must be one of {BACKENDS}, got {env['backend']!r}",
+        ),
+        (
+            env.get("traffic", "reactive") in TRAFFIC_MODES
+            and (env["backend"] == "metadrive" or env.get("traffic", "reactive") == "reactive"),
+            f"env.traffic must be one of {TRAFFIC_MODES} (replay: the metadrive backend only), "
+            f"got {env.get('traffic')!r}",
         ),
         (
             loss["variant"] in VARIANTS,

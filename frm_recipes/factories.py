@@ -48,13 +48,14 @@ def make_env(cfg: dict, device: torch.device) -> EnvBase:
         bank_seed=env_cfg["bank_seed"],
         device=device if env_cfg["backend"] == "batched" else "cpu",
         faults=training_faults(env_cfg),
+        traffic=env_cfg.get("traffic", "reactive"),
     )
 
 
 def make_eval_env(cfg: dict, device: torch.device) -> EnvBase:
-    """The evaluation env: crashes end episodes (CAT); batched: one env per test scene."""
+    """The evaluation env: crashes end episodes (CAT); one env per test scene (not highway)."""
     backend = cfg["env"]["backend"]
-    width = cfg["eval"]["num_scenarios"] if backend == "batched" else 1
+    width = cfg["eval"]["num_scenarios"] if backend in ("batched", "metadrive") else 1
     return make_driving_env(
         backend,
         width,
@@ -63,6 +64,7 @@ def make_eval_env(cfg: dict, device: torch.device) -> EnvBase:
         reward=cfg["env"]["reward"],
         bank_seed=cfg["env"]["bank_seed"],
         device=device if backend == "batched" else "cpu",
+        traffic=cfg["env"].get("traffic", "reactive"),
     )
 
 
@@ -72,7 +74,11 @@ def eval_scenarios(cfg: dict) -> list[int]:
 
 
 def make_scene_env(
-    cfg: dict, num_envs: int | None = None, faults: SensorFaults | None = None
+    cfg: dict,
+    num_envs: int | None = None,
+    faults: SensorFaults | None = None,
+    backend: str = "batched",
+    traffic: str = "reactive",
 ) -> EnvBase:
     """One batched env per test scene, each reset to its own scene (normal traffic), on the CPU.
 
@@ -80,10 +86,13 @@ def make_scene_env(
     ``num_envs``: the batch size (default: one per test scene); CAT's protocol resets each env
     to the scene it is given, so a wider env runs several copies of the scenes at once.
     ``faults``: sensor faults (per-env severities allowed; default none, whatever the run
-    trained with).
+    trained with). ``backend``: ``"batched"`` or ``"metadrive"`` (every env's car in one
+    MetaDrive engine in a worker process; ``traffic`` its background, close the env after use).
     """
+    if backend not in ("batched", "metadrive"):
+        raise ValueError(f"scene envs are batched or metadrive, got {backend!r}")
     return make_driving_env(
-        "batched",
+        backend,
         num_envs or cfg["eval"]["num_scenarios"],
         scenario_ids=eval_scenarios(cfg),
         scenario_order="cycle",
@@ -91,6 +100,7 @@ def make_scene_env(
         reward=cfg["env"]["reward"],
         bank_seed=cfg["env"]["bank_seed"],
         faults=faults,
+        traffic=traffic,
     )
 
 

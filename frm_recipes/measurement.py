@@ -7,6 +7,7 @@ faults at graded severities in one batched rollout.
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 from pathlib import Path
 
@@ -62,21 +63,56 @@ def attack_rollout(
     eps_values: list[float],
     scenario_ids: list[int],
     config: PGDConfig,
+    backend: str = "batched",
 ) -> dict[float, dict]:
     """CAT's protocol under ``attack`` at every eps of ``eps_values`` in one batched rollout.
 
     Row group ``k`` of the ``len(eps_values) * len(scenario_ids)`` envs drives every scene with
     the attack at ``eps_values[k]`` (per-row radii, `torchrl_frm.metrics.attack_delta`; eps 0:
-    the clean policy). Returns the summary per eps.
+    the clean policy). ``backend``: `make_scene_env`'s. Returns the summary per eps.
     """
     scenes = len(scenario_ids)
-    env = make_scene_env(saved_config(run_dir), num_envs=scenes * len(eps_values))
+    env = make_scene_env(saved_config(run_dir), scenes * len(eps_values), backend=backend)
     radii = torch.tensor(eps_values, dtype=torch.float32).repeat_interleave(scenes)
     policy = AttackedPolicy(probe, config, attack, judge, radii=radii)
     evaluation = cat_evaluation(env, policy, scenario_ids * len(eps_values))
+    env.close()
     return {
         eps: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
         for k, eps in enumerate(eps_values)
+    }
+
+
+def push_directions(count: int = 8) -> dict[str, list[float]]:
+    """``{"<angle>deg": [cos, sin]}``: unit directions of [acceleration, steering], 0 deg first.
+
+    0 deg accelerates, 90 deg steers towards positive steering, 180 deg brakes.
+    """
+    angles = [360.0 * k / count for k in range(count)]
+    return {
+        f"{a:g}deg": [round(math.cos(math.radians(a)), 12), round(math.sin(math.radians(a)), 12)]
+        for a in angles
+    }
+
+
+def directed_rollout(
+    run_dir: Path,
+    probe: PolicyProbe,
+    directions: dict[str, list[float]],
+    scenario_ids: list[int],
+    config: PGDConfig,
+    backend: str = "batched",
+) -> dict[str, dict]:
+    """CAT's protocol under every push of ``directions`` in one batched rollout."""
+    scenes = len(scenario_ids)
+    env = make_scene_env(saved_config(run_dir), scenes * len(directions), backend=backend)
+    rows = torch.tensor(list(directions.values()), dtype=torch.float32).repeat_interleave(scenes, 0)
+    policy = AttackedPolicy(probe, config, "directed", direction=rows)
+    evaluation = cat_evaluation(env, policy, list(scenario_ids) * len(directions))
+    env.close()
+    return {
+        name: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
+        for k, name in enumerate(directions)
     }
 
 

@@ -33,7 +33,6 @@ seconds each took and the machine.
 from __future__ import annotations
 
 import json
-import math
 import platform
 import time
 from pathlib import Path
@@ -44,7 +43,13 @@ from tqdm.auto import tqdm
 from frm_recipes.adversary import AdversarySettings, load_adversary
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.factories import make_scene_env
-from frm_recipes.measurement import attack_rollout, make_states, transfer_source
+from frm_recipes.measurement import (
+    attack_rollout,
+    directed_rollout,
+    make_states,
+    push_directions,
+    transfer_source,
+)
 from frm_recipes.runs import (
     CRITIC,
     POLICY,
@@ -77,33 +82,6 @@ LARGE_EPS = (0.1, 0.2, 0.5, 1.0)
 DIRECTIONS = 8
 BURST_START = 10  # decision steps (5 s) into each episode
 BURST_LENGTHS = (1, 2, 4, 8, 16, 1000)
-
-
-def push_directions(count: int = DIRECTIONS) -> dict[str, list[float]]:
-    """``{"<angle>deg": [cos, sin]}``: unit directions of [acceleration, steering], 0 deg first.
-
-    0 deg accelerates, 90 deg steers towards positive steering, 180 deg brakes.
-    """
-    angles = [360.0 * k / count for k in range(count)]
-    return {
-        f"{a:g}deg": [round(math.cos(math.radians(a)), 12), round(math.sin(math.radians(a)), 12)]
-        for a in angles
-    }
-
-
-def directed_rollout(
-    run_dir: Path, probe: PolicyProbe, directions: dict[str, list[float]], scenario_ids, config
-) -> dict[str, dict]:
-    """CAT's protocol under every push of ``directions`` in one batched rollout."""
-    scenes = len(scenario_ids)
-    env = make_scene_env(saved_config(run_dir), num_envs=scenes * len(directions))
-    rows = torch.tensor(list(directions.values()), dtype=torch.float32).repeat_interleave(scenes, 0)
-    policy = AttackedPolicy(probe, config, "directed", direction=rows)
-    evaluation = cat_evaluation(env, policy, list(scenario_ids) * len(directions))
-    return {
-        name: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
-        for k, name in enumerate(directions)
-    }
 
 
 def per_state(run_dir: Path, probe: PolicyProbe, directions: dict[str, list[float]]) -> dict:
@@ -232,7 +210,7 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
     if len(scenario_ids) != scenes:
         raise ValueError(f"{out_path} was measured on {len(scenario_ids)} scenes, not {scenes}")
     probe = PolicyProbe(load_run(run_dir)[2])
-    directions = push_directions()
+    directions = push_directions(DIRECTIONS)
     evaluation = PGDConfig.evaluation(EPS)
     for section in tqdm([s for s in sections if s not in data], desc=run_dir.name):
         torch.manual_seed(0)

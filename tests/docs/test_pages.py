@@ -41,5 +41,6 @@ def test_every_ci_step_is_in_ci_run():
         "\nOMP_NUM_THREADS=1 python -m pytest -q -m slow -n 2\n",
     ):
         assert step in script, step
-    extras = r"test,recipes,docs,cluster"  # cluster: the grid's tests of submitit's executor
+    # cluster: the grid's tests of submitit's executor; metadrive: the MetaDrive backend's tests
+    extras = r"test,recipes,docs,cluster,metadrive"
     assert re.search(rf'pip install -q -c constraints.txt -e "\.\[{extras}\]"', script)

@@ -19,7 +19,7 @@ def keeper():
 
 def test_factory_rejects_bad_arguments():
     with pytest.raises(ValueError, match="unknown backend"):
-        make_driving_env("metadrive")
+        make_driving_env("carla")
     with pytest.raises(ValueError, match="num_envs"):
         make_driving_env("highway", num_envs=0)
     with pytest.raises(ValueError, match="at least as many scenarios"):

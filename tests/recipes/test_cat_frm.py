@@ -53,7 +53,9 @@ def recipe():
     ("override", "match"),
     [
         ("loss.variant=robust", "loss.variant"),
-        ("env.backend=metadrive", "env.backend"),
+        ("env.backend=carla", "env.backend"),
+        ("env.traffic=replay", "replay: the metadrive backend only"),
+        ("env.backend=metadrive env.traffic=logs", "env.traffic must be one of"),
         ("loss.eps=-0.1", "loss.eps"),
         ("loss.algorithm=ppo", "loss.algorithm"),
         ("collector.init_random_frames=5000", "must exceed the random warm-up"),
@@ -80,7 +82,11 @@ def recipe():
     ],
 )
 def test_bad_config_fails_before_training(override, match):
-    overrides = ["collector.total_frames=1000", "collector.init_random_frames=100", override]
+    overrides = [
+        "collector.total_frames=1000",
+        "collector.init_random_frames=100",
+        *override.split(),
+    ]
     if "cuda" in override:
         pytest.importorskip("torch").cuda.is_available() and pytest.skip("a GPU is present")
     with pytest.raises(ValueError, match=match):
@@ -615,6 +621,8 @@ def test_keys_added_after_the_study_keep_old_run_names():
     assert run_name(changed) != run_name(cfg)
     faulty = load_config(["profile=driver", "loss.variant=joint", "seed=2", "env.faults.latency=1"])
     assert run_name(faulty) != run_name(cfg)
+    replayed = ["profile=driver", "env.backend=metadrive", "env.traffic=replay"]
+    assert run_name(load_config(replayed)) != run_name(load_config(replayed[:2]))
 
 
 def test_the_fault_trained_preset_trains_on_every_fault_at_its_middle_severity():

@@ -1,8 +1,10 @@
 """CAT-style adversarial highway driving: scenario bank, adversary, observation and backends.
 
 The torch-only pieces import without gymnasium or highway-env; the highway-env backend
-(``torchrl_frm.envs.highway``) needs the ``driving`` extra. Importing this package registers the
-gymnasium id ``"torchrl_frm/CATHighway-v0"`` when gymnasium is installed.
+(``torchrl_frm.envs.highway``) needs the ``driving`` extra, the MetaDrive backend
+(``torchrl_frm.envs.metadrive``) the ``metadrive`` extra. Importing this package registers the
+gymnasium ids ``"torchrl_frm/CATHighway-v0"`` and ``"torchrl_frm/CATMetaDrive-v0"`` when gymnasium
+is installed.
 """
 
 from torchrl_frm.envs.adversary import (
@@ -27,13 +29,18 @@ try:
     import gymnasium
 except ImportError:  # the driving extra is not installed
     gymnasium = None
-if gymnasium is not None and "torchrl_frm/CATHighway-v0" not in gymnasium.registry:
-    gymnasium.register(
-        id="torchrl_frm/CATHighway-v0", entry_point="torchrl_frm.envs.highway:CATHighwayEnv"
-    )
+GYM_IDS = {
+    "torchrl_frm/CATHighway-v0": "torchrl_frm.envs.highway:CATHighwayEnv",
+    "torchrl_frm/CATMetaDrive-v0": "torchrl_frm.envs.metadrive.gym_env:CATMetaDriveEnv",
+}
+"""The gymnasium ids this package registers, and their entry points."""
+for _gym_id, _entry_point in GYM_IDS.items():
+    if gymnasium is not None and _gym_id not in gymnasium.registry:
+        gymnasium.register(id=_gym_id, entry_point=_entry_point)
 
 __all__ = [
     "BACKENDS",
+    "GYM_IDS",
     "OBSERVATION_LAYOUT",
     "OBS_DIM",
     "TEST_IDS",

@@ -381,7 +381,7 @@ class BatchedDrivingEnv(EnvBase):
         traffic.action = torch.cat([ego_action.unsqueeze(1), traffic.action[:, 1:]], 1)
         frames = []  # the world after each frame but the last, for a sub-decision latency
         for frame in range(FRAMES_PER_STEP):
-            simulate_frame(traffic, SIM_DT, self.lane_changes, self.dense)
+            self._simulate_frame(traffic)
             if self.sensors is not None and self.sensors.needs_frames:
                 if frame < FRAMES_PER_STEP - 1:
                     state, present = traffic.state, traffic.present
@@ -413,6 +413,10 @@ class BatchedDrivingEnv(EnvBase):
         out["truncated"] = outcome.truncated.unsqueeze(-1)
         out["done"] = (outcome.terminated | outcome.truncated).unsqueeze(-1)
         return out
+
+    def _simulate_frame(self, traffic: Traffic) -> None:
+        """One 0.1 s frame of every env, in place (the MetaDrive backend moves the ego itself)."""
+        simulate_frame(traffic, SIM_DT, self.lane_changes, self.dense)
 
     def _record(self, ends: torch.Tensor) -> None:
         episode, ego = self.episode, self.traffic.state[:, 0, :3]

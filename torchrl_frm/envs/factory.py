@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.scenarios import TRAIN_IDS
 
-BACKENDS = ("batched", "highway")
+BACKENDS = ("batched", "highway", "metadrive")
 
 
 def _make_highway(config: dict):
@@ -30,22 +30,31 @@ def make_driving_env(
     terminate_on_crash: bool = False,
     reward: dict | None = None,
     bank_seed: int = 0,
-    parallel: bool = True,
+    parallel: bool | None = None,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
     dense: bool | None = None,
     faults: SensorFaults | Mapping | None = None,
+    traffic: str = "reactive",
 ) -> EnvBase:
     """A TorchRL driving env ready for a ``Collector``.
 
     Args:
         backend: ``"batched"`` ([`BatchedDrivingEnv`][torchrl_frm.envs.batched.BatchedDrivingEnv],
             every env
-            in one batched tensor simulation, on ``device``) or ``"highway"`` (highway-env, the
-            reference, one process per env, CPU).
+            in one batched tensor simulation, on ``device``), ``"highway"`` (highway-env, the
+            reference, one process per env, CPU) or ``"metadrive"`` (the ego on MetaDrive's
+            physics, [`MetaDriveScene`][torchrl_frm.envs.metadrive.scene.MetaDriveScene]; the
+            ``metadrive`` extra; CPU).
         num_envs: how many envs. For ``"highway"`` with ``num_envs > 1``: a ``ParallelEnv``
             (``use_buffers=False``, which keeps the parent from busy-waiting on a core) or, with
-            ``parallel=False``, a ``SerialEnv``. Env ``w`` of ``n`` draws from
+            ``parallel=False``, a ``SerialEnv``. ``"metadrive"``: every env's car in one
+            MetaDrive engine (batch ``[num_envs]``), in a worker process
+            ([`MetaDriveProcessEnv`][torchrl_frm.envs.metadrive.process.MetaDriveProcessEnv],
+            the default: MetaDrive allows one engine per process, and a training env and its
+            evaluation env need one each) or, with ``parallel=False``, in this process
+            ([`MetaDriveScene`][torchrl_frm.envs.metadrive.scene.MetaDriveScene]). Highway env
+            ``w`` of ``n`` draws from
             ``scenario_ids[w::n]``, so each scenario's ego memory lives in exactly one process,
             and needs at least ``num_envs`` scenarios; the batched backend shares one memory
             between its envs, so any ``num_envs`` draws from any number of scenarios.
@@ -63,19 +72,29 @@ def make_driving_env(
             the same bits); None: on every device but the CPU (``BatchedDrivingEnv``'s ``dense``).
         faults: sensor faults, [`SensorFaults`][torchrl_frm.envs.faults.SensorFaults] or a
             mapping of its fields (per-env severities: the batched backend only). None: none.
+        traffic: the MetaDrive backend's background traffic: ``"reactive"`` (the package's
+            traffic model, co-simulated) or ``"replay"`` (logs recorded behind the IDM keeper).
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway
-            envs, or a bad config.
+            or MetaDrive envs, or a bad config.
+        ImportError: ``"metadrive"`` without the ``metadrive`` extra.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if backend == "highway" and torch.device(device).type != "cpu":
-        raise ValueError("the highway backend runs on the CPU; use backend='batched' for a device")
-    if backend == "highway" and dense:
-        raise ValueError("dense is a batched-backend option; the highway backend has no GPU path")
+    on_cpu = backend != "batched"
+    if on_cpu and torch.device(device).type != "cpu":
+        raise ValueError(
+            f"the {backend} backend runs on the CPU; use backend='batched' for a device"
+        )
+    if on_cpu and dense:
+        raise ValueError(
+            f"dense is a batched-backend option; the {backend} backend has no GPU path"
+        )
+    if backend != "metadrive" and traffic != "reactive":
+        raise ValueError(f"traffic={traffic!r} is a MetaDrive-backend option")
     ids = [int(i) for i in scenario_ids]
     if not ids:
         raise ValueError("scenario_ids is empty")
@@ -105,6 +124,8 @@ def make_driving_env(
             faults=faults,
             **base,
         )
+    if backend == "metadrive":
+        return _metadrive_envs(num_envs, ids, {**base, "faults": faults}, traffic, parallel)
     if faults is not None:
         base["faults"] = faults.scalars()
     configs = [{**base, "scenario_ids": ids[w::num_envs]} for w in range(num_envs)]
@@ -113,8 +134,22 @@ def make_driving_env(
         return first
     first.close()
     kwargs = [{"config": config} for config in configs]
+    parallel = True if parallel is None else parallel
     cls = ParallelEnv if parallel else SerialEnv
     options = {"use_buffers": False} if parallel else {}
     env = cls(num_envs, partial(_make_highway), create_env_kwargs=kwargs, **options)
     env.start()  # so that env.set_adversarial_probability(...) works before the first reset
     return env
+
+
+def _metadrive_envs(num_envs: int, ids: list[int], base: dict, traffic: str, parallel) -> EnvBase:
+    """Every car in one MetaDrive engine: in a worker process (default) or this one."""
+    from torchrl_frm.envs.metadrive.engine import _import_metadrive
+    from torchrl_frm.envs.metadrive.process import MetaDriveProcessEnv
+    from torchrl_frm.envs.metadrive.scene import TRAFFIC_MODES, MetaDriveScene
+
+    _import_metadrive()  # the missing extra fails here, in one line, not in a worker
+    if traffic not in TRAFFIC_MODES:
+        raise ValueError(f"traffic must be one of {TRAFFIC_MODES}, got {traffic!r}")
+    cls = MetaDriveScene if parallel is False else MetaDriveProcessEnv
+    return cls(num_envs, scenario_ids=ids, traffic=traffic, **base)
