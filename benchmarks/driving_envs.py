@@ -256,6 +256,53 @@ def dynamics_limits() -> dict:
     return out
 
 
+def metadrive_crash_partners(keeper, test_ids, traffic_mode: str) -> dict:
+    """Who the IDM keeper's adversarial crashes on MetaDrive were with, per traffic mode.
+
+    CAT's protocol in this process, then its adversarial pass replayed step by step (the same
+    episodes: MetaDrive runs are reproducible) to classify each crash's partner: the opponent,
+    or a background vehicle ahead of the ego or behind it (bearing beyond 150 degrees).
+    """
+    from tensordict import TensorDict
+
+    from torchrl_frm.envs.attribution import collision_partner
+    from torchrl_frm.envs.evaluation import MAX_EPISODE_STEPS
+
+    env = make_driving_env(
+        "metadrive", len(test_ids), terminate_on_crash=True, traffic=traffic_mode, parallel=False
+    )
+    policy = keeper.as_policy()
+    normal = cat_evaluation(env, policy, test_ids).normal
+    ids = torch.tensor(test_ids)
+    td = env.reset(
+        TensorDict(
+            reset_scenario_id=ids.unsqueeze(-1),
+            reset_adversarial=torch.ones(len(ids), 1, dtype=torch.int64),
+            reset_ego_poses=normal.ego_poses,
+            reset_ego_valid=normal.ego_valid,
+            batch_size=[len(ids)],
+        )
+    )
+    counts = {"opponent": 0, "background ahead": 0, "background behind": 0}
+    done = torch.zeros(len(ids), dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(MAX_EPISODE_STEPS):
+            before = env.traffic.crashed.clone()
+            td = env.step(policy(td))["next"]
+            fresh = (env.traffic.crashed[:, 0] & ~before[:, 0] & ~done).nonzero().squeeze(-1)
+            if len(fresh):
+                local, opponent = collision_partner(env, before, fresh)
+                for (dx, dy), is_opponent in zip(local.tolist(), opponent.tolist(), strict=True):
+                    behind = abs(np.degrees(np.arctan2(dy, dx))) > 150
+                    name = "opponent" if is_opponent else "background behind"
+                    counts[name if is_opponent or behind else "background ahead"] += 1
+            done |= td["done"].squeeze(-1)
+            if done.all():
+                break
+    env.close()
+    return {"adversarial_crashes": sum(counts.values()), **counts}
+
+
 def _leaders(table, scene) -> tuple[torch.Tensor, torch.Tensor]:
     front, has_front = table.ahead(scene.lane)
     return traffic.take(scene.state, front), has_front
@@ -354,6 +401,10 @@ def main() -> None:
         "metadrive": metadrive,
         "scripted_ego_cat_protocol": {"scenarios": len(test_ids), **protocol},
         "dynamics_limits": dynamics_limits(),
+        "metadrive_adversarial_crash_partners": {
+            mode: metadrive_crash_partners(keeper, test_ids, mode)
+            for mode in ("reactive", "replay")
+        },
     }
     print(json.dumps(report, indent=2))
 

@@ -55,22 +55,33 @@ def edited(source: str, import_line: str, parent: str, frm: str, side: str) -> s
     if import_line not in source:
         raise ValueError(f"the import line to edit is not in the test module: {import_line!r}")
     kept = import_line.replace(f", {parent}", "")
-    return source.replace(
-        import_line, kept + SUBCLASS.format(frm=frm, parent=parent, side=side), 1
-    )
+    return source.replace(import_line, kept + SUBCLASS.format(frm=frm, parent=parent, side=side), 1)
 
 
 def run_pytest(folder: Path, module: str, selection: str) -> dict:
     """Counts and failed case names of one pytest run."""
     result = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider", module,
-         "-k", selection],
-        cwd=folder, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-rf",
+            "-p",
+            "no:cacheprovider",
+            module,
+            "-k",
+            selection,
+        ],
+        cwd=folder,
+        capture_output=True,
+        text=True,
     )
     tail = result.stdout.splitlines()[-1] if result.stdout else result.stderr[-500:]
     counts = {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|skipped|error)", tail)}
     failed = sorted(
-        line.split()[1].split("::", 1)[1] for line in result.stdout.splitlines()
+        line.split()[1].split("::", 1)[1]
+        for line in result.stdout.splitlines()
         if line.startswith("FAILED ")
     )
     return {**counts, "failed_cases": failed}

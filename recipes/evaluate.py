@@ -3,6 +3,7 @@
     python recipes/evaluate.py runs/<name>                      # the run's own test scenes
     python recipes/evaluate.py runs/<name> --bank-seed 1        # an unseen scene bank
     python recipes/evaluate.py runs/<name> --json               # one JSON object
+    python recipes/evaluate.py runs/<name> --backend metadrive  # on MetaDrive (the extra)
     python recipes/evaluate.py idm --attribution                # the scripted IDM keeper
 
 ``RUN_DIR`` is a recipe run folder (``record.json`` + ``policy.pt``; the policy is the actor that
@@ -25,7 +26,7 @@ from frm_recipes.cli import ArgumentParser
 from frm_recipes.config import load_config
 from frm_recipes.factories import eval_scenarios, make_eval_env
 from frm_recipes.runs import POLICY, RECORD, load_networks, missing_files, saved_config
-from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
+from torchrl_frm.envs import BACKENDS, IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.attribution import crash_attribution
 from torchrl_frm.envs.scenarios import TEST_IDS
 
@@ -43,6 +44,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--num-scenarios", type=int, default=None, help="first N test scenes (default: the run's)"
+    )
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default=None, help="the simulator (default: the run's)"
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
@@ -79,6 +83,8 @@ def run_config(args: argparse.Namespace) -> dict:
         cfg["env"]["bank_seed"] = args.bank_seed
     if args.num_scenarios is not None:
         cfg["eval"]["num_scenarios"] = args.num_scenarios
+    if args.backend is not None:
+        cfg["env"]["backend"] = args.backend
     return cfg
 
 
@@ -105,11 +111,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
             env, policy, evaluation, reaction_steps=tuple(args.reaction_steps)
         )
         metrics.update(attribution.summary())
+    env.close()
     if args.json:
         print(json.dumps(metrics, sort_keys=True))
     else:
         print(
-            f"{args.run_dir}: bank {cfg['env']['bank_seed']}, "
+            f"{args.run_dir}: {cfg['env']['backend']}, bank {cfg['env']['bank_seed']}, "
             f"{cfg['eval']['num_scenarios']} test scenes"
         )
         print(f"  {'metric':<28}{'normal':>10}{'adversarial':>13}")

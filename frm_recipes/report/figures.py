@@ -388,3 +388,36 @@ def fault_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
     axes[1, 0].set_ylabel("failure rate (both modes)")
     fig.suptitle("CAT's protocol under sensor faults, 100 test scenes; band: std over runs")
     return _save(fig, out)
+
+
+def transfer_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
+    """Failure rate per group on both backends, clean and under each attack (mean; bar: std).
+
+    One panel per condition (clean, MAD, strongest push, learned adversary, every attack); in
+    each, per group, the batched simulator's bar beside MetaDrive's. None without a record.
+    """
+    import matplotlib.pyplot as plt
+
+    from frm_recipes.report.transfer import ATTACK_NAMES, ATTACKS, BACKENDS, cell
+
+    if not groups:
+        return None
+    conditions = ("clean", *ATTACKS)
+    fig, axes = plt.subplots(1, len(conditions), figsize=(3.2 * len(conditions), 3.8), sharey=True)
+    width = 0.38
+    for ax, condition in zip(axes, conditions, strict=True):
+        for k, backend in enumerate(BACKENDS):
+            means, stds = [], []
+            for group in groups.values():
+                values = [v for r in group if (v := cell(r, backend, condition)) is not None]
+                means.append(np.mean(values) if values else np.nan)
+                stds.append(np.std(values) if values else 0.0)
+            x = np.arange(len(groups)) + (k - 0.5) * width
+            ax.bar(x, means, width, yerr=stds, capsize=3, color=f"C{k}", label=backend)
+        ax.set_xticks(np.arange(len(groups)), list(groups), rotation=20, fontsize=8)
+        ax.set(title=ATTACK_NAMES.get(condition, condition), ylim=(0, 1.02))
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylabel("failure rate (both modes)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("the same policies on the batched simulator and on MetaDrive, eps 0.05")
+    return _save(fig, out)

@@ -36,11 +36,13 @@ def run_files(folder: Path, record: dict) -> dict:
     ``record``; ``robustness``: ``robustness.json`` of ``recipes/study/measure.py``;
     ``attacks``: ``attacks.json`` of ``recipes/study/measure_attacks.py``; ``audit``:
     ``audit.json`` of ``recipes/study/audit_attacks.py``; ``faults``: ``faults.json`` of
-    ``recipes/study/measure_faults.py``; ``adversaries``: the records of the run's finished
+    ``recipes/study/measure_faults.py``; ``metadrive``: ``metadrive.json`` of
+    ``recipes/study/measure_metadrive.py``; ``adversaries``: the records of the run's finished
     learned adversaries (``adversaries/*/record.json``, a list).
     """
     robustness, attacks = folder / "robustness.json", folder / "attacks.json"
     audit, faults = folder / "audit.json", folder / "faults.json"
+    metadrive = folder / "metadrive.json"
     adversaries = sorted((folder / "adversaries").glob("*/record.json"))
     return {
         "record": record,
@@ -48,6 +50,7 @@ def run_files(folder: Path, record: dict) -> dict:
         "attacks": json.loads(attacks.read_text()) if attacks.exists() else None,
         "audit": json.loads(audit.read_text()) if audit.exists() else None,
         "faults": json.loads(faults.read_text()) if faults.exists() else None,
+        "metadrive": json.loads(metadrive.read_text()) if metadrive.exists() else None,
         "adversaries": [
             r for path in adversaries if (r := json.loads(path.read_text())).get("finished")
         ],

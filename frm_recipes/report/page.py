@@ -15,7 +15,7 @@ from string import Template
 import numpy as np
 
 from frm_recipes.curves import plot as plot_curves
-from frm_recipes.report import audit, faults, figures, tables
+from frm_recipes.report import audit, faults, figures, tables, transfer
 from frm_recipes.report.claims import ATTACK_EPS, attack_claims, claim_rows, claims
 from frm_recipes.report.loading import VARIANTS, load_sweep, value_bias_of
 from frm_recipes.report.statistics import SEED
@@ -206,19 +206,56 @@ def fault_values(
     }
 
 
+def metadrive_values(
+    groups: dict[str, list[dict]], trained: list[dict], figures_dir: Path, page: Path
+) -> dict[str, str | None]:
+    """The MetaDrive section's values: the transfer of saved policies, the MetaDrive-trained run.
+
+    ``groups``: the policies measured on both backends (cat, joint_l2loss; cat is the driver
+    profile trained on the batched simulator); ``trained``: the drivers trained on MetaDrive.
+    """
+    measured = transfer.measured(groups)
+    if not measured:
+        return {}
+    out = figures.transfer_figure(measured, figures_dir / "study_metadrive_transfer.png")
+    values = {
+        "metadrive_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
+        "transfer_figure": _relative(out, page),
+        "transfer_table": _lines(transfer.transfer_table(measured)),
+        "transfer_claims_rows": claim_rows(transfer.transfer_claims(measured)),
+    }
+    trained = [run for run in trained if run.get("metadrive")]
+    reference = measured.get("cat", [])
+    if trained and reference:
+        values["trained_table"] = _lines(transfer.trained_table(trained, reference))
+        records = [run["record"] for run in (*reference, *trained)]
+        out = plot_curves(records, figures_dir / "study_metadrive_curves.png", "env.backend")
+        values["trained_curves"] = _relative(out, page)
+    return values
+
+
 def render(
     runs: dict[str, list[dict]],
     figures_dir: Path,
     page: Path,
     study: Path,
     beyond: dict[str, list[dict]] | None = None,
+    transfer_groups: dict[str, list[dict]] | None = None,
+    metadrive_trained: list[dict] | None = None,
 ) -> str:
-    """The Markdown page; writes the figures to ``figures_dir`` (``beyond``: the presets' runs)."""
+    """The Markdown page; writes the figures to ``figures_dir``.
+
+    ``beyond``: the presets' runs; ``transfer_groups`` and ``metadrive_trained``: the MetaDrive
+    section's (`metadrive_values`).
+    """
     figures_dir.mkdir(parents=True, exist_ok=True)
     values = paper_values(runs, figures_dir, page, study)
     values.update(beyond_values(runs, beyond or {}, figures_dir, page))
     values.update(attack_values({**runs, **(beyond or {})}, figures_dir, page))
     values.update(audit_values({**runs, **(beyond or {})}, figures_dir, page))
     values.update(fault_values({**runs, **(beyond or {})}, figures_dir, page))
+    values.update(
+        metadrive_values(transfer_groups or {}, metadrive_trained or [], figures_dir, page)
+    )
     present = {name: value for name, value in values.items() if value is not None}
     return fill(template_blocks(TEMPLATE.read_text()), present)

@@ -8,7 +8,10 @@ Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (written
 (and ``robustness.json``, from ``python recipes/study/measure.py results/study/sweep/*/``);
 trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``), and the
 "Choosing an FRM setting" page (every variant's driving, failure under attack and update cost,
-the last from the update-cost benchmark's record).
+the last from the update-cost benchmark's record). The MetaDrive section reads
+``metadrive.json`` (``recipes/study/measure_metadrive.py``) of the study's cat and joint_l2loss
+runs (the reference drivers are cat seeds 0-2) and of the drivers trained on MetaDrive
+(``<study>/../metadrive/driver_seed*``).
 Deterministic: the same records give the same page byte for byte (fixed bootstrap seed, no
 timestamps).
 
@@ -51,9 +54,14 @@ def main(argv: list[str] | None = None) -> Path:
         parser.error(f"no study folder at {args.study}")
     runs = load_study(args.study)
     beyond = load_study(args.study, tuple(robust_presets()))
+    results = args.study.parent
+    transfer = {"cat": runs.get("cat", []), "joint_l2loss": beyond.get("joint_l2loss", [])}
+    trained = load_study(results / "metadrive", ("driver",)).get("driver", [])
     page = args.out
     page.parent.mkdir(parents=True, exist_ok=True)
-    page.write_text(render(runs, page.parent / "figures", page, args.study, beyond))
+    page.write_text(
+        render(runs, page.parent / "figures", page, args.study, beyond, transfer, trained)
+    )
     print(f"wrote {page}")
     if args.costs.is_file():
         choosing = args.choosing or page.with_name("choosing.md")

@@ -44,7 +44,21 @@ def test_another_bank_gives_other_scenes(tiny_run, evaluate):
 def test_table_and_attribution_for_the_scripted_keeper(evaluate, capsys):
     metrics = evaluate.main(["idm", "--num-scenarios", "8", "--attribution"])
     table = capsys.readouterr().out
-    assert "idm: bank 0, 8 test scenes" in table and "crash_rate" in table
+    assert "idm: batched, bank 0, 8 test scenes" in table and "crash_rate" in table
     crashes = metrics["adversarial/crashes/total"]
     assert crashes == pytest.approx(8 * metrics["adversarial/crash_rate"])
     assert metrics["adversarial/crashes/replay_mismatches"] == 0
+
+
+@pytest.mark.slow
+def test_the_scripted_keeper_on_metadrive(evaluate, capsys):
+    pytest.importorskip("metadrive")
+    from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation, make_driving_env
+
+    metrics = evaluate.main(["idm", "--num-scenarios", "4", "--backend", "metadrive", "--json"])
+    env = make_driving_env("metadrive", 4, scenario_ids=range(400, 500), terminate_on_crash=True)
+    expected = cat_evaluation(env, IDMLaneKeeper().as_policy(), [400, 401, 402, 403]).summary()
+    env.close()
+    assert metrics == pytest.approx(expected, abs=1e-6)
+    with pytest.raises(SystemExit):
+        evaluate.main(["idm", "--backend", "carla"])

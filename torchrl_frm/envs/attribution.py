@@ -213,7 +213,7 @@ def _attribute_pass(
             new = hit & (first_crash < 0)
             if new.any():
                 first_crash[new] = step
-                geometry[new], with_opponent[new] = _collider(env, before, new.to(device))
+                geometry[new], with_opponent[new] = collision_partner(env, before, new.to(device))
             bad = (hit | nxt["out_of_road"].reshape(rows).cpu()) & live
             failed |= bad & (step <= deadline)
             finished |= nxt["done"].reshape(rows).cpu()
@@ -260,10 +260,14 @@ def _evasive_action(ego: torch.Tensor, target_y: torch.Tensor, accel: torch.Tens
     return torch.stack([accel, steering.clamp(-1, 1)], -1)
 
 
-def _collider(env, before: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def collision_partner(
+    env, before: torch.Tensor, rows: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``([n, 2] (dx, dy) in the ego frame, [n] is-opponent)`` of the vehicle each ego hit.
 
-    The vehicle that crashed in the same decision, nearest the ego (any present one if none did).
+    ``env``: a batched env (or MetaDrive scene) right after the step in which the egos of
+    ``rows`` crashed; ``before``: ``traffic.crashed`` before that step. The vehicle that crashed
+    in the same decision, nearest the ego (any present one if none did).
     """
     traffic = env.traffic
     state, present = traffic.state[rows], traffic.present[rows]

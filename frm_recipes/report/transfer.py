@@ -1,0 +1,195 @@
+"""The MetaDrive section: saved policies on MetaDrive beside the batched simulator, and verdicts.
+
+Reads each run's ``metadrive.json`` (``recipes/study/measure_metadrive.py``): CAT's protocol on
+the same test scenes on both backends, clean and under MAD, the 8 pushes and the learned
+adversaries at eps 0.05. A cell's figure is the mean of its two traffic modes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from frm_recipes.report.claims import claim
+from frm_recipes.report.statistics import SEED, bootstrap, enough, interval, mean_std
+
+BACKENDS = ("batched", "metadrive")
+ATTACKS = ("mad", "push", "learned", "every")
+ATTACK_NAMES = {
+    "mad": "MAD",
+    "push": "strongest push",
+    "learned": "learned adversary",
+    "every": "every attack",
+}
+
+
+def _modes(summary: dict, key: str) -> float:
+    return (summary[f"normal/{key}"] + summary[f"adversarial/{key}"]) / 2
+
+
+def cell(run: dict, backend: str, attack: str, key: str = "failure_rate") -> float | None:
+    """One run's figure on ``backend`` (``attack``: clean or one of `ATTACKS`), None if absent.
+
+    ``push``: the push with the highest failure; ``learned``: the strongest learned adversary;
+    ``every``: the highest of MAD, the strongest push and the learned adversary.
+    """
+    record = (run.get("metadrive") or {}).get(backend) or {}
+    if attack == "clean":
+        return _modes(record["clean"], key) if "clean" in record else None
+    if attack == "mad":
+        return _modes(record["mad"], key) if "mad" in record else None
+    if attack in ("push", "learned"):
+        section = record.get("directed" if attack == "push" else "learned") or {}
+        values = [_modes(summary, key) for summary in section.values()]
+        return max(values) if values else None
+    values = [cell(run, backend, a, key) for a in ("mad", "push", "learned")]
+    return max(v for v in values if v is not None) if any(v is not None for v in values) else None
+
+
+def measured(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """The runs with a MetaDrive record, per group (groups without one left out)."""
+    found = {name: [r for r in group if r.get("metadrive")] for name, group in groups.items()}
+    return {name: group for name, group in found.items() if group}
+
+
+def _values(group: list[dict], backend: str, attack: str, key: str = "failure_rate"):
+    return [v for run in group if (v := cell(run, backend, attack, key)) is not None]
+
+
+def transfer_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Failure rate per group and backend: clean, under each attack; clean crash and RC."""
+    header = ["group (runs)", "backend", "clean failure", "clean crash", "clean RC"]
+    header += [f"{ATTACK_NAMES[a]} failure" for a in ATTACKS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, group in groups.items():
+        for backend in BACKENDS:
+            cells = [
+                mean_std(_values(group, backend, "clean")),
+                mean_std(_values(group, backend, "clean", "crash_rate")),
+                mean_std(_values(group, backend, "clean", "route_completion")),
+            ]
+            cells += [mean_std(_values(group, backend, a)) for a in ATTACKS]
+            lines.append(f"| {name} ({len(group)}) | {backend} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _paired(group: list[dict], attack: str) -> list[float]:
+    """Per run: the figure on MetaDrive minus the figure on the batched simulator."""
+    pairs = [(cell(r, "metadrive", attack), cell(r, "batched", attack)) for r in group]
+    return [m - b for m, b in pairs if m is not None and b is not None]
+
+
+def _verdict_below(low: float, high: float) -> str:
+    return "held" if high < 0 else "not held" if low > 0 else "inconclusive"
+
+
+def _ci(samples: dict[str, list[float]], statistic, rng) -> tuple[float, float, float] | None:
+    if not enough(samples):
+        return None
+    point = float(statistic({n: np.mean(v) for n, v in samples.items()}))
+    return (point, *interval(bootstrap(samples, statistic, rng)))
+
+
+def _text(result: tuple[float, float, float] | None) -> str:
+    return "-" if result is None else f"{result[0]:+.3f} [{result[1]:+.3f}, {result[2]:+.3f}]"
+
+
+def transfer_claims(groups: dict[str, list[dict]]) -> list[dict]:
+    """T1 (driving degrades with the simulator), T2 (FRM transfers better), T3 (robustness holds).
+
+    T1 per group: the per-run rise in clean failure from the batched simulator to MetaDrive,
+    held when its 95% CI lies above 0. T2: joint_l2loss's rise minus cat's, held below 0. T3 per
+    attack: joint_l2loss minus cat on MetaDrive, held below 0 (the batched figure beside it).
+    """
+    rng = np.random.default_rng(SEED)
+    claims = []
+    rises = {name: _paired(group, "clean") for name, group in groups.items()}
+    results = {n: _ci({n: r}, lambda m, n=n: m[n], rng) for n, r in rises.items()}
+    states = [
+        "held" if r[1] > 0 else "not held" if r[2] < 0 else "inconclusive"
+        for r in results.values()
+        if r is not None
+    ]
+    claims.append(
+        claim(
+            "T1. the driving degrades on MetaDrive (clean failure rises over the batched "
+            "simulator's)",
+            "(not measured: the paper ran MetaDrive only)",
+            "; ".join(f"{n}: {_text(r)}" for n, r in results.items()),
+            "per run, MetaDrive minus batched clean failure (both modes): 95% CI above 0",
+            "held" if states and all(s == "held" for s in states) else _mixed(states),
+        )
+    )
+    if "cat" in groups and "joint_l2loss" in groups:
+        samples = {"joint_l2loss": rises["joint_l2loss"], "cat": rises["cat"]}
+        result = _ci(samples, lambda m: m["joint_l2loss"] - m["cat"], rng)
+        claims.append(
+            claim(
+                "T2. FRM changes how the driving transfers: joint_l2loss's rise in clean "
+                "failure is below cat's",
+                "(not measured)",
+                _text(result),
+                "rise of joint_l2loss - rise of cat: 95% CI below 0",
+                "inconclusive" if result is None else _verdict_below(result[1], result[2]),
+            )
+        )
+        for attack in ATTACKS:
+            parts, verdict = [], "inconclusive"
+            for backend in BACKENDS:
+                samples = {
+                    "joint_l2loss": _values(groups["joint_l2loss"], backend, attack),
+                    "cat": _values(groups["cat"], backend, attack),
+                }
+                result = _ci(samples, lambda m: m["joint_l2loss"] - m["cat"], rng)
+                parts.append(f"{backend} {_text(result)}")
+                if backend == "metadrive" and result is not None:
+                    verdict = _verdict_below(result[1], result[2])
+            claims.append(
+                claim(
+                    f"T3. joint_l2loss fails less than cat on MetaDrive under "
+                    f"{ATTACK_NAMES[attack]} (eps 0.05)",
+                    "(the paper: FRM on MetaDrive, no behavioural attack)",
+                    "; ".join(parts),
+                    "failure (both modes), joint_l2loss - cat on MetaDrive: 95% CI below 0",
+                    verdict,
+                )
+            )
+    return claims
+
+
+def _mixed(states: list[str]) -> str:
+    if not states:
+        return "inconclusive"
+    return "not held" if all(s == "not held" for s in states) else "inconclusive"
+
+
+def trained_table(trained: list[dict], reference: list[dict]) -> list[str]:
+    """The MetaDrive-trained drivers against the batched-trained ones (cat), on both backends."""
+    lines = [
+        "| policy (runs) | trained on | backend | crash normal / adversarial | RC normal / "
+        "adversarial | failure | MAD failure |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, group, trained_on in (
+        ("driver (cat)", reference, "batched"),
+        ("driver", trained, "metadrive"),
+    ):
+        for backend in BACKENDS:
+            crash = [
+                mean_std(_mode_values(group, backend, mode, "crash_rate"))
+                for mode in ("normal", "adversarial")
+            ]
+            completion = [
+                mean_std(_mode_values(group, backend, mode, "route_completion"))
+                for mode in ("normal", "adversarial")
+            ]
+            lines.append(
+                f"| {name} ({len(group)}) | {trained_on} | {backend} | {' / '.join(crash)} | "
+                f"{' / '.join(completion)} | {mean_std(_values(group, backend, 'clean'))} | "
+                f"{mean_std(_values(group, backend, 'mad'))} |"
+            )
+    return lines
+
+
+def _mode_values(group: list[dict], backend: str, mode: str, key: str) -> list[float]:
+    records = [((r.get("metadrive") or {}).get(backend) or {}).get("clean") for r in group]
+    return [record[f"{mode}/{key}"] for record in records if record]
