@@ -13,6 +13,7 @@ from torchrl.envs.utils import check_env_specs
 import torchrl_frm.envs  # noqa: F401  (registers the gymnasium ids)
 from torchrl_frm.envs import IDMLaneKeeper, make_driving_env, run_episodes
 from torchrl_frm.envs.batched import FRAMES_PER_STEP
+from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
 from torchrl_frm.envs.traffic import Traffic, simulate_frame
 
@@ -213,3 +214,24 @@ def test_missing_extra_names_it(monkeypatch):
         _import_metadrive()
     with pytest.raises(ImportError, match="metadrive extra"):
         make_driving_env("metadrive", 1)
+
+
+def test_rollouts_with_resets_and_faults_are_reproducible():
+    """Auto-resets in both traffic modes, an engine closed and opened again: the same rollout."""
+    keeper = IDMLaneKeeper().as_policy()
+    kwargs = {"adversarial_probability": 0.5, "terminate_on_crash": True, "parallel": False}
+
+    def rollout(**extra):
+        env = make_driving_env("metadrive", 4, scenario_ids=range(400, 420), **kwargs, **extra)
+        try:
+            env.set_seed(0)
+            return env.rollout(30, keeper, break_when_any_done=False)
+        finally:
+            env.close()
+
+    plain = rollout()
+    assert plain["next", "done"].any() and plain["adversarial"].any()
+    assert not plain["adversarial"].all()
+    assert (plain == rollout(faults=SensorFaults())).all()  # severity 0: no faults, bit for bit
+    dropped = rollout(faults=SensorFaults(lidar_dropout=0.5))
+    assert not (plain["observation"] == dropped["observation"]).all()

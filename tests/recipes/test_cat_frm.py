@@ -512,7 +512,7 @@ def test_grid_points_expand_like_hydras_multirun():
     [
         (["loss.epsilon=0.1"], "unknown config key 'loss.epsilon'"),
         (["loss.variant=robust"], "loss.variant must be one of"),
-        (["env.backend=metadrive"], "env.backend must be one of"),
+        (["env.backend=carla"], "env.backend must be one of"),
         (["loss.eps=-0.1"], "loss.eps must be >= 0"),
         (["collector.total_frames=5000"], "must exceed the random warm-up"),
         (["-m", "seed=0,1", "loss.eps=0.05,-1"], "loss.eps must be >= 0, got -1"),

@@ -7,7 +7,7 @@ import torch
 
 from frm_recipes.measurement import attack_rollout
 from frm_recipes.runs import load_run, write_json
-from torchrl_frm.attacks import PolicyProbe
+from torchrl_frm.attacks import AttackedPolicy, PolicyProbe
 from torchrl_frm.envs import make_driving_env
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.pgd import PGDConfig
@@ -29,17 +29,25 @@ def test_both_backends_are_measured_with_the_same_policy_and_skipped_on_a_rerun(
     assert set(data["seconds"]) == {
         f"{b}/{s}" for b in ("batched", "metadrive") for s in ("clean", "mad")
     }
-    cfg, actor, loss, _ = load_run(run)
-    env = make_driving_env("metadrive", 2, scenario_ids=[400, 401], terminate_on_crash=True)
-    clean = cat_evaluation(env, actor, [400, 401]).summary()
-    env.close()
+    _, actor, loss, _ = load_run(run)
+    probe, config, ids = PolicyProbe(loss), PGDConfig.evaluation(0.05), [400, 401]
+    torch.manual_seed(0)  # as the script, before each cell: the PGD's random restarts
+    mad = attack_rollout(run, probe, None, "action", [0.05], ids, config)[0.05]
+    assert data["batched"]["mad"] == pytest.approx(mad, abs=1e-6)
+    # MetaDrive's cells again, in this process (the script's ran in a worker)
+    env = make_driving_env(
+        "metadrive", 2, scenario_ids=ids, terminate_on_crash=True, parallel=False
+    )
+    try:
+        clean = cat_evaluation(env, actor, ids).summary()
+        torch.manual_seed(0)
+        attacked = AttackedPolicy(probe, config, "action", radii=torch.full((2,), 0.05))
+        mad = cat_evaluation(env, attacked, ids).summary()
+    finally:
+        env.close()
     assert data["metadrive"]["clean"] == pytest.approx(clean, abs=1e-6)
+    assert data["metadrive"]["mad"] == pytest.approx(mad, abs=1e-6)
     assert data["batched"]["clean"] != data["metadrive"]["clean"]
-    config, probe = PGDConfig.evaluation(0.05), PolicyProbe(loss)
-    for backend in ("batched", "metadrive"):
-        torch.manual_seed(0)  # as the script, before each cell: the PGD's random restarts
-        mad = attack_rollout(run, probe, None, "action", [0.05], [400, 401], config, backend)
-        assert data[backend]["mad"] == pytest.approx(mad[0.05], abs=1e-6)
     data["metadrive"]["clean"]["normal/crash_rate"] = -1.0  # measured before: must stay
     write_json(run / "metadrive.json", data)
     script.main([str(run), "--scenes", "2", "--sections", "clean"])

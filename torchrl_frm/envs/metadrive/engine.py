@@ -53,9 +53,9 @@ class MetaDriveCars:
     one another (vehicle-vehicle contacts are off: crashes are the scene's, with the package's
     boxes). Each episode gets a new car, spawned with a fixed parameter seed, so the same start
     and commands give the same drive, bit for bit, whatever the other cars do; a car leaves the
-    world when its episode ends. Only one may be open per process (MetaDrive
-    keeps one engine per process): ``make_driving_env("metadrive", n)`` runs its cars in a
-    worker process, so that several MetaDrive envs can live side by side.
+    world when its episode ends. Only one may be open per process (MetaDrive keeps one engine
+    per process): ``make_driving_env("metadrive", n)`` runs its cars in a worker process, so
+    that several MetaDrive envs can live side by side.
 
     Args:
         count: number of cars (envs).

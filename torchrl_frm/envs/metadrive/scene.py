@@ -69,12 +69,12 @@ class MetaDriveScene(BatchedDrivingEnv):
 
     One MetaDrive engine holds every env's car (`MetaDriveCars`); the batched simulator holds
     the rest. Episodes are reproducible: the same scene, requests and actions give the same
-    drive, alone or beside other envs (up to float32 rounding of MetaDrive's positions).
+    drive bit for bit, alone or beside other envs, in this process or a worker.
 
     Args:
         num_envs: number of envs (cars).
         traffic: ``"reactive"`` (co-simulated IDM + MOBIL traffic) or ``"replay"`` (logs).
-        engine_seed: MetaDrive's seed (the world and the cars' parameters).
+        engine_seed: the seed of the cars' MetaDrive parameters.
         **kwargs: [`BatchedDrivingEnv`][torchrl_frm.envs.batched.BatchedDrivingEnv]'s keyword
             arguments but ``device``, ``dtype`` and ``dense``.
     """
