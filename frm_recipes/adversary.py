@@ -10,7 +10,6 @@ measurement uses the evaluation PGD (`PGDConfig.evaluation`) to realise PA-AD's 
 from __future__ import annotations
 
 import json
-import platform
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ from torchrl.modules import MLP, Actor, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 from tqdm.auto import tqdm
 
-from frm_recipes.runs import load_run, safe_load, write_json
+from frm_recipes.runs import load_run, machine_label, safe_load, write_json
 from frm_recipes.update import UpdateStep
 from torchrl_frm.attacks import FeatureAdversaryEnv, PolicyProbe
 from torchrl_frm.envs import TEST_IDS, TRAIN_IDS, make_driving_env
@@ -366,7 +365,7 @@ def train_adversary(
         "final_realiser": asdict(settings.evaluation_realiser()),
         "train_s": train_s,
         "final_eval_s": time.perf_counter() - final_start,
-        "machine": f"{platform.machine()}, {torch.get_num_threads()} threads",
+        "machine": machine_label(),
         "finished": True,
     }
     write_json(out / "record.json", record)

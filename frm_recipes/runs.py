@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import pickle
+import platform
 import re
 import time
 from pathlib import Path
@@ -99,6 +100,11 @@ def load_run(run_dir: Path) -> tuple[dict, TensorDictModule, object, EnvBase]:
     env = make_scene_env(cfg)
     actor, loss = load_networks(run_dir, cfg, env)
     return cfg, actor, loss, env
+
+
+def machine_label() -> str:
+    """``"<architecture>, <torch threads> threads"``: what a record says it was measured on."""
+    return f"{platform.machine()}, {torch.get_num_threads()} threads"
 
 
 def run_name(cfg: dict) -> str:

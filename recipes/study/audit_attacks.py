@@ -33,7 +33,6 @@ seconds each took and the machine.
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -55,6 +54,7 @@ from frm_recipes.runs import (
     POLICY,
     RECORD,
     load_run,
+    machine_label,
     missing_files,
     saved_config,
     write_json,
@@ -275,7 +275,7 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
                 result[name] = dict(zip([str(k) for k in BURST_LENGTHS], cells, strict=True))
         data[section] = result
         data["seconds"][section] = time.perf_counter() - start
-        data["machine"] = f"{platform.machine()}, {torch.get_num_threads()} threads"
+        data["machine"] = machine_label()
         data["attack_eps"] = EPS
         write_json(out_path, data)
     return data

@@ -25,7 +25,6 @@ the machine.
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from frm_recipes.runs import (
     POLICY,
     RECORD,
     load_run,
+    machine_label,
     missing_files,
     write_json,
 )
@@ -93,7 +93,7 @@ def measure_attacks(
         for eps, summary in summaries.items():
             data["cells"].setdefault(attack, {})[f"{eps:g}"] = summary
         data["strongest"] = {f"{e:g}": strongest(data["cells"], e) for e in eps_values}
-        data["machine"] = f"{platform.machine()}, {torch.get_num_threads()} threads"
+        data["machine"] = machine_label()
         example = config_for_eps(0.05)
         data["pgd_at_eps_0.05"] = {f: getattr(example, f) for f in example.__dataclass_fields__}
         write_json(out_path, data)

@@ -20,7 +20,6 @@ machine: the cost of one policy's measurement.
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -29,7 +28,15 @@ import torch
 from frm_recipes.cli import ArgumentParser
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import SEVERITIES, fault_rollout
-from frm_recipes.runs import POLICY, RECORD, load_networks, missing_files, saved_config, write_json
+from frm_recipes.runs import (
+    POLICY,
+    RECORD,
+    load_networks,
+    machine_label,
+    missing_files,
+    saved_config,
+    write_json,
+)
 from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.faults import FAULT_UNITS, FAULTS, MISS_DURATION
 
@@ -71,7 +78,7 @@ def measure_faults(
     data.setdefault("rollouts", []).append(
         {"cells": len(groups), "envs": len(groups) * scenes, "seconds": seconds}
     )
-    data["machine"] = f"{platform.machine()}, {torch.get_num_threads()} threads"
+    data["machine"] = machine_label()
     write_json(out_path, data)
     return data
 

@@ -21,7 +21,6 @@ took and the machine.
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from frm_recipes.runs import (
     POLICY,
     RECORD,
     load_run,
+    machine_label,
     missing_files,
     saved_config,
     write_json,
@@ -123,7 +123,7 @@ def measure(run_dir: Path, sections: list[str], scenes: int) -> dict:
             }
         results[section] = cell
         data["seconds"][f"{backend}/{section}"] = time.perf_counter() - start
-        data["machine"] = f"{platform.machine()}, {torch.get_num_threads()} threads"
+        data["machine"] = machine_label()
         write_json(out_path, data)
     return data
 

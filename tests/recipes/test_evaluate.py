@@ -56,7 +56,8 @@ def test_the_scripted_keeper_on_metadrive(evaluate, capsys):
     from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation, make_driving_env
 
     metrics = evaluate.main(["idm", "--num-scenarios", "4", "--backend", "metadrive", "--json"])
-    env = make_driving_env("metadrive", 4, scenario_ids=range(400, 500), terminate_on_crash=True)
+    kwargs = {"scenario_ids": range(400, 500), "terminate_on_crash": True, "parallel": False}
+    env = make_driving_env("metadrive", 4, **kwargs)
     expected = cat_evaluation(env, IDMLaneKeeper().as_policy(), [400, 401, 402, 403]).summary()
     env.close()
     assert metrics == pytest.approx(expected, abs=1e-6)

@@ -16,6 +16,9 @@ from torchrl.envs import EnvBase
 
 from torchrl_frm.envs.specs import RESET_KEYS, set_driving_specs
 
+START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+PRELOAD = ["torchrl_frm.envs.metadrive.scene", "metadrive.envs"]
+
 
 def _serve(pipe, num_envs: int, kwargs: dict) -> None:
     """The worker: build the scene, then answer ``(name, args)`` calls until ``close``."""
@@ -58,7 +61,11 @@ class MetaDriveProcessEnv(EnvBase):
 
     def __init__(self, num_envs: int, **kwargs) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([int(num_envs)]))
-        context = multiprocessing.get_context("spawn")
+        context = multiprocessing.get_context(START_METHOD)
+        if START_METHOD == "forkserver":
+            # the server imports the scene's modules (torch, the simulator) once and runs none
+            # of them; each worker forks from it: 0.4-0.7 s to start instead of ~5.5 s
+            context.set_forkserver_preload(PRELOAD)
         self._pipe, child = context.Pipe()
         self._worker = context.Process(
             target=_serve, args=(child, int(num_envs), kwargs), daemon=True
