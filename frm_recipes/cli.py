@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterable
+from pathlib import Path
 from typing import NoReturn
 
 from frm_recipes.grid import LAUNCHERS
+from frm_recipes.runs import CRITIC, POLICY, RECORD, missing_files
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -45,3 +48,14 @@ def add_grid_arguments(parser: argparse.ArgumentParser, jobs: int, what: str = "
         metavar="KEY=VALUE",
         help="a Hydra override of the launcher (hydra.launcher.partition=cpu); repeat for more",
     )
+
+
+def check_run_folders(
+    parser: argparse.ArgumentParser,
+    run_dirs: Iterable[Path],
+    names: tuple[str, ...] = (RECORD, POLICY, CRITIC),
+) -> None:
+    """Exit through ``parser.error`` naming the first file of ``names`` a run folder lacks."""
+    for run in run_dirs:
+        for name in missing_files(run, names):
+            parser.error(f"{run} has no {name}")

@@ -40,7 +40,7 @@ import torch
 from tqdm.auto import tqdm
 
 from frm_recipes.adversary import AdversarySettings, load_adversary
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import (
     attack_rollout,
@@ -50,12 +50,8 @@ from frm_recipes.measurement import (
     transfer_source,
 )
 from frm_recipes.runs import (
-    CRITIC,
-    POLICY,
-    RECORD,
     load_run,
     machine_label,
-    missing_files,
     saved_config,
     write_json,
 )
@@ -292,9 +288,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not 1 <= args.scenes <= 100:
         parser.error("--scenes must be in [1, 100]")
-    for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
-            parser.error(f"{run} has no {name}")
+    check_run_folders(parser, args.run_dirs)
     torch.set_num_threads(args.threads)
     for run in args.run_dirs:
         try:

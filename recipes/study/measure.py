@@ -28,17 +28,13 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.config import PERCEPTION_BLOCKS, ROOT
 from frm_recipes.factories import feature_mask, make_scene_env
 from frm_recipes.measurement import make_states
 from frm_recipes.runs import (
-    CRITIC,
-    POLICY,
-    RECORD,
     load_record,
     load_run,
-    missing_files,
     safe_load,
     write_json,
 )
@@ -181,9 +177,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--curve-eps", type=float, nargs="+", default=list(CURVE_EPS))
     parser.add_argument("--force", action="store_true", help="measure runs measured before")
     args = parser.parse_args(argv)
+    check_run_folders(parser, args.run_dirs)
     for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
-            parser.error(f"{run} has no {name}")
         if not load_record(run).get("finished"):
             parser.error(f"{run} has not finished training (its policy.pt is a mid-run one)")
     if args.eps <= 0 or any(e < 0 for e in args.curve_eps):

@@ -31,12 +31,10 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.measurement import attack_rollout, strongest, transfer_source
 from frm_recipes.runs import (
     CRITIC,
-    POLICY,
-    RECORD,
     load_run,
     machine_label,
     missing_files,
@@ -117,9 +115,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--scenes must be in [1, 100]")
     if args.pgd_steps < 1 or args.restarts < 0:
         parser.error("--pgd-steps must be >= 1 and --restarts >= 0")
-    for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
-            parser.error(f"{run} has no {name}")
+    check_run_folders(parser, args.run_dirs)
     if args.transfer_from is not None and missing_files(args.transfer_from, (CRITIC,)):
         parser.error(f"{args.transfer_from} has no critic.pt")
 

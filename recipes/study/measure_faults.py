@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import SEVERITIES, fault_rollout
 from frm_recipes.runs import (
@@ -33,7 +33,6 @@ from frm_recipes.runs import (
     RECORD,
     load_networks,
     machine_label,
-    missing_files,
     saved_config,
     write_json,
 )
@@ -100,9 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--severities needs exactly one --faults")
     if args.severities is not None and 0 in args.severities:
         parser.error("--severities must be non-zero (the clean policy is measured once)")
-    for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY)):
-            parser.error(f"{run} has no {name}")
+    check_run_folders(parser, args.run_dirs, (RECORD, POLICY))
     faults = {
         name: list(args.severities) if args.severities is not None else list(SEVERITIES[name])
         for name in args.faults

@@ -27,9 +27,8 @@ import sys
 from pathlib import Path
 
 from frm_recipes import grid
-from frm_recipes.cli import ArgumentParser, add_grid_arguments
+from frm_recipes.cli import ArgumentParser, add_grid_arguments, check_run_folders
 from frm_recipes.config import ROOT
-from frm_recipes.runs import CRITIC, POLICY, RECORD, missing_files
 
 STUDY = ROOT / "recipes" / "study"
 MEASUREMENTS = {
@@ -86,9 +85,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--work", type=Path, default=ROOT / "runs" / "measure")
     parser.add_argument("--status", action="store_true", help="print the grid's state and stop")
     args = parser.parse_args(argv)
-    for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
-            parser.error(f"{run} has no {name}")
+    check_run_folders(parser, args.run_dirs)
     names = [run.name for run in args.run_dirs]
     if len(set(names)) != len(names):
         parser.error(f"run folders must have distinct names, got {sorted(names)}")

@@ -28,16 +28,12 @@ import torch
 from tqdm.auto import tqdm
 
 from frm_recipes.adversary import AdversarySettings, load_adversary
-from frm_recipes.cli import ArgumentParser
+from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import attack_rollout, directed_rollout, push_directions
 from frm_recipes.runs import (
-    CRITIC,
-    POLICY,
-    RECORD,
     load_run,
     machine_label,
-    missing_files,
     saved_config,
     write_json,
 )
@@ -137,9 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not 1 <= args.scenes <= len(TEST_IDS):
         parser.error(f"--scenes must be in [1, {len(TEST_IDS)}]")
-    for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
-            parser.error(f"{run} has no {name}")
+    check_run_folders(parser, args.run_dirs)
     for run in args.run_dirs:
         try:
             measure(run, args.sections, args.scenes)

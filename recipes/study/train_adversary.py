@@ -23,8 +23,7 @@ from frm_recipes.adversary import (
     remeasure_final,
     train_run_adversary,
 )
-from frm_recipes.cli import ArgumentParser
-from frm_recipes.runs import CRITIC, POLICY, RECORD, missing_files
+from frm_recipes.cli import ArgumentParser, check_run_folders
 from torchrl_frm.attacks.learned import ADVERSARY_REWARDS, PARAMETRISATIONS
 
 
@@ -61,9 +60,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     except ValueError as error:
         parser.error(str(error))
-    for run in args.run_dirs:
-        for name in missing_files(run, (RECORD, POLICY, CRITIC)):
-            parser.error(f"{run} has no {name}")
+    check_run_folders(parser, args.run_dirs)
     torch.set_num_threads(args.threads)
     for run in args.run_dirs:
         if args.remeasure:

@@ -146,10 +146,8 @@ def _metadrive_envs(num_envs: int, ids: list[int], base: dict, traffic: str, par
     """Every car in one MetaDrive engine: in a worker process (default) or this one."""
     from torchrl_frm.envs.metadrive.engine import _import_metadrive
     from torchrl_frm.envs.metadrive.process import MetaDriveProcessEnv
-    from torchrl_frm.envs.metadrive.scene import TRAFFIC_MODES, MetaDriveScene
+    from torchrl_frm.envs.metadrive.scene import MetaDriveScene
 
     _import_metadrive()  # the missing extra fails here, in one line, not in a worker
-    if traffic not in TRAFFIC_MODES:
-        raise ValueError(f"traffic must be one of {TRAFFIC_MODES}, got {traffic!r}")
     cls = MetaDriveScene if parallel is False else MetaDriveProcessEnv
     return cls(num_envs, scenario_ids=ids, traffic=traffic, **base)
