@@ -181,6 +181,47 @@ def make_adversary_networks(spec: Bounded, hidden: tuple[int, ...] = (256, 256))
     return actor, qvalue
 
 
+def make_adversary_td3(
+    spec: Bounded,
+    settings: AdversarySettings,
+    *,
+    device: torch.device | str = "cpu",
+    timer: str = "update",
+) -> tuple[TensorDictModule, TD3Loss, UpdateStep]:
+    """``(actor, loss, step)``: the adversary's networks and TorchRL's TD3 on them.
+
+    ``spec``: its unbatched action spec (`adversary_action_spec`); ``settings``: its lr, gamma,
+    tau and policy delay. ``step(batch, update)`` is one update (critic every update, actor and
+    targets every ``policy_delay``: `frm_recipes.update.UpdateStep`, its timers named ``timer``);
+    ``step.optimizers``: the actor's and critic's Adam.
+    """
+    device = torch.device(device)
+    actor, qvalue = make_adversary_networks(spec)
+    actor, qvalue = actor.to(device), qvalue.to(device)
+    loss = TD3Loss(
+        actor, qvalue, action_spec=spec.to(device), num_qvalue_nets=2, loss_function="l2"
+    )
+    loss.make_value_estimator(gamma=settings.gamma)
+    updater = SoftUpdate(loss, tau=settings.tau)
+    optimizers = {
+        "actor": torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), settings.lr),
+        "critic": torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), settings.lr),
+    }
+    step = UpdateStep(
+        {
+            "env": {"device": str(device)},
+            "loss": {"algorithm": "td3"},
+            "optim": {"policy_delay": settings.policy_delay},
+            "compile": {"compile": False, "compile_mode": None},
+        },
+        loss,
+        optimizers,
+        updater,
+        timer=timer,
+    )
+    return actor, loss, step
+
+
 def evaluate_adversary(
     victim: Victim, settings: AdversarySettings, actor: TensorDictModule, realiser: PGDConfig
 ) -> dict[str, float]:
@@ -274,31 +315,7 @@ def train_adversary(
         adversarial_probability=settings.adversarial_probability,
     )
     env.set_seed(settings.seed)
-    actor, qvalue = make_adversary_networks(env.action_spec_unbatched)
-    loss = TD3Loss(
-        actor,
-        qvalue,
-        action_spec=env.action_spec_unbatched,
-        num_qvalue_nets=2,
-        loss_function="l2",
-    )
-    loss.make_value_estimator(gamma=settings.gamma)
-    updater = SoftUpdate(loss, tau=settings.tau)
-    optimizers = {
-        "actor": torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), settings.lr),
-        "critic": torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), settings.lr),
-    }
-    step = UpdateStep(
-        {
-            "env": {"device": "cpu"},
-            "loss": {"algorithm": "td3"},
-            "optim": {"policy_delay": settings.policy_delay},
-            "compile": {"compile": False, "compile_mode": None},
-        },
-        loss,
-        optimizers,
-        updater,
-    )
+    actor, _, step = make_adversary_td3(env.action_spec_unbatched, settings)
     noise = AdditiveGaussianModule(
         spec=env.action_spec_unbatched,
         sigma_init=settings.exploration_noise,

@@ -342,6 +342,8 @@ def validate_config(cfg: dict) -> None:
     for ok, message in checks:
         if not ok:
             raise ValueError(message)
+    if "adversary_training" in cfg:
+        check_adversary_training(cfg["adversary_training"], col, env["num_envs"])
     RewardConfig.from_dict(env["reward"])  # unknown reward terms raise, naming them
     try:
         training_faults(env)
@@ -354,6 +356,61 @@ def validate_config(cfg: dict) -> None:
             f"compile.compile_mode={mode} replays CUDA graphs, which need a GPU; on "
             f"{device.type} use compile.compile_mode=max-autotune-no-cudagraphs or null"
         )
+
+
+SCHEDULES = ("simultaneous", "alternating")
+"""``adversary_training.schedule``: both learn from every batch, or ATLA's alternating phases."""
+
+
+def check_adversary_training(adv: dict, collector: dict, num_envs: int) -> None:
+    """Raise ``ValueError`` naming the ``adversary_training`` key that has a bad value."""
+    from torchrl_frm.attacks.learned import PARAMETRISATIONS
+
+    def count(key: str, low: int) -> tuple[bool, str]:
+        value = adv[key]
+        ok = isinstance(value, int) and not isinstance(value, bool) and value >= low
+        return ok, f"adversary_training.{key} must be an int >= {low}, got {value!r}"
+
+    checks = [
+        (
+            _number(adv["share"]) and 0 <= adv["share"] <= 1,
+            f"adversary_training.share must be in [0, 1], got {adv['share']!r}",
+        ),
+        (
+            not _number(adv["share"]) or adv["share"] == 0 or round(adv["share"] * num_envs) >= 1,
+            f"adversary_training.share={adv['share']} of env.num_envs={num_envs} attacks no env",
+        ),
+        (
+            _number(adv["eps"]) and adv["eps"] >= 0,
+            f"adversary_training.eps must be >= 0, got {adv['eps']!r}",
+        ),
+        (
+            adv["parametrisation"] in PARAMETRISATIONS,
+            f"adversary_training.parametrisation must be one of {PARAMETRISATIONS}, "
+            f"got {adv['parametrisation']!r}",
+        ),
+        (
+            adv["schedule"] in SCHEDULES,
+            f"adversary_training.schedule must be one of {SCHEDULES}, got {adv['schedule']!r}",
+        ),
+        count("victim_phase_frames", collector["frames_per_batch"]),
+        count("adversary_phase_frames", collector["frames_per_batch"]),
+        count("pgd_steps", 1),
+        count("init_frames", 0),
+        count("updates_per_batch", 1),
+        count("batch_size", 1),
+        (
+            _number(adv["lr"]) and adv["lr"] > 0,
+            f"adversary_training.lr must be > 0, got {adv['lr']!r}",
+        ),
+        (
+            _number(adv["exploration_noise"]) and adv["exploration_noise"] >= 0,
+            f"adversary_training.exploration_noise must be >= 0, got {adv['exploration_noise']!r}",
+        ),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ValueError(message)
 
 
 def _number(value) -> bool:

@@ -119,6 +119,8 @@ def run_name(cfg: dict) -> str:
         for key, default in later.items():
             if relevant[section].get(key, default) == default:
                 relevant[section].pop(key, None)
+    if relevant.get("adversary_training", {}).get("share", 0) == 0:  # off, or saved before it
+        relevant.pop("adversary_training", None)
     digest = hashlib.sha1(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:8]
     loss = cfg["loss"]
     return f"{loss['algorithm']}_{loss['variant']}_eps{loss['eps']}_seed{cfg['seed']}_{digest}"
@@ -227,13 +229,14 @@ def save_checkpoint(path: Path, state: dict) -> None:
 
 
 def save_training_state(
-    path: Path, counters: dict, loss, buffer, optimizers: dict, env: EnvBase
+    path: Path, counters: dict, loss, buffer, optimizers: dict, env: EnvBase, adversary=None
 ) -> None:
     """Write the checkpoint a killed run resumes from, atomically.
 
     ``counters``: ``frames``, ``updates`` and ``wall_s`` (loop seconds so far). Also the loss's
-    parameters, the replay buffer, every optimiser, the RNG (`rng_state`) and, for the
-    batched backend, its ego memory (the adversary's targets).
+    parameters, the replay buffer, every optimiser, the RNG (`rng_state`), for the batched
+    backend its ego memory (CAT's targets) and, in adversarial training, the learned
+    adversary's whole state (`frm_recipes.adversarial_training.AdversaryLearner.state_dict`).
     """
     state = {
         **counters,
@@ -242,6 +245,8 @@ def save_training_state(
         "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
         "rng": rng_state(env),
     }
+    if adversary is not None:
+        state["adversary"] = adversary.state_dict()
     if isinstance(env, BatchedDrivingEnv):
         state["memory"] = env.memory.state_dict()
     save_checkpoint(path, state)
@@ -270,13 +275,21 @@ def safe_load(path: Path, device: torch.device | str = "cpu"):
 
 
 def load_training_state(
-    path: Path, device: torch.device, loss, buffer, optimizers: dict, env: EnvBase
+    path: Path, device: torch.device, loss, buffer, optimizers: dict, env: EnvBase, adversary=None
 ) -> dict:
     """Restore `save_training_state`'s checkpoint in place; returns its counters.
 
+    ``adversary``: the run's `AdversaryLearner` (adversarial training), restored too.
     Loaded with `safe_load`: a checkpoint that carries code is refused before anything runs.
     """
     state = safe_load(path, device)
+    if (adversary is None) != ("adversary" not in state):
+        raise ValueError(
+            f"{path} was {'not ' if 'adversary' not in state else ''}written by adversarial "
+            "training, this run is the other kind: it cannot resume from it"
+        )
+    if adversary is not None:
+        adversary.load_state_dict(state["adversary"])
     loss.load_state_dict(state["loss"])
     for name, optimizer in optimizers.items():
         optimizer.load_state_dict(state["optimizers"][name])

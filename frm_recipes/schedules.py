@@ -54,3 +54,24 @@ def adversary_probability_at(cfg: dict, frames: int) -> float:
     return adversarial_probability(
         frames, col["total_frames"], col["adversary_slope"], col["adversary_cap"]
     )
+
+
+PHASES = ("both", "victim", "adversary")
+"""Who learns from a batch in adversarial training (`training_phase`)."""
+
+
+def training_phase(cfg: dict, frames: int) -> str:
+    """Who learns from the batch collected after ``frames`` frames: one of `PHASES`.
+
+    ``adversary_training.schedule``: ``simultaneous`` (``"both"``, every batch) or
+    ``alternating`` (ATLA's phases: ``victim_phase_frames`` in which only the victim learns, then
+    ``adversary_phase_frames`` in which only the adversary does, repeated from frame 0). A batch
+    belongs to the phase its first frame falls in. Without adversary training: ``"victim"``.
+    """
+    adv = cfg.get("adversary_training")
+    if not adv or adv["share"] == 0:
+        return "victim"
+    if adv["schedule"] == "simultaneous":
+        return "both"
+    victim, adversary = adv["victim_phase_frames"], adv["adversary_phase_frames"]
+    return "victim" if frames % (victim + adversary) < victim else "adversary"

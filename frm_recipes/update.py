@@ -20,11 +20,15 @@ class UpdateStep:
     targets. Each optimiser's loss, backward and step form one function, compiled with
     ``torch.compile`` when ``compile.compile`` (the target update stays eager: an in-place lerp).
     Nothing here reads a value back to the host; the outputs include each optimiser's gradient
-    norm (``grad_norm_<name>``) for `NonFiniteGuard`.
+    norm (``grad_norm_<name>``) for `NonFiniteGuard`. ``timer``: the prefix of its ``timeit``
+    sections (``<timer>/loss``, ``<timer>/target``).
     """
 
-    def __init__(self, cfg: dict, loss, optimizers: dict, target_updater) -> None:
+    def __init__(
+        self, cfg: dict, loss, optimizers: dict, target_updater, timer: str = "update"
+    ) -> None:
         self.loss, self.optimizers, self.target_updater = loss, optimizers, target_updater
+        self.timer = timer
         self.device = resolve_device(cfg["env"]["device"])
         self.algorithm = cfg["loss"]["algorithm"]
         self.policy_delay = cfg["optim"]["policy_delay"]
@@ -56,7 +60,7 @@ class UpdateStep:
         """One update on ``batch``; the targets move when the actor does."""
         sac = self.algorithm == "sac"
         moves_actor = sac or update % self.policy_delay == 0
-        with timed("update/loss", self.device):
+        with timed(f"{self.timer}/loss", self.device):
             if sac:
                 metrics = self._run("sac", batch, *self.optimizers)
             else:
@@ -64,7 +68,7 @@ class UpdateStep:
                 if moves_actor:
                     metrics.update(self._run("actor", batch, "actor"))
         if moves_actor:
-            with timed("update/target", self.device):
+            with timed(f"{self.timer}/target", self.device):
                 self.target_updater.step()
         return metrics
 

@@ -28,6 +28,13 @@ from torchrl._utils import timeit
 from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
+from frm_recipes.adversarial_training import (
+    ADDED_KEYS,
+    TRAINING_ADVERSARY,
+    AdversaryLearner,
+    adversary_training_on,
+    attacked_env,
+)
 from frm_recipes.config import CONFIG_DIR, checked_config, grid_points, load_config, resolve_device
 from frm_recipes.factories import (
     eval_scenarios,
@@ -53,7 +60,14 @@ from frm_recipes.runs import (
     save_final_networks,
     save_training_state,
 )
-from frm_recipes.schedules import adversary_probability_at, eps_at, lr_at, set_lr, step_size_at
+from frm_recipes.schedules import (
+    adversary_probability_at,
+    eps_at,
+    lr_at,
+    set_lr,
+    step_size_at,
+    training_phase,
+)
 from frm_recipes.transitions import make_n_step, timeout_as_terminal
 from frm_recipes.update import NonFiniteError, NonFiniteGuard, UpdateStep, timed
 from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
@@ -117,11 +131,18 @@ def train(cfg: dict) -> Path:
     loss, updater = make_loss(cfg, actor, qvalue, env, device)
     optimizers = make_optimizers(cfg, loss)
     buffer, n_step = make_replay_buffer(cfg, device), make_n_step(cfg)
+    learner = (
+        AdversaryLearner(cfg, loss, env.batch_size.numel(), device)
+        if adversary_training_on(cfg)
+        else None
+    )
     frames = updates = 0
     wall_before = 0.0  # loop seconds of earlier segments, up to their last checkpoint
     checkpoint = run_dir / CHECKPOINT
     if checkpoint.exists():
-        counters = load_training_state(checkpoint, device, loss, buffer, optimizers, env)
+        counters = load_training_state(
+            checkpoint, device, loss, buffer, optimizers, env, adversary=learner
+        )
         frames, updates, wall_before = counters["frames"], counters["updates"], counters["wall_s"]
         print(f"resuming {run_dir} at {frames} frames")
     record.rewind(frames)
@@ -144,7 +165,11 @@ def train(cfg: dict) -> Path:
     )
     env.set_adversarial_probability(adversary_probability_at(cfg, frames))
     collector = make_collector(
-        cfg, env, make_exploration_policy(cfg, actor, env, device), frames, device
+        cfg,
+        attacked_env(env, learner),
+        make_exploration_policy(cfg, actor, env, device),
+        frames,
+        device,
     )
     step, guard = UpdateStep(cfg, loss, optimizers, updater), NonFiniteGuard()
     bar = tqdm(
@@ -159,9 +184,11 @@ def train(cfg: dict) -> Path:
             "updates": updates,
             "wall_s": wall_before + time.perf_counter() - start,
         }
-        save_training_state(checkpoint, counters, loss, buffer, optimizers, env)
+        save_training_state(checkpoint, counters, loss, buffer, optimizers, env, learner)
         if final:
             save_final_networks(run_dir, cfg, actor, loss)
+            if learner is not None:
+                torch.save(learner.actor.state_dict(), run_dir / TRAINING_ADVERSARY)
 
     batches = iter(collector)
     try:
@@ -170,11 +197,17 @@ def train(cfg: dict) -> Path:
                 batch = next(batches, None)
             if batch is None:
                 break
+            phase = training_phase(cfg, frames)  # who learns from this batch
             frames += batch.numel()
             guard.check_batch(batch, frames)
             with timed("buffer/extend", device):
                 if cfg["env"]["timeout_terminal"]:
                     batch = timeout_as_terminal(batch)
+                if learner is not None:
+                    learner.observe(batch, phase)
+                    if frames > col["init_random_frames"]:  # once the victim acts itself
+                        learner.extend(batch)
+                    batch = batch.exclude(*ADDED_KEYS, *(("next", key) for key in ADDED_KEYS))
                 stored = batch if n_step is None else n_step.transitions(batch)
                 if stored is not None:  # n-step: nothing until n_steps + 1 frames per env
                     buffer.extend(stored.reshape(-1))
@@ -183,7 +216,10 @@ def train(cfg: dict) -> Path:
             loss.eps = eps_at(cfg, frames)
             loss.step_size = step_size_at(cfg, loss.eps)
             set_lr(optimizers, lr_at(cfg, frames))
-            if frames >= col["init_random_frames"]:
+            if learner is not None and phase != "victim":
+                with timed("adversary/update", device):
+                    latest.update({f"adversary/{k}": v for k, v in learner.update().items()})
+            if frames >= col["init_random_frames"] and phase != "adversary":
                 for _ in range(cfg["optim"]["updates_per_batch"]):
                     updates += 1
                     with timed("buffer/sample", device):
@@ -203,6 +239,17 @@ def train(cfg: dict) -> Path:
                             "train/eps": eps_at(cfg, frames),
                             "train/lr": lr_at(cfg, frames),
                             "train/updates": updates,
+                            **(
+                                {}
+                                if learner is None
+                                else {
+                                    "adversary/updates": learner.updates,
+                                    **{
+                                        f"adversary/{k}": v
+                                        for k, v in learner.episode_rates().items()
+                                    },
+                                }
+                            ),
                             **timeit.todict(percall=False, prefix="time"),
                         }
                     )
@@ -237,6 +284,8 @@ def train(cfg: dict) -> Path:
     with timed("checkpoint", device):
         save(final=True)
     record.data["final"] = final_metrics(cfg, record.data["history"], frames, updates)
+    if learner is not None:
+        record.data["adversary_training"] = learner.summary()
     record.data["wall_s"] = wall_before + time.perf_counter() - start
     record.data["finished"] = True
     record.save()

@@ -119,6 +119,26 @@ loss:
   noise_clip: 0.5
   exploration_noise: 0.1
 
+adversary_training:         # ATLA / PA-ATLA (frm_recipes.adversarial_training): a learned adversary,
+                            # trained against the current victim, perturbs the victim's features in
+                            # a share of the training envs; TD3 on its own replay buffer
+  share: 0.0                # fraction of training envs attacked (the first round(share * num_envs));
+                            # 0: off. The others stay clean, so the victim keeps clean driving
+  eps: 0.05                 # l_inf radius on the features (the evaluation's); 0: it perturbs nothing
+  parametrisation: direction  # direction (PA-AD: a direction of the victim's action space, realised
+                            # by PGD) | perturbation (SA-RL: the perturbation itself)
+  schedule: simultaneous    # simultaneous (both learn from every batch) | alternating (ATLA's
+                            # phases: only the victim learns, then only the adversary)
+  victim_phase_frames: 20000    # alternating: frames per victim phase
+  adversary_phase_frames: 20000 # alternating: frames per adversary phase
+  pgd_steps: 10             # PA-AD's realising PGD while training (sign steps of eps / 4, zero start)
+  init_frames: 5000         # its transitions stored before its first update
+  updates_per_batch: 10     # 80 attacked frames per batch of 160: 8 frames per update, as its
+                            # standalone training (frm_recipes.adversary)
+  batch_size: 256
+  lr: 3.0e-4
+  exploration_noise: 0.1    # std of the Gaussian noise on its action
+
 eval:
   interval_frames: 10000    # paper: 25000
   policy: online            # online | target: the actor evaluated and saved (TD3's target actor

@@ -10,11 +10,12 @@
 Each cell is an ordinary recipe run, ``python recipes/cat_frm.py profile=<profile>
 loss.variant=<v> seed=<k>`` (eps 0.05, PGD step 0.01, 3 steps: the recipe's defaults), trained in
 ``runs/study/<v>_seed<k>/`` (checkpoints stay there) and, once finished, copied to
-``results/study/<v>_seed<k>/`` (``record.json``, ``policy.pt``, ``critic.pt``; never the
-checkpoint). A variant is one of the paper's four (``loss.variant``) or a robust-FRM preset of
-``recipes/robust/`` (``robust=<name>``, the screening of variants beyond the paper); its name is
-the cell's. A finished cell is skipped; an interrupted one resumes from its checkpoint (the recipe
-does that when the same command is run again). The cells run on a Hydra launcher
+``results/study/<v>_seed<k>/`` (``record.json``, ``policy.pt``, ``critic.pt`` and, trained
+against a learned adversary, ``training_adversary.pt``; never the checkpoint). A variant is one
+of the paper's four (``loss.variant``) or a robust-FRM preset of ``recipes/robust/``
+(``robust=<name>``, the screening of variants beyond the paper); its name is the cell's. A
+finished cell is skipped; an interrupted one resumes from its checkpoint (the recipe does that
+when the same command is run again). The cells run on a Hydra launcher
 (`frm_recipes.grid`): ``--launcher joblib`` (the default) runs ``--jobs`` cells at once on this
 machine with one torch thread each (``benchmarks/parallel_runs.py`` measures whether that beats
 one two-thread run), ``submitit_slurm`` submits them as a SLURM job array of ``--jobs`` at a time.
@@ -29,11 +30,13 @@ import sys
 from pathlib import Path
 
 from frm_recipes import grid
+from frm_recipes.adversarial_training import TRAINING_ADVERSARY
 from frm_recipes.cli import ArgumentParser, add_grid_arguments
 from frm_recipes.config import CONFIG_DIR, ROOT, VARIANTS, load_config, profiles, robust_presets
 from frm_recipes.runs import CHECKPOINT, CRITIC, POLICY, RECORD, cell_name, run_state
 
-ARTIFACTS = (RECORD, POLICY, CRITIC)
+ARTIFACTS = (RECORD, POLICY, CRITIC, TRAINING_ADVERSARY)
+"""The files a finished cell publishes (those it has: the adversary of adversarial training)."""
 
 
 def cell_overrides(

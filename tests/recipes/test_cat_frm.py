@@ -79,6 +79,15 @@ def recipe():
         ("loss.perturb_blocks=[lidar,radar]", "loss.perturb_blocks"),
         ("loss.perturb_blocks=[]", "loss.perturb_blocks"),
         ("robust=critic_magic", "robust must be one of"),
+        ("adversary_training.share=1.5", "adversary_training.share must be in"),
+        ("env.num_envs=8 adversary_training.share=0.05", "attacks no env"),
+        ("adversary_training.eps=-0.05", "adversary_training.eps"),
+        ("adversary_training.parametrisation=corner", "adversary_training.parametrisation"),
+        ("adversary_training.schedule=random", "adversary_training.schedule"),
+        ("adversary_training.victim_phase_frames=10", "victim_phase_frames must be an int >= 160"),
+        ("adversary_training.pgd_steps=0", "adversary_training.pgd_steps"),
+        ("adversary_training.lr=0", "adversary_training.lr"),
+        ("adversary_training.exploration_noise=-1", "adversary_training.exploration_noise"),
     ],
 )
 def test_bad_config_fails_before_training(override, match):
@@ -127,7 +136,8 @@ def test_the_screened_presets_keep_the_td_loss_they_trained_with(profile):
     assert load_config(["profile=driver"])["loss"]["loss_function"] == "smooth_l1"
     for name in robust_presets():
         cfg = load_config([*profile, f"robust={name}"])
-        expected = "l2" if name.endswith("l2loss") else "smooth_l1"
+        # joint_atla: joint_l2loss trained against a learned adversary (the name)
+        expected = "l2" if name.endswith("l2loss") or name == "joint_atla" else "smooth_l1"
         assert cfg["loss"]["loss_function"] == expected, name
 
 
@@ -616,7 +626,12 @@ def test_keys_added_after_the_study_keep_old_run_names():
         legacy["loss"].pop(key)
     for key in LATER_ENV_KEYS:
         legacy["env"].pop(key)
+    legacy.pop("adversary_training")
     assert run_name(cfg) == run_name(legacy)
+    idle = ["profile=driver", "loss.variant=joint", "seed=2", "adversary_training.lr=1e-3"]
+    assert run_name(load_config(idle)) == run_name(cfg)  # no adversary: its settings do nothing
+    attacked = ["profile=driver", "loss.variant=joint", "seed=2", "adversary_training.share=0.5"]
+    assert run_name(load_config(attacked)) != run_name(cfg)
     changed = load_config(["profile=driver", "loss.variant=joint", "seed=2", "loss.ball=l2"])
     assert run_name(changed) != run_name(cfg)
     faulty = load_config(["profile=driver", "loss.variant=joint", "seed=2", "env.faults.latency=1"])

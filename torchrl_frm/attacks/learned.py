@@ -62,6 +62,27 @@ def perturbation_from_action(
     return delta
 
 
+def adversary_perturbation(
+    victim: PolicyProbe,
+    tensordict: TensorDictBase,
+    action: Tensor,
+    parametrisation: Parametrisation,
+    realiser: PGDConfig,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """The perturbation ``[*B, feature_dim]`` of ``victim``'s features an adversary's action picks.
+
+    ``action``: ``[*B, k]`` in ``[-1, 1]`` (see the module for the two parametrisations);
+    ``realiser``: the ball (its ``eps`` and ``norm``) and, for ``"direction"``, PA-AD's PGD.
+    At ``realiser.eps == 0`` the perturbation is zero.
+    """
+    if realiser.eps == 0:
+        return torch.zeros_like(victim.features(tensordict))
+    if parametrisation == "perturbation":
+        return perturbation_from_action(action, realiser.eps, realiser.norm, mask)
+    return attack_delta(victim, tensordict, realiser, "directed", mask=mask, direction=action)
+
+
 class FeatureAdversaryEnv(EnvBase):
     """``env`` driven by a frozen ``victim`` whose features an adversary (the agent) perturbs.
 
@@ -137,12 +158,8 @@ class FeatureAdversaryEnv(EnvBase):
 
     def perturbation(self, tensordict: TensorDictBase, action: Tensor) -> Tensor:
         """The victim's feature perturbation ``[N, feature_dim]`` that ``action`` chooses."""
-        if self.eps == 0:
-            return torch.zeros_like(self.victim.features(tensordict))
-        if self.parametrisation == "perturbation":
-            return perturbation_from_action(action, self.eps, self.norm, self.mask)
-        return attack_delta(
-            self.victim, tensordict, self.realiser, "directed", mask=self.mask, direction=action
+        return adversary_perturbation(
+            self.victim, tensordict, action, self.parametrisation, self.realiser, self.mask
         )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
