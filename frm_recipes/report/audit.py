@@ -134,9 +134,27 @@ def checks_table(groups: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def learned_spread(run: dict, metric: str) -> float | None:
+    """The spread (max - min) of ``metric`` over the run's learned adversaries (None below 2)."""
+    key, _ = METRICS[metric]
+    values = [mode_mean(c, key) for fam, c in attack_cells(run).values() if fam == "learned"]
+    return max(values) - min(values) if len(values) >= 2 else None
+
+
+def trained_against_adversary(group: list[dict]) -> bool:
+    """Whether the group's runs trained against a learned adversary (adversary_training)."""
+    adversary = group[0]["record"]["config"].get("adversary_training") or {}
+    return adversary.get("share", 0) > 0
+
+
 def strongest_table(groups: dict[str, list[dict]]) -> list[str]:
-    """Per variant and metric: clean, the strongest of each attack family, and of all."""
-    header = ["clean", *FAMILIES, "strongest", "strongest attack (runs)"]
+    """Per variant and metric: clean, the strongest of each attack family, and of all.
+
+    ``learned spread``: over the runs with two or more learned adversaries, the mean spread
+    (max - min) of the metric across their adversaries (how much the adversary's seed moves the
+    learned column); ``runs`` of a column that covers fewer runs than the row are in brackets.
+    """
+    header = ["clean", *FAMILIES, "strongest", "learned spread", "strongest attack (runs)"]
     lines = [
         "| variant | metric | runs | " + " | ".join(header) + " |",
         "|---|---|---|" + "---|" * len(header),
@@ -150,6 +168,8 @@ def strongest_table(groups: dict[str, list[dict]]) -> list[str]:
                 )
             best = [s for r in group if (s := strongest(r, metric)) is not None]
             row.append(_cell([v for _, v in best]))
+            spreads = [v for r in group if (v := learned_spread(r, metric)) is not None]
+            row.append(f"{_cell(spreads)} ({len(spreads)})" if spreads else "-")
             names = sorted({n for n, _ in best}, key=lambda n: (-sum(b == n for b, _ in best), n))
             row.append(", ".join(f"{n} ({sum(b == n for b, _ in best)})" for n in names))
             lines.append(f"| {name} | {metric} | {len(group)} | " + " | ".join(row) + " |")
@@ -203,6 +223,52 @@ def claim_a_by_metric(groups: dict[str, list[dict]], family: str | None = None) 
             )
         )
     return claims
+
+
+def adversarial_training_claim(
+    groups: dict[str, list[dict]], baseline: str = "joint_l2loss"
+) -> dict:
+    """Claim ATLA: training against a learned adversary is unsafe less often than ``baseline``.
+
+    Under the strongest of every attack per run by unsafe rate (mean of both modes): per group
+    trained against a learned adversary, the 95% bootstrap CI of (group - baseline). Held when
+    some group's CI lies below 0, not held when every group's lies above 0, inconclusive
+    otherwise; "not applicable" without such a group or without the baseline.
+    """
+    rng = np.random.default_rng(SEED)
+    trained = {n: g for n, g in groups.items() if trained_against_adversary(g)}
+    statement = (
+        f"ATLA. training against a learned adversary is unsafe less often under every attack "
+        f"than {baseline}"
+    )
+    test = (
+        "eps 0.05, the strongest of every attack per run by unsafe rate (mean of both modes, "
+        f"learned adversaries trained against each run): 95% CI of (variant - {baseline}) below 0"
+    )
+
+    def values(group: list[dict]) -> list[float]:
+        return [s[1] for r in group if (s := strongest(r, "unsafe")) is not None]
+
+    if not trained or baseline not in groups:
+        return claim(statement, "(not in the paper)", "-", test, "not applicable")
+    base = values(groups[baseline])
+    rows, states = [], []
+    for name, group in trained.items():
+        samples = {baseline: base, name: values(group)}
+        if not enough(samples):
+            rows.append(f"{name} ({len(samples[name])} run: needs 2)")
+            states.append("unclear")
+            continue
+        low, high = interval(bootstrap(samples, lambda m, n=name: m[n] - m[baseline], rng))
+        rows.append(f"{name} [{low:+.3f}, {high:+.3f}]")
+        states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
+    if "better" in states:
+        verdict = "held"
+    elif all(s == "worse" for s in states):
+        verdict = "not held"
+    else:
+        verdict = "inconclusive"
+    return claim(statement, "(not in the paper)", "; ".join(rows), test, verdict)
 
 
 def outcome_table(groups: dict[str, list[dict]], families: tuple[str, ...] = FAMILIES) -> list[str]:

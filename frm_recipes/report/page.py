@@ -165,7 +165,9 @@ def audit_values(
         "audit_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
         "audit_checks_table": _lines(audit.checks_table(measured)),
         "audit_strongest_table": _lines(audit.strongest_table(measured)),
-        "audit_claims_rows": claim_rows(audit.claim_a_by_metric(measured)),
+        "audit_claims_rows": claim_rows(
+            [*audit.claim_a_by_metric(measured), audit.adversarial_training_claim(measured)]
+        ),
         "audit_gradient_claims_rows": claim_rows(audit.claim_a_by_metric(measured, "gradient")),
         "audit_outcome_table": _lines(audit.outcome_table(measured)),
         "audit_components_table": _lines(audit.components_table(measured)),

@@ -139,3 +139,48 @@ def test_mechanism_values_compare_steering_and_bursts_of_the_two_variants():
     assert values["robust_push_burst4"] == "0.20" and values["base_push_burst_all"] == "0.90"
     assert values["base_clean"] == "0.10"
     assert audit.mechanism_values({"cat": [cat]}, robust="joint") is None
+
+
+def with_adversaries(variant, learned, push=(0.3, 0.3, 0.9), share=0.0):
+    """A run whose learned adversaries (one per seed) give the ``learned`` triples."""
+    r = run(variant, (0.05, 0.05, 0.99), (0.1, 0.1, 0.95), [push] * 2)
+    r["record"]["config"]["adversary_training"] = {"share": share}
+    r["adversaries"] = [
+        {
+            "settings": {"parametrisation": "direction", "seed": k},
+            "history": [],
+            "final": summary(*t),
+        }
+        for k, t in enumerate(learned)
+    ]
+    return r
+
+
+def test_the_learned_spread_is_max_minus_min_over_adversary_seeds():
+    two = with_adversaries("joint", [(0.7, 0.8, 0.5), (0.4, 0.9, 0.6)])
+    assert audit.learned_spread(two, "unsafe") == pytest.approx(0.3)
+    assert audit.learned_spread(two, "route completion") == pytest.approx(0.1)
+    assert audit.learned_spread(with_adversaries("joint", [(0.7, 0.8, 0.5)]), "unsafe") is None
+    groups = {"joint": [two, with_adversaries("joint", [(0.7, 0.8, 0.5)])]}
+    row = audit.strongest_table(groups)[2]  # unsafe: the spread covers 1 of the 2 runs
+    assert "| 0.300 (1 seed) (1) |" in row
+
+
+def test_the_adversarial_training_claim_compares_with_joint_l2loss_under_every_attack():
+    joint = [with_adversaries("joint", [(0.6 + d, 0.7, 0.5), (0.5, 0.6, 0.6)]) for d in (0, 0.04)]
+    # ATLA: its learned adversaries are weak, but a push is its strongest attack: still lower
+    atla = [
+        with_adversaries("cat", [(0.1, 0.2, 0.9)], push=(0.2 + d, 0.3, 0.8), share=0.5)
+        for d in (0, 0.02)
+    ]
+    held = audit.adversarial_training_claim({"joint_l2loss": joint, "atla_l2loss": atla})
+    assert held["verdict"] == "held" and held["ours"].startswith("atla_l2loss [-0.4")
+    worse = [with_adversaries("cat", [(0.9 + d, 0.9, 0.1)], share=0.5) for d in (0, 0.02)]
+    assert (
+        audit.adversarial_training_claim({"joint_l2loss": joint, "atla_l2loss": worse})["verdict"]
+        == "not held"
+    )
+    one = audit.adversarial_training_claim({"joint_l2loss": joint, "atla_l2loss": atla[:1]})
+    assert one["verdict"] == "inconclusive" and "needs 2" in one["ours"]
+    plain = audit.adversarial_training_claim({"joint_l2loss": joint})
+    assert plain["verdict"] == "not applicable"
