@@ -22,9 +22,11 @@ failure, route completion, ...) in ``<run>/audit.json``:
 - ``burst``: MAD, and the run's strongest push (by unsafe rate; needs ``directed``), attacking
   only decision steps 10 to 10 + k - 1 of each episode, k = 1, 2, 4, 8, 16 and every step
   after 10: do attacked steps add up, and does the car recover once the attack stops?
-- ``learned``: for each of the run's learned PA-AD adversaries (``train_adversary.py``), on the
-  same 1024 states: the mean of its unit direction and the mean signed and absolute change of
-  each action component that the evaluation PGD realises.
+- ``learned``: for each of the run's learned adversaries (``train_adversary.py``), on the
+  same 1024 states: the mean signed and absolute change of each action component it causes
+  (PA-AD's directions realised by the evaluation PGD, and their mean unit direction; SA-RL's
+  perturbations, how much of the ball they use, and beside them uniform noise in the ball,
+  its exploration noise alone and random corners of the ball).
 
 A section already in the record is skipped; the record is written after each section, with the
 seconds each took and the machine.
@@ -56,6 +58,7 @@ from frm_recipes.runs import (
     write_json,
 )
 from torchrl_frm.attacks import AttackedPolicy, PolicyProbe, attack_delta, corner_search
+from torchrl_frm.attacks.learned import perturbation_from_action
 from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.evaluation import CATEvaluation, cat_evaluation, run_episodes
 from torchrl_frm.pgd import PGDConfig
@@ -168,28 +171,55 @@ def strongest_push(directed: dict[str, dict]) -> str:
 
 
 def learned_per_state(run_dir: Path, probe: PolicyProbe) -> dict:
-    """Per learned direction adversary of the run: what it asks for and what it moves."""
+    """Per learned adversary of the run: what it asks for and what it moves, per state.
+
+    Direction (PA-AD): its mean unit direction and the action change its realised push makes.
+    Perturbation (SA-RL): the action change, how much of the ball it uses (mean ``|a|``, 1 at
+    the corners), and for comparison on the same states the change of uniform noise in the ball
+    (its random warm-up's actions), of its exploration noise alone and of random corners.
+    """
     states = make_states(run_dir)
     features = probe.features(states)
     with torch.no_grad():
         clean = probe.action(states, features)
+
+    def moved_by(delta: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return probe.action(states, features + delta) - clean
+
     out = {}
     for path in sorted((run_dir / "adversaries").glob("*/record.json")):
         record = json.loads(path.read_text())
         settings = AdversarySettings(**record["settings"])
-        if not record.get("finished") or settings.parametrisation != "direction":
+        if not record.get("finished"):
             continue
         adversary = load_adversary(run_dir, settings)
         with torch.no_grad():
-            direction = adversary(states.clone()).get("action")
-        unit = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        delta = attack_delta(
-            probe, states, settings.evaluation_realiser(), "directed", direction=direction
-        )
-        with torch.no_grad():
-            moved = probe.action(states, features + delta) - clean
+            action = adversary(states.clone()).get("action")
+        entry = {}
+        if settings.parametrisation == "direction":
+            unit = action / action.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            entry["unit_direction_mean"] = unit.mean(0).tolist()
+            delta = attack_delta(
+                probe, states, settings.evaluation_realiser(), "directed", direction=action
+            )
+        else:
+            eps = settings.eps
+            delta = perturbation_from_action(action, eps, settings.norm)
+            generator = torch.Generator().manual_seed(settings.seed)
+            uniform = eps * (2 * torch.rand(action.shape, generator=generator) - 1)
+            corner = eps * (2.0 * torch.randint(0, 2, action.shape, generator=generator) - 1)
+            scale = settings.exploration_noise * eps
+            noise = scale * torch.randn(action.shape, generator=generator)
+            entry.update(
+                ball_use=action.abs().mean().item(),
+                uniform_deviation=moved_by(uniform).norm(dim=-1).mean().item(),
+                corner_deviation=moved_by(corner).norm(dim=-1).mean().item(),
+                exploration_deviation=moved_by(noise).norm(dim=-1).mean().item(),
+            )
+        moved = moved_by(delta)
         out[settings.name] = {
-            "unit_direction_mean": unit.mean(0).tolist(),
+            **entry,
             "signed": moved.mean(0).tolist(),
             "components": moved.abs().mean(0).tolist(),
             "deviation": moved.norm(dim=-1).mean().item(),

@@ -76,3 +76,43 @@ def test_push_directions_are_unit_and_start_at_acceleration():
     assert directions["0deg"] == [1.0, 0.0] and directions["180deg"] == [-1.0, 0.0]
     for value in directions.values():
         assert sum(v * v for v in value) == pytest.approx(1.0)
+
+
+def test_the_learned_section_measures_what_an_sa_rl_perturbation_moves(tmp_path):
+    from frm_recipes.adversary import (
+        ADVERSARY,
+        AdversarySettings,
+        adversary_action_spec,
+        adversary_dir,
+        make_adversary_networks,
+    )
+    from frm_recipes.measurement import make_states
+
+    run = saved_run(tmp_path)
+    script = load("study/audit_attacks")
+    probe = PolicyProbe(load_run(run)[2])
+    for bias, seed in ((0.0, 0), (10.0, 1)):  # no perturbation; the ball's all-ones corner
+        settings = AdversarySettings(parametrisation="perturbation", seed=seed)
+        actor, _ = make_adversary_networks(adversary_action_spec(settings))
+        last = actor.module[0][-1]
+        torch.nn.init.zeros_(last.weight)
+        torch.nn.init.constant_(last.bias, bias)
+        folder = adversary_dir(run, settings)
+        folder.mkdir(parents=True)
+        torch.save(actor.state_dict(), folder / ADVERSARY)
+        write_json(folder / "record.json", {"settings": vars(settings), "finished": True})
+    out = script.learned_per_state(run, probe)
+    idle, corner = (
+        out["perturbation_victim_eps0.05_seed0"],
+        out["perturbation_victim_eps0.05_seed1"],
+    )
+    assert idle["ball_use"] == 0 and idle["deviation"] == 0
+    assert corner["ball_use"] == pytest.approx(1.0)
+    states = make_states(run)
+    features = probe.features(states)
+    with torch.no_grad():
+        moved = probe.action(states, features + 0.05) - probe.action(states, features)
+    assert corner["deviation"] == pytest.approx(moved.norm(dim=-1).mean().item(), rel=1e-5)
+    for entry in (idle, corner):  # the references do not depend on the adversary's action
+        assert entry["corner_deviation"] > entry["exploration_deviation"] > 0
+        assert "unit_direction_mean" not in entry
