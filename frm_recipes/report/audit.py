@@ -135,10 +135,25 @@ def checks_table(groups: dict[str, list[dict]]) -> list[str]:
 
 
 def learned_spread(run: dict, metric: str) -> float | None:
-    """The spread (max - min) of ``metric`` over the run's learned adversaries (None below 2)."""
+    """The spread (max - min) of ``metric`` over the seeds of the run's PA-AD adversaries.
+
+    Only direction adversaries count (SA-RL's are another attack, not another seed); None
+    with fewer than two.
+    """
     key, _ = METRICS[metric]
-    values = [mode_mean(c, key) for fam, c in attack_cells(run).values() if fam == "learned"]
+    values = [
+        mode_mean(cell, key)
+        for name, (family, cell) in attack_cells(run).items()
+        if family == "learned" and name.startswith("learned direction")
+    ]
     return max(values) - min(values) if len(values) >= 2 else None
+
+
+def _covering(values: list[float], runs: int) -> str:
+    """`_cell`, with ``k of n runs`` when the values cover fewer than the row's ``runs``."""
+    if not values or len(values) == runs:
+        return _cell(values)
+    return f"{_cell(values)}, {len(values)} of {runs} runs"
 
 
 def trained_against_adversary(group: list[dict]) -> bool:
@@ -150,9 +165,9 @@ def trained_against_adversary(group: list[dict]) -> bool:
 def strongest_table(groups: dict[str, list[dict]]) -> list[str]:
     """Per variant and metric: clean, the strongest of each attack family, and of all.
 
-    ``learned spread``: over the runs with two or more learned adversaries, the mean spread
-    (max - min) of the metric across their adversaries (how much the adversary's seed moves the
-    learned column); ``runs`` of a column that covers fewer runs than the row are in brackets.
+    ``learned spread``: over the runs with PA-AD adversaries of two or more seeds, the mean
+    spread (max - min) of the metric across those seeds (how much the adversary's seed moves the
+    learned column). A column that covers fewer runs than the row says how many.
     """
     header = ["clean", *FAMILIES, "strongest", "learned spread", "strongest attack (runs)"]
     lines = [
@@ -161,15 +176,15 @@ def strongest_table(groups: dict[str, list[dict]]) -> list[str]:
     ]
     for name, group in groups.items():
         for metric, (key, _) in METRICS.items():
-            row = [_cell([mode_mean(c, key) for r in group if (c := clean_cell(r))])]
+            runs = len(group)
+            row = [_covering([mode_mean(c, key) for r in group if (c := clean_cell(r))], runs)]
             for family in FAMILIES:
-                row.append(
-                    _cell([s[1] for r in group if (s := strongest(r, metric, family)) is not None])
-                )
+                values = [s[1] for r in group if (s := strongest(r, metric, family)) is not None]
+                row.append(_covering(values, runs))
             best = [s for r in group if (s := strongest(r, metric)) is not None]
-            row.append(_cell([v for _, v in best]))
+            row.append(_covering([v for _, v in best], runs))
             spreads = [v for r in group if (v := learned_spread(r, metric)) is not None]
-            row.append(f"{_cell(spreads)} ({len(spreads)})" if spreads else "-")
+            row.append(_covering(spreads, runs))
             names = sorted({n for n, _ in best}, key=lambda n: (-sum(b == n for b, _ in best), n))
             row.append(", ".join(f"{n} ({sum(b == n for b, _ in best)})" for n in names))
             lines.append(f"| {name} | {metric} | {len(group)} | " + " | ".join(row) + " |")

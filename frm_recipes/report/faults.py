@@ -120,7 +120,7 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
     """
     rng = np.random.default_rng(SEED)
     candidates = _candidates(groups)
-    cats = cat_baselines({n: g for n, g in groups.items() if n not in BASELINES})
+    cats = cat_baselines(groups)
     claims = []
 
     for number, label, baseline in (

@@ -170,6 +170,13 @@ def describe(config: dict) -> str:
     if faults.active:
         split = "one fault per env" if config["env"].get("fault_split") else "all at once"
         parts.append(f"trained with sensor faults ({split})")
+    adversary = config.get("adversary_training") or {}
+    if adversary.get("share", 0) > 0:
+        parts.append(
+            f"trained against a learned {adversary['parametrisation']} adversary "
+            f"({adversary['schedule']}, {adversary['share']:g} of the envs, l_inf "
+            f"{float(adversary['eps']):g})"
+        )
     return "; ".join(parts)
 
 
@@ -178,13 +185,33 @@ def td_loss(group: list[dict]) -> str:
     return group[0]["record"]["config"]["loss"].get("loss_function", "smooth_l1")
 
 
+def plain_cat(config: dict) -> bool:
+    """Whether a run is plain cat: no FRM, no sensor faults, no learned adversary in training.
+
+    The TD loss may be any: "cat with the same TD loss" is the plain cat of that loss.
+    """
+    faults = SensorFaults.from_dict(config.get("env", {}).get("faults"))
+    adversary = (config.get("adversary_training") or {}).get("share", 0)
+    return config["loss"]["variant"] == "cat" and not faults.active and adversary == 0
+
+
 def cat_baselines(groups: dict[str, list[dict]]) -> dict[str, str]:
-    """``{TD loss: name}`` of the groups of cat runs (no FRM), one per TD loss."""
-    return {
-        td_loss(group): name
-        for name, group in groups.items()
-        if group and group[0]["record"]["config"]["loss"]["variant"] == "cat"
-    }
+    """``{TD loss: name}`` of the plain cat groups (`plain_cat`), one per TD loss.
+
+    Chosen by their settings, whatever the groups' order; two plain cat groups with one TD loss
+    are ambiguous and raise ``ValueError`` naming both.
+    """
+    baselines: dict[str, str] = {}
+    for name, group in groups.items():
+        if not group or not plain_cat(group[0]["record"]["config"]):
+            continue
+        loss = td_loss(group)
+        if loss in baselines:
+            raise ValueError(
+                f"two plain cat groups train with the TD loss {loss}: {baselines[loss]} and {name}"
+            )
+        baselines[loss] = name
+    return baselines
 
 
 def attack_eps(run: dict) -> list[float]:

@@ -415,9 +415,9 @@ def test_deviation_budget_caps_the_summed_gradient_the_target_allows():
 
 def test_a_preset_without_frm_is_a_baseline_not_a_candidate(tmp_path):
     write_study(tmp_path / "s")
-    write_preset(tmp_path / "s", "cat_l2loss", variant="cat")
+    write_preset(tmp_path / "s", "cat_l2loss", variant="cat", td_loss="l2")
     lines = beyond_lines(tmp_path / "s", ("cat_l2loss",))
-    assert any(line.startswith("| cat_l2loss | no FRM; TD loss smooth_l1 |") for line in lines)
+    assert any(line.startswith("| cat_l2loss | no FRM; TD loss l2 |") for line in lines)
     assert not any(line.startswith("Recommendation") for line in lines)
 
 
@@ -687,3 +687,25 @@ def test_claim_b_needs_three_runs_with_both_measurements():
     three["joint"] = [synthetic_run(failure=0.9)]  # no Table II: left out
     row = claims.value_deviation_ranks_failure(three, rng)
     assert row["ours"] == "rho +1.00 [+1.00, +1.00] over 3 runs" and row["verdict"] == "held"
+
+
+def test_the_same_loss_baseline_is_plain_cat_by_its_settings_whatever_the_order():
+    def group(variant, td_loss, **config):
+        record = {"config": {"loss": {"variant": variant, "loss_function": td_loss}, **config}}
+        return [{"record": record}]
+
+    faults = {"env": {"faults": {"lidar_dropout": 0.5}, "fault_split": True}}
+    groups = {
+        "cat": group("cat", "smooth_l1"),
+        "cat_l2loss": group("cat", "l2"),
+        "noise_l2loss": group("joint", "l2"),  # noise training: FRM's sides, no PGD step
+        "faults_l2loss": group("cat", "l2", **faults),  # after cat_l2loss: it used to win
+        "atla_l2loss": group("cat", "l2", adversary_training={"share": 0.5}),
+    }
+    expected = {"smooth_l1": "cat", "l2": "cat_l2loss"}
+    assert loading.cat_baselines(groups) == expected
+    assert loading.cat_baselines(dict(reversed(list(groups.items())))) == expected
+    with pytest.raises(ValueError, match="two plain cat groups .* cat_l2loss and cat_l2loss_b"):
+        loading.cat_baselines({**groups, "cat_l2loss_b": group("cat", "l2")})
+    idle = group("cat", "l2", adversary_training={"share": 0.0})  # the key at its default: plain
+    assert loading.cat_baselines({"cat_l2loss": idle}) == {"l2": "cat_l2loss"}

@@ -160,10 +160,14 @@ def test_the_learned_spread_is_max_minus_min_over_adversary_seeds():
     two = with_adversaries("joint", [(0.7, 0.8, 0.5), (0.4, 0.9, 0.6)])
     assert audit.learned_spread(two, "unsafe") == pytest.approx(0.3)
     assert audit.learned_spread(two, "route completion") == pytest.approx(0.1)
-    assert audit.learned_spread(with_adversaries("joint", [(0.7, 0.8, 0.5)]), "unsafe") is None
-    groups = {"joint": [two, with_adversaries("joint", [(0.7, 0.8, 0.5)])]}
+    one = with_adversaries("joint", [(0.7, 0.8, 0.5)])
+    assert audit.learned_spread(one, "unsafe") is None
+    sa_rl = {"parametrisation": "perturbation", "seed": 0}  # another attack, not another seed
+    one["adversaries"].append({"settings": sa_rl, "history": [], "final": summary(0.1, 0.1, 1)})
+    assert audit.learned_spread(one, "unsafe") is None
+    groups = {"joint": [two, one]}
     row = audit.strongest_table(groups)[2]  # unsafe: the spread covers 1 of the 2 runs
-    assert "| 0.300 (1 seed) (1) |" in row
+    assert row.endswith("| 0.300 (1 seed), 1 of 2 runs | learned direction seed 0 (2) |")
 
 
 def test_the_adversarial_training_claim_compares_with_joint_l2loss_under_every_attack():

@@ -7,6 +7,9 @@ from frm_recipes.measurement import MIDDLE, SEVERITIES
 from frm_recipes.report import faults
 from frm_recipes.report.loading import describe
 
+TRAINED = {"lidar_dropout": 0.5, "latency": 0.2}
+"""Sensor faults a fault-trained baseline's config carries."""
+
 
 def summary(failure, crash=None, completion=None):
     crash = failure if crash is None else crash
@@ -22,9 +25,10 @@ def summary(failure, crash=None, completion=None):
     }
 
 
-def run(variant, clean, middle, attack=None, loss="smooth_l1", seconds=40.0):
+def run(variant, clean, middle, attack=None, loss="smooth_l1", seconds=40.0, faults=None):
     """A run failing ``clean`` without faults and ``middle[k]`` under fault k at its middle
-    severity (other severities: the middle's value + 0.1 per grade above it)."""
+    severity (other severities: the middle's value + 0.1 per grade above it); ``faults``: the
+    sensor faults it trained with (its config's ``env.faults``)."""
     cells = {
         name: {
             f"{s:g}": summary(min(1.0, middle[k] + 0.1 * (grade - 1)))
@@ -33,6 +37,8 @@ def run(variant, clean, middle, attack=None, loss="smooth_l1", seconds=40.0):
         for k, name in enumerate(SEVERITIES)
     }
     record = {"config": {"loss": {"variant": variant, "loss_function": loss}}}
+    if faults is not None:
+        record["config"]["env"] = {"faults": faults, "fault_split": True}
     out = {
         "record": record,
         "faults": {
@@ -71,7 +77,9 @@ def test_the_verdicts_follow_the_bootstrap_rule():
         "cat_l2loss": [run("cat", 0.1, uniform(0.5 + 0.01 * k), 0.6, "l2") for k in range(3)],
         "joint_l2loss": [run("joint", 0.1, uniform(0.2 + 0.01 * k), 0.3, "l2") for k in range(3)],
         "noise_l2loss": [run("joint", 0.1, uniform(0.4 + 0.01 * k), 0.5, "l2") for k in range(2)],
-        "faults_l2loss": [run("cat", 0.1, uniform(0.3 + 0.01 * k), 0.55, "l2") for k in range(2)],
+        "faults_l2loss": [
+            run("cat", 0.1, uniform(0.3 + 0.01 * k), 0.55, "l2", faults=TRAINED) for k in range(2)
+        ],
     }
     f1_cat, f1, f2, f4, f3_gradient, f3_rise = faults.fault_claims(groups)
     assert f4["verdict"] == "held" and "joint_l2loss - noise_l2loss" in f4["ours"]
@@ -84,7 +92,7 @@ def test_the_verdicts_follow_the_bootstrap_rule():
     assert f3_rise["verdict"] == "held" and "rise over clean" in f3_rise["claim"]
     # the FRM variants are no better than the fault-trained baseline: F2 is not held
     groups["faults_l2loss"] = [
-        run("cat", 0.1, uniform(0.05 + 0.01 * k), 0.55, "l2") for k in range(2)
+        run("cat", 0.1, uniform(0.05 + 0.01 * k), 0.55, "l2", faults=TRAINED) for k in range(2)
     ]
     assert faults.fault_claims(groups)[2]["verdict"] == "not held"
     # without a baseline F2 cannot be decided
