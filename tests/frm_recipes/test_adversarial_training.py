@@ -180,3 +180,26 @@ def test_an_alternating_run_updates_each_learner_only_in_its_phases(recipe, tmp_
     assert record["adversary_training"]["updates"] == 2 * 2
     last = record["history"][-1]
     assert 0 <= last["adversary/train_failure_rate/attacked"] <= 1
+
+
+def test_the_victim_learns_from_attacked_features_and_the_adversary_from_clean_ones(
+    recipe, tmp_path
+):
+    # a tiny run's last checkpoint holds both replay buffers: the victim's observations leave
+    # the clean box (by at most eps), the adversary's are the clean states of the attacked envs
+    run = recipe.main([*TINY, *ADVERSARIAL, f"output.dir={tmp_path}"])
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    spec = make_env(load_config(TINY), CPU).observation_spec["observation"]
+    low, high = spec.space.low[0], spec.space.high[0]
+
+    def outside(observation):
+        return torch.maximum(low - observation, observation - high).clamp_min(0).amax(-1)
+
+    def stored(buffer):
+        storage = buffer["_storage"]
+        return storage["_storage"]["observation"][: storage["_len"]]
+
+    victim, adversary = stored(state["buffer"]), stored(state["adversary"]["buffer"])
+    assert len(victim) == 640 and len(adversary) == (640 - 160) // 2  # after the warm-up
+    assert (outside(victim) > 0).any() and outside(victim).max() <= 0.05 + 1e-6
+    assert outside(adversary).max() == 0
