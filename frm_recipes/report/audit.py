@@ -59,17 +59,26 @@ def clean_cell(run: dict) -> dict | None:
 
 
 def strongest(run: dict, metric: str, family: str | None = None) -> tuple[str, float] | None:
-    """``(attack, value)`` of the strongest attack on ``run`` by ``metric`` (one family or all)."""
-    key, sign = METRICS[metric]
-    values = {
-        name: mode_mean(cell, key)
-        for name, (fam, cell) in attack_cells(run).items()
+    """``(attack, value)`` of the strongest attack on ``run`` by ``metric`` (one family or all).
+
+    Ties (equal ``metric``, e.g. two pushes both unsafe in every episode) go to the attack that
+    is stronger by the other metrics in the order unsafe, failure, route completion, then to
+    the name that sorts first.
+    """
+    order = [metric, *(m for m in METRICS if m != metric)]
+    cells = {
+        name: cell
+        for name, (fam, cell) in sorted(attack_cells(run).items())
         if family is None or fam == family
     }
-    if not values:
+    if not cells:
         return None
-    name = max(values, key=lambda n: (sign * values[n], n))
-    return name, values[name]
+
+    def strength(name: str) -> tuple[float, ...]:
+        return tuple(METRICS[m][1] * mode_mean(cells[name], METRICS[m][0]) for m in order)
+
+    name = max(cells, key=strength)  # the first of equals: names in sorted order
+    return name, mode_mean(cells[name], METRICS[metric][0])
 
 
 def audited(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:

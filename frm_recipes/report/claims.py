@@ -219,10 +219,13 @@ def route_completion_order(runs: Runs, rng: np.random.Generator) -> tuple[dict, 
 
 
 def robustness_without_driving(premises: list[dict], better: Better) -> dict:
-    """Claim 7, the thesis: the robustness of claims 1-2 comes without better driving."""
+    """Claim 7, the thesis: the robustness of claims 1-2 comes without better driving.
+
+    "not applicable" unless claims 1 and 2 are both held (its precondition).
+    """
     first = [c["verdict"] for c in premises]
     if first != ["held", "held"]:
-        verdict = "inconclusive"  # its premise (1-2) is not established
+        verdict = "not applicable"  # its premise (1-2) is not established
     elif any(state == "yes" for _, state in better):
         verdict = "not held"
     else:

@@ -148,7 +148,9 @@ def test_verdicts_follow_the_data_and_flip_when_it_flips(report, tmp_path):
     assert verdicts(report, tmp_path / "reversed")["6"] == "not held"
     # one seed per variant: nothing can be decided
     write_study(tmp_path / "one", seeds=(0,))
-    assert set(verdicts(report, tmp_path / "one").values()) == {"inconclusive"}
+    one = verdicts(report, tmp_path / "one")
+    assert one.pop("7") == "not applicable"  # its precondition (1 and 2 held) fails
+    assert set(one.values()) == {"inconclusive"}
 
 
 @pytest.mark.parametrize(

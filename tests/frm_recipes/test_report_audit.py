@@ -188,3 +188,13 @@ def test_the_adversarial_training_claim_compares_with_joint_l2loss_under_every_a
     assert one["verdict"] == "inconclusive" and "needs 2" in one["ours"]
     plain = audit.adversarial_training_claim({"joint_l2loss": joint})
     assert plain["verdict"] == "not applicable"
+
+
+def test_ties_in_the_strongest_attack_go_by_the_other_metrics_then_the_name():
+    # both pushes unsafe in every episode: the one with the lower route completion wins, and
+    # with every metric equal the name that sorts first
+    r = run("cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(1.0, 1.0, 0.30), (1.0, 1.0, 0.20)])
+    assert audit.strongest(r, "unsafe") == ("push 90deg", 1.0)
+    assert audit.strongest(r, "failure") == ("push 90deg", 1.0)
+    equal = run("cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(1.0, 1.0, 0.25)] * 2)
+    assert audit.strongest(equal, "unsafe") == ("push 0deg", 1.0)
