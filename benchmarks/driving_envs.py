@@ -2,7 +2,8 @@
 
 Also the MetaDrive backend's frames/s (one process, a worker process), the IDM keeper under CAT's
 protocol on every backend (MetaDrive with both traffic modes; seconds include making the env) and
-the dynamics limits of the kinematic bicycle against MetaDrive's car. Prints one JSON object.
+the dynamics limits of the kinematic bicycle against MetaDrive's car (without the metadrive
+extra those rows are skipped with a one-line note). Prints one JSON object.
 Frames are decision steps (0.5 s of driving each). All timings of one run come from the same
 process on the same machine; medians over repeats.
 
@@ -13,11 +14,13 @@ process on the same machine; medians over repeats.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
 import resource
 import statistics
+import sys
 import time
 from dataclasses import fields, replace
 
@@ -32,6 +35,7 @@ from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.factory import make_driving_env
 from torchrl_frm.envs.highway import CATHighwayEnv
+from torchrl_frm.envs.metadrive.engine import EXTRA_HINT
 from torchrl_frm.envs.scenarios import TEST_IDS
 from torchrl_frm.envs.scripted import IDMLaneKeeper
 from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
@@ -308,6 +312,43 @@ def _leaders(table, scene) -> tuple[torch.Tensor, torch.Tensor]:
     return traffic.take(scene.state, front), has_front
 
 
+def metadrive_missing() -> str | None:
+    """None with the metadrive extra installed, else the one-line note the skipped rows carry."""
+    if importlib.util.find_spec("metadrive") is not None:
+        return None
+    note = f"MetaDrive rows skipped: the metadrive extra is not installed ({EXTRA_HINT})"
+    print(note, file=sys.stderr)
+    return note
+
+
+def metadrive_rows(keeper, test_ids, quick: bool, skipped: str | None) -> dict:
+    """MetaDrive's frames/s, dynamics limits and crash partners.
+
+    ``{"metadrive": {"skipped": note}}`` when ``skipped`` (`metadrive_missing`): the rows that
+    need the extra are left out, the rest of the benchmark runs.
+    """
+    if skipped is not None:
+        return {"metadrive": {"skipped": skipped}}
+    speed = {}
+    for num_envs in (1, 16, 100):
+        steps = 10 if quick else max(10, min(60, 2000 // num_envs))
+        speed[f"N={num_envs}"] = {
+            "frames_per_s": round(metadrive_frames_per_second(num_envs, keeper, steps, False), 1)
+        }
+    steps = 10 if quick else 20
+    speed["N=100, worker process"] = {
+        "frames_per_s": round(metadrive_frames_per_second(100, keeper, steps, True), 1)
+    }
+    return {
+        "metadrive": speed,
+        "dynamics_limits": dynamics_limits(),
+        "metadrive_adversarial_crash_partners": {
+            mode: metadrive_crash_partners(keeper, test_ids, mode)
+            for mode in ("reactive", "replay")
+        },
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
@@ -341,25 +382,13 @@ def main() -> None:
     )
 
     breakdown = frame_breakdown(256, keeper, repeats=20 if args.quick else 200)
-
-    metadrive = {}
-    for num_envs in (1, 16, 100):
-        steps = 10 if args.quick else max(10, min(60, 2000 // num_envs))
-        metadrive[f"N={num_envs}"] = {
-            "frames_per_s": round(metadrive_frames_per_second(num_envs, keeper, steps, False), 1)
-        }
-    steps = 10 if args.quick else 20
-    metadrive["N=100, worker process"] = {
-        "frames_per_s": round(metadrive_frames_per_second(100, keeper, steps, True), 1)
-    }
+    skipped = metadrive_missing()
 
     protocol = {}
-    for backend, traffic_mode in (
-        ("highway", "reactive"),
-        ("batched", "reactive"),
-        ("metadrive", "reactive"),
-        ("metadrive", "replay"),
-    ):
+    backends = [("highway", "reactive"), ("batched", "reactive")]
+    if skipped is None:
+        backends += [("metadrive", "reactive"), ("metadrive", "replay")]
+    for backend, traffic_mode in backends:
         width = 1 if backend == "highway" else len(test_ids)
         name = backend if backend != "metadrive" else f"metadrive ({traffic_mode} traffic)"
         start = time.perf_counter()
@@ -398,13 +427,8 @@ def main() -> None:
             "generation_over_episode": round(median_generation / median_episode, 4),
             "target_generation_over_episode": 0.10,
         },
-        "metadrive": metadrive,
         "scripted_ego_cat_protocol": {"scenarios": len(test_ids), **protocol},
-        "dynamics_limits": dynamics_limits(),
-        "metadrive_adversarial_crash_partners": {
-            mode: metadrive_crash_partners(keeper, test_ids, mode)
-            for mode in ("reactive", "replay")
-        },
+        **metadrive_rows(keeper, test_ids, args.quick, skipped),
     }
     print(json.dumps(report, indent=2))
 
