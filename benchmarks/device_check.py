@@ -40,7 +40,7 @@ from pathlib import Path
 
 import torch
 
-from frm_recipes.runs import safe_load
+from frm_recipes.runs import load_record, safe_load
 from torchrl_frm.envs import TEST_IDS, make_driving_env
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.evaluation import cat_evaluation
@@ -191,7 +191,7 @@ def repeatability_and_loop(device: torch.device, quick: bool) -> tuple[dict, dic
             run = recipe.main(
                 [*TINY, *budget, f"env.device={device}", f"output.dir={tmp}/{k}", "seed=3"]
             )
-            records.append(json.loads((run / "record.json").read_text()))
+            records.append(load_record(run))
             policies.append(safe_load(run / "policy.pt"))
     final = [{k: v for k, v in r["final"].items() if not k.startswith("time")} for r in records]
     same_policy = all(torch.equal(policies[0][k], policies[1][k]) for k in policies[0])

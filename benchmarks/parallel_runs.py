@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 from frm_recipes import grid
+from frm_recipes.runs import load_record
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "cat_frm.py"
@@ -111,10 +112,7 @@ def training(out: Path, seeds: list[int], threads: int, overrides: list[str]) ->
     }
     if failed:
         raise RuntimeError(f"runs failed: {failed}")
-    updates = sum(
-        json.loads((out / cell.name / "record.json").read_text())["final"]["updates"]
-        for cell in cells
-    )
+    updates = sum(load_record(out / cell.name)["final"]["updates"] for cell in cells)
     return {
         "runs": len(seeds),
         "threads_per_run": threads,

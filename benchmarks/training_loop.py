@@ -35,12 +35,10 @@ from pathlib import Path
 import torch
 from torchrl._utils import timeit
 
+from frm_recipes import config, factories
+from frm_recipes.runs import load_record
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-import frm_update  # noqa: E402
-
-from frm_recipes import config, factories  # noqa: E402
 
 VARIANTS = ("td3_cat", "td3_actor", "td3_critic", "td3_joint", "sac_joint")
 PARTS = (
@@ -58,12 +56,17 @@ PARTS = (
 MEAN_ADVERSARIAL_PROBABILITY = 0.675  # CAT's schedule min(1.8 t / T, 0.9) averaged over a run
 
 
-def load_recipe():
-    """``recipes/cat_frm.py`` as a module."""
-    spec = importlib.util.spec_from_file_location("cat_frm", ROOT / "recipes" / "cat_frm.py")
+def load_script(path: Path):
+    """A script (``recipes/cat_frm.py``, ``benchmarks/frm_update.py``) as a module."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def load_recipe():
+    """``recipes/cat_frm.py`` as a module."""
+    return load_script(ROOT / "recipes" / "cat_frm.py")
 
 
 def timed_env(make_env):
@@ -106,7 +109,7 @@ def run_variant(recipe, name: str, args, out_dir: Path) -> dict:
         run_dir = recipe.main(overrides)
     wall = time.perf_counter() - start
     parts = timeit.todict(percall=False)
-    record = json.loads((run_dir / "record.json").read_text())
+    record = load_record(run_dir)
     updates, loop_s = record["final"]["updates"], record["wall_s"]
     parts_s = {part: round(parts.get(part, 0.0), 3) for part in PARTS}
     parts_s["collect_other"] = round(
@@ -130,6 +133,7 @@ def step_seconds(name: str, rounds: int, compile_step: bool) -> float:
     algorithm, variant = name.split("_")
     side = {"cat": None, "actor": "actor", "critic": "critic", "joint": "both"}[variant]
     mode = "compiled" if compile_step else "fused"
+    frm_update = load_script(ROOT / "benchmarks" / "frm_update.py")
     step = frm_update.make_step(algorithm, side, torch.device("cpu"), mode)
     batches = [frm_update.make_batch(torch.device("cpu")) for _ in range(4)]
     times = []

@@ -1,15 +1,23 @@
 """The Pendulum benchmark's config parsing and summary (the numbers the docs quote)."""
 
+import importlib.util
 import statistics
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
 
-import pendulum_plot  # noqa: E402
-import pendulum_td3  # noqa: E402
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+pendulum_td3 = load("pendulum_td3")
+pendulum_plot = load("pendulum_plot")
 
 
 def test_config_names():
