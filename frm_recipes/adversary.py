@@ -75,6 +75,8 @@ class AdversarySettings:
             )
         if not self.eps > 0:
             raise ValueError(f"eps must be > 0, got {self.eps}.")
+        if not self.exploration_noise >= 0:
+            raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}.")
         if not 1 <= self.eval_scenes <= len(TEST_IDS):
             raise ValueError(
                 f"eval_scenes must be in [1, {len(TEST_IDS)}], got {self.eval_scenes}."
@@ -82,8 +84,13 @@ class AdversarySettings:
 
     @property
     def name(self) -> str:
-        """The adversary's folder name: ``<parametrisation>_<reward>_eps<eps>_seed<seed>``."""
-        return f"{self.parametrisation}_{self.reward}_eps{self.eps:g}_seed{self.seed}"
+        """The folder name: ``<parametrisation>_<reward>_eps<eps>[_noise<std>]_seed<seed>``.
+
+        ``_noise<std>`` only for an exploration noise other than the default's.
+        """
+        noise = self.exploration_noise
+        tag = "" if noise == AdversarySettings.exploration_noise else f"_noise{noise:g}"
+        return f"{self.parametrisation}_{self.reward}_eps{self.eps:g}{tag}_seed{self.seed}"
 
     def training_realiser(self) -> PGDConfig:
         """PA-AD's PGD while training."""

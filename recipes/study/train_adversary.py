@@ -2,6 +2,7 @@
 
     python recipes/study/train_adversary.py results/study/cat_seed0 results/study/joint_l2loss_seed0
     python recipes/study/train_adversary.py RUN --parametrisation perturbation --frames 200000
+    python recipes/study/train_adversary.py RUN --seed 1    # a second adversary seed
 
 For every run: an adversary (``frm_recipes.adversary``) trained on the training scenes in both
 traffic modes against the run's frozen policy, its learning curve (CAT's protocol on the test
@@ -42,6 +43,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-interval", type=int, default=defaults.eval_interval)
     parser.add_argument("--eval-scenes", type=int, default=defaults.eval_scenes)
     parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument(
+        "--exploration-noise",
+        type=float,
+        default=defaults.exploration_noise,
+        help="std of the Gaussian noise on its action (its folder name says a non-default one)",
+    )
     parser.add_argument("--remeasure", action="store_true", help="re-measure finished ones")
     parser.add_argument(
         "--threads", type=int, default=1, help="torch CPU threads (1: side by side)"
@@ -57,6 +64,7 @@ def main(argv: list[str] | None = None) -> None:
             eval_interval=args.eval_interval,
             eval_scenes=args.eval_scenes,
             seed=args.seed,
+            exploration_noise=args.exploration_noise,
         )
     except ValueError as error:
         parser.error(str(error))

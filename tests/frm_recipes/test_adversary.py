@@ -82,8 +82,15 @@ def test_a_tiny_adversary_trained_against_a_scripted_victim_raises_its_failure_r
         ({"eps": 0.0}, "eps must be > 0"),
         ({"frames": 10, "frames_per_batch": 80}, "frames >= frames_per_batch"),
         ({"eval_scenes": 0}, "eval_scenes must be in"),
+        ({"exploration_noise": -0.1}, "exploration_noise must be >= 0"),
     ],
 )
 def test_bad_adversary_settings_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         AdversarySettings(**kwargs)
+
+
+def test_an_adversarys_folder_names_a_non_default_exploration_noise():
+    assert AdversarySettings(seed=1).name == "direction_victim_eps0.05_seed1"  # as committed
+    wide = AdversarySettings(parametrisation="perturbation", exploration_noise=0.5)
+    assert wide.name == "perturbation_victim_eps0.05_noise0.5_seed0"
