@@ -9,9 +9,9 @@ Reads ``<study>/<variant>_seed<k>/record.json`` and ``robustness.json`` (written
 trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.png``), and the
 "Choosing an FRM setting" page (every variant's driving, failure under attack and update cost,
 the last from the update-cost benchmark's record). The MetaDrive section reads
-``metadrive.json`` (``recipes/study/measure_metadrive.py``) of the study's cat and joint_l2loss
-runs (the reference drivers are cat seeds 0-2) and of the drivers trained on MetaDrive
-(``<study>/../metadrive/driver_seed*``).
+``metadrive.json`` (``recipes/study/measure_metadrive.py``) of the study's cat, joint_l2loss,
+atla_l2loss and joint_atla runs (the reference drivers are cat seeds 0-2) and of the drivers
+trained on MetaDrive (``<study>/../metadrive/driver_seed*``).
 Deterministic: the same records give the same page byte for byte (fixed bootstrap seed, no
 timestamps).
 
@@ -37,6 +37,10 @@ from frm_recipes.report.choosing import load_costs, render_choosing
 from frm_recipes.report.loading import load_study
 from frm_recipes.report.page import render
 
+TRANSFER_PRESETS = ("joint_l2loss", "atla_l2loss", "joint_atla")
+"""The presets beside cat in the MetaDrive section (the default, and training against a learned
+adversary with and without FRM)."""
+
 
 def main(argv: list[str] | None = None) -> Path:
     """Parse the command line and write the page."""
@@ -55,7 +59,8 @@ def main(argv: list[str] | None = None) -> Path:
     runs = load_study(args.study)
     beyond = load_study(args.study, tuple(robust_presets()))
     results = args.study.parent
-    transfer = {"cat": runs.get("cat", []), "joint_l2loss": beyond.get("joint_l2loss", [])}
+    transfer = {"cat": runs.get("cat", [])}
+    transfer.update({n: beyond[n] for n in TRANSFER_PRESETS if n in beyond})
     trained = load_study(results / "metadrive", ("driver",)).get("driver", [])
     page = args.out
     page.parent.mkdir(parents=True, exist_ok=True)
