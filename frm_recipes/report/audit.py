@@ -50,6 +50,8 @@ def attack_cells(run: dict) -> dict[str, tuple[str, dict]]:
         settings = adversary["settings"]
         name = f"learned {settings['parametrisation']} seed {settings['seed']}"
         cells[name] = ("learned", adversary["final"])
+    if "training_adversary" in audit:  # the adversary an adversarially trained run ended with
+        cells["training adversary"] = ("learned", audit["training_adversary"])
     return cells
 
 

@@ -22,6 +22,9 @@ failure, route completion, ...) in ``<run>/audit.json``:
 - ``burst``: MAD, and the run's strongest push (by unsafe rate; needs ``directed``), attacking
   only decision steps 10 to 10 + k - 1 of each episode, k = 1, 2, 4, 8, 16 and every step
   after 10: do attacked steps add up, and does the car recover once the attack stops?
+- ``training_adversary``: a run trained against a learned adversary (``adversary_training``):
+  CAT's protocol under that adversary as it ended (``training_adversary.pt``, the evaluation
+  PGD realising its actions), beside the fresh ones trained against the final weights;
 - ``learned``: for each of the run's learned adversaries (``train_adversary.py``), on the
   same 1024 states: the mean signed and absolute change of each action component it causes
   (PA-AD's directions realised by the evaluation PGD, and their mean unit direction; SA-RL's
@@ -41,7 +44,15 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from frm_recipes.adversary import AdversarySettings, load_adversary
+from frm_recipes.adversarial_training import TRAINING_ADVERSARY
+from frm_recipes.adversary import (
+    AdversarySettings,
+    Victim,
+    adversary_action_spec,
+    evaluate_adversary,
+    load_adversary,
+    make_adversary_networks,
+)
 from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import (
@@ -54,6 +65,7 @@ from frm_recipes.measurement import (
 from frm_recipes.runs import (
     load_run,
     machine_label,
+    safe_load,
     saved_config,
     write_json,
 )
@@ -73,6 +85,7 @@ SECTIONS = (
     "per_state",
     "burst",
     "learned",
+    "training_adversary",
 )
 EPS = 0.05
 PGD_GRID = ((20, 2), (50, 2), (100, 2))
@@ -227,6 +240,25 @@ def learned_per_state(run_dir: Path, probe: PolicyProbe) -> dict:
     return out
 
 
+def training_adversary_cell(run_dir: Path, scenes: int) -> dict | None:
+    """CAT's protocol under the adversary the run trained against (None if it had none).
+
+    ``training_adversary.pt`` of adversarial training, with the evaluation PGD realising its
+    actions at its ball: how much of what breaks the final victim its own adversary found.
+    """
+    path = run_dir / TRAINING_ADVERSARY
+    adversary = saved_config(run_dir).get("adversary_training") or {}
+    if not path.is_file() or adversary.get("eps", 0) == 0:  # none, or one that perturbs nothing
+        return None
+    settings = AdversarySettings(
+        parametrisation=adversary["parametrisation"], eps=adversary["eps"], eval_scenes=scenes
+    )
+    actor, _ = make_adversary_networks(adversary_action_spec(settings))
+    actor.load_state_dict(safe_load(path))
+    victim = Victim.from_run(run_dir)
+    return evaluate_adversary(victim, settings, actor, settings.evaluation_realiser())
+
+
 def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) -> dict:
     """Fill ``<run>/audit.json`` with every missing section; returns its content."""
     out_path = run_dir / "audit.json"
@@ -288,6 +320,10 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
             result = learned_per_state(run_dir, probe)
             if not result:
                 continue  # no finished adversary yet: nothing to record
+        elif section == "training_adversary":
+            result = training_adversary_cell(run_dir, scenes)
+            if result is None:
+                continue  # not trained against a learned adversary
         else:
             if "directed" not in data:
                 raise ValueError(f"{run_dir}: the burst section needs the directed one first")

@@ -116,3 +116,29 @@ def test_the_learned_section_measures_what_an_sa_rl_perturbation_moves(tmp_path)
     for entry in (idle, corner):  # the references do not depend on the adversary's action
         assert entry["corner_deviation"] > entry["exploration_deviation"] > 0
         assert "unit_direction_mean" not in entry
+
+
+@pytest.mark.slow
+def test_an_adversarially_trained_run_is_audited_under_its_own_adversary(tmp_path):
+    from frm_recipes.report.audit import attack_cells
+
+    from conftest import TINY
+
+    trained = load("cat_frm").main(
+        [
+            *TINY,
+            "adversary_training.share=0.5",
+            "adversary_training.init_frames=0",
+            "adversary_training.batch_size=16",
+            f"output.dir={tmp_path}",
+        ]
+    )
+    script = load("study/audit_attacks")
+    script.main([str(trained), "--scenes", "2", "--sections", "training_adversary"])
+    cell = json.loads((trained / "audit.json").read_text())["training_adversary"]
+    assert 0 <= cell["normal/failure_rate"] <= 1 and 0 <= cell["adversarial/route_completion"] <= 1
+    family, summary = attack_cells({"audit": {"training_adversary": cell}})["training adversary"]
+    assert family == "learned" and summary == cell
+    plain = saved_run(tmp_path / "plain")
+    script.main([str(plain), "--scenes", "2", "--sections", "training_adversary"])
+    assert not (plain / "audit.json").exists()  # nothing to record for a plain run
