@@ -77,7 +77,13 @@ def strongest(run: dict, metric: str, family: str | None = None) -> tuple[str, f
         return None
 
     def strength(name: str) -> tuple[float, ...]:
-        return tuple(METRICS[m][1] * mode_mean(cells[name], METRICS[m][0]) for m in order)
+        cell = cells[name]  # a cell without a tie-breaking metric ranks it as 0
+        return tuple(
+            METRICS[m][1] * mode_mean(cell, METRICS[m][0])
+            if m == metric or f"normal/{METRICS[m][0]}" in cell
+            else 0.0
+            for m in order
+        )
 
     name = max(cells, key=strength)  # the first of equals: names in sorted order
     return name, mode_mean(cells[name], METRICS[metric][0])
