@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from frm_recipes.adversary import AdversarySettings
 from frm_recipes.report.claims import claim
 from frm_recipes.report.statistics import SEED, bootstrap, enough, interval, mean_std
 
@@ -344,6 +345,48 @@ def outcome_table(groups: dict[str, list[dict]], families: tuple[str, ...] = FAM
                     row.append(_cell([mode_mean(c, key) for c in cells]))
             lines.append(f"| {name} | {family} | {len(cells)} | " + " | ".join(row) + " |")
     return lines
+
+
+def sa_rl_table(groups: dict[str, list[dict]]) -> list[str]:
+    """Why an SA-RL (perturbation) adversary is weak: what its perturbation moves, per state.
+
+    Per run and SA-RL adversary (the audit's ``learned`` section, 1024 states the clean policy
+    visits): its failure rate (CAT's protocol, mean of both modes), the mean ``|a|`` of its
+    action (the share of the l_inf ball it uses), and the mean ``|mu(f + delta) - mu(f)|_2`` of
+    its perturbation beside uniform noise in the ball, random corners, its exploration noise
+    alone and MAD (PGD, 20 steps, 2 restarts). Empty without such an adversary.
+    """
+    lines = [
+        "| run | adversary | failure | ball used | `|da|` learned | uniform | random corner | "
+        "exploration noise | MAD |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, group in groups.items():
+        for run in group:
+            audit = run.get("audit") or {}
+            finals = {
+                AdversarySettings(**a["settings"]).name: a["final"]
+                for a in run.get("adversaries") or []
+            }
+            for adversary, entry in (audit.get("learned") or {}).items():
+                if "ball_use" not in entry:
+                    continue
+                final = next((f for key, f in finals.items() if adversary.startswith(key)), None)
+                failure = "-" if final is None else f"{mode_mean(final, 'failure_rate'):.3f}"
+                mad = (audit.get("per_state") or {}).get("pgd_20_2")
+                cells = [
+                    failure,
+                    f"{entry['ball_use']:.2f}",
+                    f"{entry['deviation']:.3f}",
+                    f"{entry['uniform_deviation']:.3f}",
+                    f"{entry['corner_deviation']:.3f}",
+                    f"{entry['exploration_deviation']:.3f}",
+                    "-" if mad is None else f"{mad:.3f}",
+                ]
+                lines.append(
+                    f"| {name} seed {run['seed']} | {adversary} | " + " | ".join(cells) + " |"
+                )
+    return lines if len(lines) > 2 else []
 
 
 def components_table(groups: dict[str, list[dict]]) -> list[str]:

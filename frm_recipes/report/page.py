@@ -172,6 +172,7 @@ def audit_values(
         "audit_outcome_table": _lines(audit.outcome_table(measured)),
         "audit_components_table": _lines(audit.components_table(measured)),
         "audit_burst_table": _lines(audit.burst_table(measured)),
+        "sa_rl_table": _lines(audit.sa_rl_table(measured)),
     }
     values.update(audit.mechanism_values(measured) or {})
     out = figures.strongest_figure(measured, figures_dir / "study_audit_strongest.png")

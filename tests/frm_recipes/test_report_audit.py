@@ -198,3 +198,28 @@ def test_ties_in_the_strongest_attack_go_by_the_other_metrics_then_the_name():
     assert audit.strongest(r, "failure") == ("push 90deg", 1.0)
     equal = run("cat", (0.1, 0.1, 0.99), (0.3, 0.9, 0.4), [(1.0, 1.0, 0.25)] * 2)
     assert audit.strongest(equal, "unsafe") == ("push 0deg", 1.0)
+
+
+def test_the_sa_rl_table_reads_the_perturbation_adversarys_per_state_entry():
+    r = with_adversaries("joint", [(0.7, 0.8, 0.5)])
+    r["seed"] = 0
+    sa_rl = {"parametrisation": "perturbation", "reward": "victim", "eps": 0.05, "seed": 0}
+    r["adversaries"].append({"settings": sa_rl, "history": [], "final": summary(0.1, 0.2, 0.9)})
+    r["adversaries"][0]["settings"].update(reward="victim", eps=0.05)
+    r["audit"]["per_state"]["pgd_20_2"] = 1.2
+    r["audit"]["learned"] = {
+        "direction_victim_eps0.05_seed0": {"deviation": 0.9},  # PA-AD: not in this table
+        "perturbation_victim_eps0.05_seed0": {
+            "ball_use": 0.8,
+            "deviation": 0.18,
+            "uniform_deviation": 0.21,
+            "corner_deviation": 0.36,
+            "exploration_deviation": 0.03,
+        },
+    }
+    (row,) = audit.sa_rl_table({"joint": [r]})[2:]
+    assert row == (
+        "| joint seed 0 | perturbation_victim_eps0.05_seed0 | 0.200 | 0.80 | 0.180 | 0.210 | "
+        "0.360 | 0.030 | 1.200 |"
+    )
+    assert audit.sa_rl_table({"joint": [with_adversaries("joint", [(0.7, 0.8, 0.5)])]}) == []
