@@ -27,9 +27,10 @@ failure, route completion, ...) in ``<run>/audit.json``:
   PGD realising its actions), beside the fresh ones trained against the final weights;
 - ``learned``: for each of the run's learned adversaries (``train_adversary.py``), on the
   same 1024 states: the mean signed and absolute change of each action component it causes
-  (PA-AD's directions realised by the evaluation PGD, and their mean unit direction; SA-RL's
-  perturbations, how much of the ball they use, and beside them uniform noise in the ball,
-  its exploration noise alone and random corners of the ball).
+  (PA-AD's directions realised by the evaluation PGD, their mean unit direction, the share of
+  states where each component is saturated at +-1 and the spread of the direction's angle;
+  SA-RL's perturbations, how much of the ball they use, and beside them uniform noise in the
+  ball, its exploration noise alone and random corners of the ball).
 
 A section already in the record is skipped; the record is written after each section, with the
 seconds each took and the machine.
@@ -212,7 +213,11 @@ def learned_per_state(run_dir: Path, probe: PolicyProbe) -> dict:
         entry = {}
         if settings.parametrisation == "direction":
             unit = action / action.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            angle = torch.rad2deg(torch.atan2(action[..., 1], action[..., 0]))
             entry["unit_direction_mean"] = unit.mean(0).tolist()
+            # TD3's tanh saturates: a component at +-1 stays there under clamped noise
+            entry["saturated"] = (action.abs() > 0.99).float().mean(0).tolist()
+            entry["angle_std_deg"] = angle.std().item()
             delta = attack_delta(
                 probe, states, settings.evaluation_realiser(), "directed", direction=action
             )
