@@ -101,7 +101,18 @@ def test_the_learned_section_measures_what_an_sa_rl_perturbation_moves(tmp_path)
         folder.mkdir(parents=True)
         torch.save(actor.state_dict(), folder / ADVERSARY)
         write_json(folder / "record.json", {"settings": vars(settings), "finished": True})
+    push = AdversarySettings(seed=2)  # a PA-AD adversary stuck at the (1, 1) corner
+    actor, _ = make_adversary_networks(adversary_action_spec(push))
+    torch.nn.init.zeros_(actor.module[0][-1].weight)
+    torch.nn.init.constant_(actor.module[0][-1].bias, 10.0)
+    folder = adversary_dir(run, push)
+    folder.mkdir(parents=True)
+    torch.save(actor.state_dict(), folder / ADVERSARY)
+    write_json(folder / "record.json", {"settings": vars(push), "finished": True})
     out = script.learned_per_state(run, probe)
+    stuck = out["direction_victim_eps0.05_seed2"]
+    assert stuck["saturated"] == [1.0, 1.0] and stuck["angle_std_deg"] == pytest.approx(0.0)
+    assert stuck["unit_direction_mean"] == pytest.approx([2**-0.5, 2**-0.5])
     idle, corner = (
         out["perturbation_victim_eps0.05_seed0"],
         out["perturbation_victim_eps0.05_seed1"],
