@@ -42,6 +42,19 @@ def update_cost(costs: dict, variant: str) -> tuple[str, str]:
     return f"{ratio:.2f}x", mode
 
 
+def adversary_share(record: dict) -> float | None:
+    """The share of an adversarially trained run's loop time spent in its adversary's updates.
+
+    ``time/adversary/update`` of its last evaluation over ``wall_s`` (realising the
+    adversary's pushes while collecting is inside ``time/collect``, not counted here). None
+    for a run trained without one.
+    """
+    if not (record["config"].get("adversary_training") or {}).get("share", 0):
+        return None
+    last = record["history"][-1]
+    return last.get("time/adversary/update", 0.0) / record["wall_s"]
+
+
 def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str], list[str], str]:
     """The results table, the settings table and the cost's mode.
 
@@ -73,6 +86,9 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
         cost, mode = update_cost(costs, config["loss"]["variant"])
         if config["loss"]["variant"] != "cat" and config["loss"].get("num_steps", 3) == 0:
             cost = "-"  # noise training: no PGD step, a cost the benchmark does not measure
+        shares = [share for r in group if (share := adversary_share(r["record"])) is not None]
+        if shares:
+            cost += f" + its adversary, {mean_std(shares)} of the run's time"
         lines.append(
             f"| {name} | {len(group)} | {crash[0]} / {crash[1]} | {completion} | {clean} "
             f"| {attacked} | {audited} | {mean_std(faulty)} | {cost} |"

@@ -94,3 +94,17 @@ def test_the_committed_page_is_the_one_the_committed_records_give():
     assert page == (ROOT / "docs" / "choosing.md").read_text()
     measured = [name for name, group in groups.items() if any(r["attacks"] for r in group)]
     assert len(measured) >= 12 and all(f"\n| {name} | " in page for name in measured)
+
+
+def test_an_adversarially_trained_runs_cost_counts_its_adversarys_updates():
+    from frm_recipes.report.choosing import adversary_share
+
+    record = {
+        "config": {"adversary_training": {"share": 0.5}},
+        "history": [{"time/adversary/update": 10.0}, {"time/adversary/update": 300.0}],
+        "wall_s": 1500.0,
+    }
+    assert adversary_share(record) == pytest.approx(0.2)
+    record["config"]["adversary_training"]["share"] = 0.0
+    assert adversary_share(record) is None
+    assert adversary_share({"config": {}, "history": [], "wall_s": 1.0}) is None
