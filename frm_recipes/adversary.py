@@ -9,6 +9,7 @@ measurement uses the evaluation PGD (`PGDConfig.evaluation`) to realise PA-AD's 
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -33,6 +34,8 @@ from torchrl_frm.envs.specs import ACTION_DIM
 from torchrl_frm.pgd import PGDConfig
 
 ADVERSARY = "adversary.pt"
+KEEP = ("last", "best")
+"""Which weights a trained adversary keeps (`AdversarySettings.keep`)."""
 
 
 @dataclass(frozen=True)
@@ -41,7 +44,9 @@ class AdversarySettings:
 
     ``train_pgd_steps``: PA-AD's realising PGD while training (zero start, no restarts: the
     directed objective has a gradient at ``delta = 0``); the final measurement uses
-    ``PGDConfig.evaluation(eps, eval_pgd_steps, eval_restarts)``.
+    ``PGDConfig.evaluation(eps, eval_pgd_steps, eval_restarts)``. ``keep``: the weights it ends
+    with, ``"last"`` or ``"best"`` (those of the learning curve's point with the highest failure
+    rate, mean of both modes: an attacker may keep its strongest state).
     """
 
     parametrisation: str = "direction"
@@ -66,6 +71,7 @@ class AdversarySettings:
     eval_pgd_steps: int = 20
     eval_restarts: int = 2
     seed: int = 0
+    keep: str = "last"
 
     def __post_init__(self) -> None:
         if self.frames < self.frames_per_batch or self.frames_per_batch < self.num_envs:
@@ -77,6 +83,8 @@ class AdversarySettings:
             raise ValueError(f"eps must be > 0, got {self.eps}.")
         if not self.exploration_noise >= 0:
             raise ValueError(f"exploration_noise must be >= 0, got {self.exploration_noise}.")
+        if self.keep not in KEEP:
+            raise ValueError(f"keep must be one of {KEEP}, got {self.keep!r}.")
         if not 1 <= self.eval_scenes <= len(TEST_IDS):
             raise ValueError(
                 f"eval_scenes must be in [1, {len(TEST_IDS)}], got {self.eval_scenes}."
@@ -84,12 +92,14 @@ class AdversarySettings:
 
     @property
     def name(self) -> str:
-        """The folder name: ``<parametrisation>_<reward>_eps<eps>[_noise<std>]_seed<seed>``.
+        """The folder name: ``<parametrisation>_<reward>_eps<eps>[_noise<std>][_best]_seed<seed>``.
 
-        ``_noise<std>`` only for an exploration noise other than the default's.
+        ``_noise<std>`` only for an exploration noise other than the default's, ``_best`` for
+        ``keep="best"``.
         """
         noise = self.exploration_noise
         tag = "" if noise == AdversarySettings.exploration_noise else f"_noise{noise:g}"
+        tag += "" if self.keep == "last" else f"_{self.keep}"
         return f"{self.parametrisation}_{self.reward}_eps{self.eps:g}{tag}_seed{self.seed}"
 
     def training_realiser(self) -> PGDConfig:
@@ -342,6 +352,7 @@ def train_adversary(
         storage=LazyTensorStorage(settings.frames), batch_size=settings.batch_size
     )
     history, frames, updates, ended, failed = [], 0, 0, 0, 0
+    best = None  # (failure rate, frames, actor weights) of the strongest point of the curve
     next_eval = settings.eval_interval
     start = time.perf_counter()
     bar = tqdm(
@@ -372,11 +383,16 @@ def train_adversary(
             )
             ended = failed = 0
             next_eval += settings.eval_interval
+            strength = (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
+            if best is None or strength > best[0]:
+                best = (strength, frames, copy.deepcopy(actor.state_dict()))
             bar.set_postfix(failure=f"{summary['adversarial/failure_rate']:.2f}")
         bar.update(batch.numel())
     collector.shutdown()
     bar.close()
     train_s = time.perf_counter() - start
+    if settings.keep == "best":
+        actor.load_state_dict(best[2])
     torch.save(actor.state_dict(), out / ADVERSARY)
     final_start = time.perf_counter()
     torch.manual_seed(settings.seed)
@@ -387,6 +403,7 @@ def train_adversary(
         "history": history,
         "final": final,
         "final_realiser": asdict(settings.evaluation_realiser()),
+        "kept_frames": frames if settings.keep == "last" else best[1],
         "train_s": train_s,
         "final_eval_s": time.perf_counter() - final_start,
         "machine": machine_label(),

@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from frm_recipes.adversary import (
+    KEEP,
     AdversarySettings,
     adversary_dir,
     remeasure_final,
@@ -44,6 +45,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-scenes", type=int, default=defaults.eval_scenes)
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument(
+        "--keep",
+        default=defaults.keep,
+        choices=KEEP,
+        help="the weights it keeps: the last, or the best point of its learning curve",
+    )
+    parser.add_argument(
         "--exploration-noise",
         type=float,
         default=defaults.exploration_noise,
@@ -65,6 +72,7 @@ def main(argv: list[str] | None = None) -> None:
             eval_scenes=args.eval_scenes,
             seed=args.seed,
             exploration_noise=args.exploration_noise,
+            keep=args.keep,
         )
     except ValueError as error:
         parser.error(str(error))

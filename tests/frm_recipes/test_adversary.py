@@ -83,6 +83,7 @@ def test_a_tiny_adversary_trained_against_a_scripted_victim_raises_its_failure_r
         ({"frames": 10, "frames_per_batch": 80}, "frames >= frames_per_batch"),
         ({"eval_scenes": 0}, "eval_scenes must be in"),
         ({"exploration_noise": -0.1}, "exploration_noise must be >= 0"),
+        ({"keep": "first"}, "keep must be one of"),
     ],
 )
 def test_bad_adversary_settings_raise(kwargs, match):
@@ -94,3 +95,28 @@ def test_an_adversarys_folder_names_a_non_default_exploration_noise():
     assert AdversarySettings(seed=1).name == "direction_victim_eps0.05_seed1"  # as committed
     wide = AdversarySettings(parametrisation="perturbation", exploration_noise=0.5)
     assert wide.name == "perturbation_victim_eps0.05_noise0.5_seed0"
+
+
+@pytest.mark.slow
+def test_keep_best_saves_the_weights_of_the_strongest_point_of_the_learning_curve(
+    tmp_path, monkeypatch
+):
+    from dataclasses import replace
+
+    from frm_recipes import adversary as module
+
+    snapshots, scripted = [], iter([0.9, 0.2, 0.5])  # the curve's two points, then the final
+
+    def fake_evaluation(victim, settings, actor, realiser):
+        snapshots.append({k: v.clone() for k, v in actor.state_dict().items()})
+        rate = next(scripted)
+        return {"normal/failure_rate": rate, "adversarial/failure_rate": rate}
+
+    monkeypatch.setattr(module, "evaluate_adversary", fake_evaluation)
+    best = replace(TINY, keep="best")
+    record = module.train_adversary(scripted_victim(), best, tmp_path, progress=False)
+    saved = torch.load(tmp_path / "adversary.pt")
+    assert record["kept_frames"] == 1200 and best.name.endswith("_best_seed0")
+    assert all(torch.equal(saved[k], snapshots[0][k]) for k in saved)
+    assert not all(torch.equal(saved[k], snapshots[1][k]) for k in saved)  # it trained on
+    assert all(torch.equal(saved[k], snapshots[2][k]) for k in saved)  # measured as kept
