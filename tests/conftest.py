@@ -105,6 +105,17 @@ TINY = [
 ]
 
 
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name):
+    """A benchmark script (``benchmarks/<name>.py``) as a module."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def load(name):
     """A recipe script as a module; ``name``: its path under ``recipes/`` without ``.py``."""
     # Named by its path, as mutmut (benchmarks/mutation.py) names the functions it mutates.

@@ -1,27 +1,17 @@
 """benchmarks/device_check.py runs on the CPU too, so the GPU check cannot rot."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def load():
-    path = ROOT / "benchmarks" / "device_check.py"
-    spec = importlib.util.spec_from_file_location("device_check", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import load_benchmark
 
 
 @pytest.mark.slow
 def test_the_quick_check_passes_on_the_cpu(tmp_path):
     out = tmp_path / "check.json"
-    report = load().main(["--device", "cpu", "--quick", "--out", str(out)])
+    report = load_benchmark("device_check").main(["--device", "cpu", "--quick", "--out", str(out)])
     assert report["ok"], {k: v for k, v in report.items() if isinstance(v, dict) and not v["ok"]}
     assert json.loads(out.read_text()) == report
     assert report["cat_protocol"]["largest_gap"] == 0  # the same device twice: bit for bit
@@ -34,5 +24,5 @@ def test_a_missing_gpu_is_refused_in_one_line(capsys):
     if torch.cuda.is_available():
         pytest.skip("a GPU is present")
     with pytest.raises(SystemExit):
-        load().main(["--device", "cuda"])
+        load_benchmark("device_check").main(["--device", "cuda"])
     assert "no GPU is available" in capsys.readouterr().err

@@ -1,24 +1,12 @@
 """benchmarks/device_syncs.py: the counter sees each kind of host sync, and none where none is."""
 
-import importlib.util
-from pathlib import Path
-
 import torch
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def load():
-    spec = importlib.util.spec_from_file_location(
-        "device_syncs", ROOT / "benchmarks" / "device_syncs.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import load_benchmark
 
 
 def test_counter_sees_every_kind_of_host_sync():
-    syncs = load()
+    syncs = load_benchmark("device_syncs")
     x = torch.tensor([1.0, -2.0, 3.0])
 
     def work():
@@ -45,14 +33,14 @@ def test_counter_sees_every_kind_of_host_sync():
 
 
 def test_the_recipe_update_reads_nothing_back():
-    out = load().recipe_counts(torch.device("cpu"))
+    out = load_benchmark("device_syncs").recipe_counts(torch.device("cpu"))
     assert out["update"]["syncs"] == 0 and out["update"]["launches"] > 0
     assert out["collected_batch"]["syncs"] > 0  # TorchRL's collector checks for done envs
 
 
 def test_the_dense_env_step_reads_back_only_the_reset_rows():
     """The GPU path's syncs: none per step, one per partial reset (which rows), at any N."""
-    syncs = load()
+    syncs = load_benchmark("device_syncs")
     for num_envs in (4, 64):
         out = syncs.env_counts(num_envs, steps=6, device=torch.device("cpu"))
         sites = out["step"]["by_site"]
@@ -74,5 +62,7 @@ def test_the_compacted_env_step_is_counted_too():
     policy = IDMLaneKeeper().as_policy()
     with torch.no_grad():
         env.rollout(2, policy, break_when_any_done=False)
-        out = load().count(lambda: env.rollout(4, policy, break_when_any_done=False), sites=True)
+        out = load_benchmark("device_syncs").count(
+            lambda: env.rollout(4, policy, break_when_any_done=False), sites=True
+        )
     assert out["own_syncs"] / 4 > 20

@@ -1,21 +1,12 @@
 """benchmarks/driving_envs.py: without the metadrive extra its rows are skipped with one line."""
 
 import importlib.util
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def load():
-    path = ROOT / "benchmarks" / "driving_envs.py"
-    spec = importlib.util.spec_from_file_location("driving_envs", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from conftest import load_benchmark
 
 
 def test_the_metadrive_rows_are_skipped_with_a_note_when_the_extra_is_missing(monkeypatch, capsys):
-    bench = load()
+    bench = load_benchmark("driving_envs")
     found = importlib.util.find_spec
     monkeypatch.setattr(
         bench.importlib.util,

@@ -1,23 +1,13 @@
 """The Pendulum benchmark's config parsing and summary (the numbers the docs quote)."""
 
-import importlib.util
 import statistics
-from pathlib import Path
 
 import pytest
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+from conftest import load_benchmark
 
-
-def load(name):
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-pendulum_td3 = load("pendulum_td3")
-pendulum_plot = load("pendulum_plot")
+pendulum_td3 = load_benchmark("pendulum_td3")
+pendulum_plot = load_benchmark("pendulum_plot")
 
 
 def test_config_names():
