@@ -41,11 +41,6 @@ SEED_OFFSET = 10_007
 """The adversary's stream is seeded with the run's seed plus this (not the victim's seed)."""
 
 
-def adversary_training_on(cfg: dict) -> bool:
-    """Whether ``cfg`` trains against a learned adversary (``adversary_training.share > 0``)."""
-    return cfg.get("adversary_training", {}).get("share", 0) > 0
-
-
 def attacked_rows(share: float, num_envs: int) -> torch.Tensor:
     """Boolean ``[num_envs]``: the first ``round(share * num_envs)`` envs are attacked."""
     rows = torch.zeros(num_envs, dtype=torch.bool)
@@ -93,10 +88,6 @@ class AdversaryLearner:
         adv = cfg["adversary_training"]
         self.device = torch.device(device)
         self.settings = settings = adversary_settings(cfg)
-        self.init_frames, self.updates_per_batch = (
-            settings.init_random_frames,
-            settings.updates_per_batch,
-        )
         seed = int(cfg["seed"]) + SEED_OFFSET
         with torch.random.fork_rng(devices=self._cuda_devices()):
             torch.manual_seed(seed)
@@ -193,11 +184,11 @@ class AdversaryLearner:
         Returns the last update's losses (``loss_qvalue``, ``loss_actor`` when the actor moved),
         empty before the warm-up ends.
         """
-        if len(self.buffer) < max(self.init_frames, self.settings.batch_size):
+        if len(self.buffer) < max(self.settings.init_random_frames, self.settings.batch_size):
             return {}
         metrics = {}
         with self._own_stream():
-            for _ in range(self.updates_per_batch):
+            for _ in range(self.settings.updates_per_batch):
                 self.updates += 1
                 metrics.update(self.step(self.buffer.sample(), self.updates))
         return metrics

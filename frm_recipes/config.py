@@ -358,6 +358,14 @@ def validate_config(cfg: dict) -> None:
         )
 
 
+def adversary_training_on(config: dict) -> bool:
+    """Whether a (saved) config trains against a learned adversary (``adversary_training.share``).
+
+    Configs saved before the section existed, or with it null, train without one.
+    """
+    return (config.get("adversary_training") or {}).get("share", 0) > 0
+
+
 SCHEDULES = ("simultaneous", "alternating")
 """``adversary_training.schedule``: both learn from every batch, or ATLA's alternating phases."""
 

@@ -25,7 +25,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor
 from torchrl.envs import EnvBase
 
-from frm_recipes.config import LATER_ENV_KEYS, LATER_LOSS_KEYS
+from frm_recipes.config import LATER_ENV_KEYS, LATER_LOSS_KEYS, adversary_training_on
 from frm_recipes.factories import make_loss, make_networks, make_scene_env
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 
@@ -119,7 +119,7 @@ def run_name(cfg: dict) -> str:
         for key, default in later.items():
             if relevant[section].get(key, default) == default:
                 relevant[section].pop(key, None)
-    if relevant.get("adversary_training", {}).get("share", 0) == 0:  # off, or saved before it
+    if not adversary_training_on(relevant):  # off, or saved before it: its keys do nothing
         relevant.pop("adversary_training", None)
     digest = hashlib.sha1(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:8]
     loss = cfg["loss"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from frm_recipes.config import adversary_training_on
 from torchrl_frm.envs import adversarial_probability
 
 
@@ -68,9 +69,9 @@ def training_phase(cfg: dict, frames: int) -> str:
     ``adversary_phase_frames`` in which only the adversary does, repeated from frame 0). A batch
     belongs to the phase its first frame falls in. Without adversary training: ``"victim"``.
     """
-    adv = cfg.get("adversary_training")
-    if not adv or adv["share"] == 0:
+    if not adversary_training_on(cfg):
         return "victim"
+    adv = cfg["adversary_training"]
     if adv["schedule"] == "simultaneous":
         return "both"
     victim, adversary = adv["victim_phase_frames"], adv["adversary_phase_frames"]

@@ -32,10 +32,16 @@ from frm_recipes.adversarial_training import (
     ADDED_KEYS,
     TRAINING_ADVERSARY,
     AdversaryLearner,
-    adversary_training_on,
     attacked_env,
 )
-from frm_recipes.config import CONFIG_DIR, checked_config, grid_points, load_config, resolve_device
+from frm_recipes.config import (
+    CONFIG_DIR,
+    adversary_training_on,
+    checked_config,
+    grid_points,
+    load_config,
+    resolve_device,
+)
 from frm_recipes.factories import (
     eval_scenarios,
     make_collector,

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from frm_recipes.adversary import AdversarySettings
+from frm_recipes.config import adversary_training_on
 from frm_recipes.report.claims import claim
 from frm_recipes.report.statistics import SEED, bootstrap, enough, interval, mean_std
 
@@ -176,8 +177,7 @@ def _covering(values: list[float], runs: int) -> str:
 
 def trained_against_adversary(group: list[dict]) -> bool:
     """Whether the group's runs trained against a learned adversary (adversary_training)."""
-    adversary = group[0]["record"]["config"].get("adversary_training") or {}
-    return adversary.get("share", 0) > 0
+    return adversary_training_on(group[0]["record"]["config"])
 
 
 def strongest_table(groups: dict[str, list[dict]]) -> list[str]:

@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 from string import Template
 
+from frm_recipes.config import adversary_training_on
 from frm_recipes.report.audit import strongest
 from frm_recipes.report.claims import ATTACK_EPS
 from frm_recipes.report.faults import fault_score
@@ -49,7 +50,7 @@ def adversary_share(record: dict) -> float | None:
     adversary's pushes while collecting is inside ``time/collect``, not counted here). None
     for a run trained without one.
     """
-    if not (record["config"].get("adversary_training") or {}).get("share", 0):
+    if not adversary_training_on(record["config"]):
         return None
     last = record["history"][-1]
     return last.get("time/adversary/update", 0.0) / record["wall_s"]

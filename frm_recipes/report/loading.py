@@ -12,6 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from frm_recipes.config import VARIANTS as RECIPE_VARIANTS
+from frm_recipes.config import adversary_training_on
 from frm_recipes.runs import RECORD, load_record, parse_cell_name
 from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.observation import NAVIGATION_ENTRIES, OBSERVATION_LAYOUT
@@ -170,8 +171,8 @@ def describe(config: dict) -> str:
     if faults.active:
         split = "one fault per env" if config["env"].get("fault_split") else "all at once"
         parts.append(f"trained with sensor faults ({split})")
-    adversary = config.get("adversary_training") or {}
-    if adversary.get("share", 0) > 0:
+    if adversary_training_on(config):
+        adversary = config["adversary_training"]
         parts.append(
             f"trained against a learned {adversary['parametrisation']} adversary "
             f"({adversary['schedule']}, {adversary['share']:g} of the envs, l_inf "
@@ -191,8 +192,11 @@ def plain_cat(config: dict) -> bool:
     The TD loss may be any: "cat with the same TD loss" is the plain cat of that loss.
     """
     faults = SensorFaults.from_dict(config.get("env", {}).get("faults"))
-    adversary = (config.get("adversary_training") or {}).get("share", 0)
-    return config["loss"]["variant"] == "cat" and not faults.active and adversary == 0
+    return (
+        config["loss"]["variant"] == "cat"
+        and not faults.active
+        and not adversary_training_on(config)
+    )
 
 
 def cat_baselines(groups: dict[str, list[dict]]) -> dict[str, str]:

@@ -55,6 +55,7 @@ from frm_recipes.adversary import (
     make_adversary_networks,
 )
 from frm_recipes.cli import ArgumentParser, check_run_folders
+from frm_recipes.config import adversary_training_on
 from frm_recipes.factories import make_scene_env
 from frm_recipes.measurement import (
     attack_rollout,
@@ -252,8 +253,11 @@ def training_adversary_cell(run_dir: Path, scenes: int) -> dict | None:
     actions at its ball: how much of what breaks the final victim its own adversary found.
     """
     path = run_dir / TRAINING_ADVERSARY
-    adversary = saved_config(run_dir).get("adversary_training") or {}
-    if not path.is_file() or adversary.get("eps", 0) == 0:  # none, or one that perturbs nothing
+    config = saved_config(run_dir)
+    if not path.is_file() or not adversary_training_on(config):
+        return None
+    adversary = config["adversary_training"]
+    if adversary["eps"] == 0:  # an adversary that perturbed nothing
         return None
     settings = AdversarySettings(
         parametrisation=adversary["parametrisation"], eps=adversary["eps"], eval_scenes=scenes
