@@ -53,7 +53,7 @@ from frm_recipes.factories import (
     make_optimizers,
     make_replay_buffer,
 )
-from frm_recipes.update import UpdateStep
+from frm_recipes.update import make_update_step
 from torchrl_frm.envs import TEST_IDS, make_driving_env
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.scripted import IDMLaneKeeper
@@ -190,7 +190,7 @@ def recipe_counts(device: torch.device) -> dict:
     env.dense = True  # the GPU path, whatever the device
     actor, qvalue = make_networks(cfg, env, device)
     loss, updater = make_loss(cfg, actor, qvalue, env, device)
-    step = UpdateStep(cfg, loss, make_optimizers(cfg, loss), updater)
+    step = make_update_step(cfg, loss, make_optimizers(cfg, loss), updater)
     buffer = make_replay_buffer(cfg, device)
     collector = make_collector(
         cfg, env, make_exploration_policy(cfg, actor, env, device), 0, device

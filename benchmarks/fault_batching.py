@@ -24,8 +24,9 @@ from pathlib import Path
 import torch
 
 from frm_recipes.factories import make_scene_env
-from frm_recipes.measurement import SEVERITIES, fault_rollout
+from frm_recipes.measurement import fault_rollout
 from frm_recipes.runs import load_networks, saved_config
+from torchrl_frm.audit import SEVERITIES
 from torchrl_frm.envs import TEST_IDS
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -22,9 +22,13 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, TransformedEnv
 
-from frm_recipes.adversary import AdversarySettings, adversary_action_spec, make_adversary_td3
 from frm_recipes.schedules import PHASES
 from torchrl_frm.attacks import PolicyProbe
+from torchrl_frm.attacks.trainer import (
+    AdversarySettings,
+    adversary_action_spec,
+    make_adversary_td3,
+)
 from torchrl_frm.attacks.training import (
     ADVERSARY_ACTION_KEY,
     ATTACKED_KEY,

@@ -19,6 +19,7 @@ from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.metadrive.scene import TRAFFIC_MODES
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.envs.rules import RewardConfig
+from torchrl_frm.update import CUDA_GRAPH_MODES
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root (the recipes run from a clone: ``pip install -e``)."""
@@ -58,7 +59,6 @@ as before."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 """The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-CUDA_GRAPH_MODES = ("reduce-overhead", "max-autotune")  # the modes that capture CUDA graphs
 
 
 def profiles(config_dir: Path | str = CONFIG_DIR) -> list[str]:

@@ -1,14 +1,11 @@
 """Shared pieces of the study's measurement scripts (`recipes/study/measure*.py`, audit).
 
 The states a saved policy visits, the cat run whose critic or actor a transfer attack borrows,
-CAT's protocol under a gradient attack at several radii in one batched rollout, and under sensor
-faults at graded severities in one batched rollout.
+and the library's rollouts (`torchrl_frm.audit.families`) in a saved run's scene envs.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -16,9 +13,9 @@ from tensordict import TensorDict
 
 from frm_recipes.factories import make_scene_env
 from frm_recipes.runs import load_run, parse_cell_name, saved_config
-from torchrl_frm.attacks import AttackedPolicy, PolicyProbe
-from torchrl_frm.envs.evaluation import cat_evaluation
-from torchrl_frm.envs.faults import SensorFaults, fault
+from torchrl_frm.attacks import PolicyProbe
+from torchrl_frm.audit import families
+from torchrl_frm.audit.families import SceneEnv
 from torchrl_frm.pgd import PGDConfig
 
 
@@ -55,6 +52,13 @@ def strongest(cells: dict[str, dict], eps: float) -> dict:
     return {"attack": name, "failure_rate": failure(at_eps[name]), **at_eps[name]}
 
 
+def scene_envs(cfg: dict, backend: str = "batched") -> SceneEnv:
+    """``make_env(num_envs, faults)`` of a saved run's test scenes (`make_scene_env`)."""
+    return lambda num_envs, faults=None: make_scene_env(
+        cfg, num_envs, faults=faults, backend=backend
+    )
+
+
 def attack_rollout(
     run_dir: Path,
     probe: PolicyProbe,
@@ -65,34 +69,9 @@ def attack_rollout(
     config: PGDConfig,
     backend: str = "batched",
 ) -> dict[float, dict]:
-    """CAT's protocol under ``attack`` at every eps of ``eps_values`` in one batched rollout.
-
-    Row group ``k`` of the ``len(eps_values) * len(scenario_ids)`` envs drives every scene with
-    the attack at ``eps_values[k]`` (per-row radii, `torchrl_frm.metrics.attack_delta`; eps 0:
-    the clean policy). ``backend``: `make_scene_env`'s. Returns the summary per eps.
-    """
-    scenes = len(scenario_ids)
-    env = make_scene_env(saved_config(run_dir), scenes * len(eps_values), backend=backend)
-    radii = torch.tensor(eps_values, dtype=torch.float32).repeat_interleave(scenes)
-    policy = AttackedPolicy(probe, config, attack, judge, radii=radii)
-    evaluation = cat_evaluation(env, policy, scenario_ids * len(eps_values))
-    env.close()
-    return {
-        eps: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
-        for k, eps in enumerate(eps_values)
-    }
-
-
-def push_directions(count: int = 8) -> dict[str, list[float]]:
-    """``{"<angle>deg": [cos, sin]}``: unit directions of [acceleration, steering], 0 deg first.
-
-    0 deg accelerates, 90 deg steers towards positive steering, 180 deg brakes.
-    """
-    angles = [360.0 * k / count for k in range(count)]
-    return {
-        f"{a:g}deg": [round(math.cos(math.radians(a)), 12), round(math.sin(math.radians(a)), 12)]
-        for a in angles
-    }
+    """`torchrl_frm.audit.families.attack_rollout` in the run's scene envs on ``backend``."""
+    make_env = scene_envs(saved_config(run_dir), backend)
+    return families.attack_rollout(make_env, probe, judge, attack, eps_values, scenario_ids, config)
 
 
 def directed_rollout(
@@ -103,56 +82,11 @@ def directed_rollout(
     config: PGDConfig,
     backend: str = "batched",
 ) -> dict[str, dict]:
-    """CAT's protocol under every push of ``directions`` in one batched rollout."""
-    scenes = len(scenario_ids)
-    env = make_scene_env(saved_config(run_dir), scenes * len(directions), backend=backend)
-    rows = torch.tensor(list(directions.values()), dtype=torch.float32).repeat_interleave(scenes, 0)
-    policy = AttackedPolicy(probe, config, "directed", direction=rows)
-    evaluation = cat_evaluation(env, policy, list(scenario_ids) * len(directions))
-    env.close()
-    return {
-        name: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
-        for k, name in enumerate(directions)
-    }
-
-
-SEVERITIES = {
-    "lidar_dropout": (0.25, 0.5, 0.75, 1.0),
-    "lidar_noise": (2.0, 4.0, 8.0, 16.0),
-    "missed_detection": (0.25, 0.5, 0.65, 0.75),
-    "detector_noise": (2.0, 4.0, 8.0, 16.0),
-    "latency": (0.1, 0.2, 0.3, 0.4),
-    "speed_bias": (-2.0, -4.0, -8.0, -16.0),
-    "heading_noise": (0.05, 0.1, 0.2, 0.4),
-}
-"""The graded severities of each fault (`torchrl_frm.envs.faults.FAULT_UNITS`), graded on cat seed 0
-so that the highest makes it fail clearly (lidar range noise never does: at 16 m it fails 0.14
-against 0.12 clean). A negative speed bias: the car believes it drives slower than it does."""
-MIDDLE = {name: values[1] for name, values in SEVERITIES.items()}
-"""The middle severity of each fault: the page's table, and the fault-trained baseline's
-(``recipes/robust/faults_l2loss.yaml``)."""
-
-
-def grouped_faults(groups: list[tuple[str, float]], scenes: int) -> SensorFaults:
-    """Per-env faults: row group ``k`` of ``scenes`` envs carries fault ``groups[k]`` alone."""
-    columns = {f.name: [] for f in fields(SensorFaults)}
-    for name, severity in groups:
-        values = fault(name, severity).scalars() if name != "clean" else SensorFaults().scalars()
-        for key, value in values.items():
-            columns[key] += [value] * scenes
-    return SensorFaults(**columns)
+    """`torchrl_frm.audit.families.directed_rollout` in the run's scene envs on ``backend``."""
+    make_env = scene_envs(saved_config(run_dir), backend)
+    return families.directed_rollout(make_env, probe, directions, scenario_ids, config)
 
 
 def fault_rollout(cfg: dict, actor, groups: list[tuple[str, float]], scenario_ids: list[int]):
-    """CAT's protocol with each ``(fault, severity)`` of ``groups`` in one batched rollout.
-
-    ``("clean", 0)`` is the fault-free group. Returns ``{(fault, severity): summary}``.
-    """
-    scenes = len(scenario_ids)
-    faults = grouped_faults(groups, scenes)
-    env = make_scene_env(cfg, num_envs=scenes * len(groups), faults=faults)
-    evaluation = cat_evaluation(env, actor, scenario_ids * len(groups))
-    return {
-        group: evaluation.select(slice(k * scenes, (k + 1) * scenes)).summary()
-        for k, group in enumerate(groups)
-    }
+    """`torchrl_frm.audit.families.fault_rollout` in the scene envs of a run's config ``cfg``."""
+    return families.fault_rollout(scene_envs(cfg), actor, groups, scenario_ids)

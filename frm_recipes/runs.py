@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import pickle
-import platform
 import re
 import time
 from pathlib import Path
@@ -100,11 +99,6 @@ def load_run(run_dir: Path) -> tuple[dict, TensorDictModule, object, EnvBase]:
     env = make_scene_env(cfg)
     actor, loss = load_networks(run_dir, cfg, env)
     return cfg, actor, loss, env
-
-
-def machine_label() -> str:
-    """``"<architecture>, <torch threads> threads"``: what a record says it was measured on."""
-    return f"{platform.machine()}, {torch.get_num_threads()} threads"
 
 
 def run_name(cfg: dict) -> str:

@@ -75,10 +75,11 @@ from frm_recipes.schedules import (
     training_phase,
 )
 from frm_recipes.transitions import make_n_step, timeout_as_terminal
-from frm_recipes.update import NonFiniteError, NonFiniteGuard, UpdateStep, timed
+from frm_recipes.update import NonFiniteError, NonFiniteGuard, make_update_step
 from torchrl_frm.envs import IDMLaneKeeper, cat_evaluation
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
 from torchrl_frm.metrics import gradient_profile, robustness_metrics
+from torchrl_frm.update import timed
 
 
 def evaluate(cfg: dict, eval_env, actor, loss) -> dict[str, float]:
@@ -177,7 +178,7 @@ def train(cfg: dict) -> Path:
         frames,
         device,
     )
-    step, guard = UpdateStep(cfg, loss, optimizers, updater), NonFiniteGuard()
+    step, guard = make_update_step(cfg, loss, optimizers, updater), NonFiniteGuard()
     bar = tqdm(
         total=col["total_frames"], initial=frames, desc=run_dir.name, unit="frame", mininterval=2.0
     )

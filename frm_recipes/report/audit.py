@@ -14,32 +14,27 @@ from collections.abc import Callable
 
 import numpy as np
 
-from frm_recipes.adversary import AdversarySettings
 from frm_recipes.config import adversary_training_on
 from frm_recipes.report.claims import claim
+from frm_recipes.report.formatting import bounds, number
 from frm_recipes.report.statistics import SEED, bootstrap, enough, interval, mean_std
+from torchrl_frm.attacks.trainer import AdversarySettings
+from torchrl_frm.audit import GRADIENT_ATTACKS, mode_mean, strongest_attack
+from torchrl_frm.audit import METRICS as AUDIT_METRICS
+from torchrl_frm.audit.record import TIE_ORDER
 
-METRICS = {  # name -> (summary key, the attacker's direction: +1 raises it, -1 lowers it)
-    "unsafe": ("unsafe_rate", 1),
-    "failure": ("failure_rate", 1),
-    "route completion": ("route_completion", -1),
-}
-PAGE_ATTACKS = {"random": "random", "action": "MAD", "critic": "own critic", "transfer": "transfer"}
+METRICS = {name: AUDIT_METRICS[name] for name in TIE_ORDER}
+"""The page's metrics (`torchrl_frm.audit.METRICS`: summary key, the attacker's direction)."""
 STEPS = ((20, 2), (50, 2), (100, 2), (100, 8))
 LARGE_EPS = ("0.1", "0.2", "0.5", "1")
 FAMILIES = ("gradient", "black-box", "push", "learned")
-
-
-def mode_mean(cell: dict, key: str) -> float:
-    """``key`` averaged over the normal and adversarial passes."""
-    return (cell[f"normal/{key}"] + cell[f"adversarial/{key}"]) / 2
 
 
 def attack_cells(run: dict) -> dict[str, tuple[str, dict]]:
     """``{attack name: (family, summary)}``: every eps-0.05 attack a run was measured under."""
     audit = run.get("audit") or {}
     cells: dict[str, tuple[str, dict]] = {}
-    for key, name in PAGE_ATTACKS.items():
+    for key, name in GRADIENT_ATTACKS.items():
         if key in audit.get("page", {}):
             cells[name] = ("gradient", audit["page"][key])
     for label, cell in {**audit.get("steps", {}), **audit.get("restarts", {})}.items():
@@ -65,30 +60,16 @@ def clean_cell(run: dict) -> dict | None:
 def strongest(run: dict, metric: str, family: str | None = None) -> tuple[str, float] | None:
     """``(attack, value)`` of the strongest attack on ``run`` by ``metric`` (one family or all).
 
-    Ties (equal ``metric``, e.g. two pushes both unsafe in every episode) go to the attack that
-    is stronger by the other metrics in the order unsafe, failure, route completion, then to
-    the name that sorts first.
+    `torchrl_frm.audit.strongest_attack`'s rule: ties (equal ``metric``, e.g. two pushes both
+    unsafe in every episode) go to the attack that is stronger by the other metrics in the
+    order unsafe, failure, route completion, then to the name that sorts first.
     """
-    order = [metric, *(m for m in METRICS if m != metric)]
     cells = {
         name: cell
-        for name, (fam, cell) in sorted(attack_cells(run).items())
+        for name, (fam, cell) in attack_cells(run).items()
         if family is None or fam == family
     }
-    if not cells:
-        return None
-
-    def strength(name: str) -> tuple[float, ...]:
-        cell = cells[name]  # a cell without a tie-breaking metric ranks it as 0
-        return tuple(
-            METRICS[m][1] * mode_mean(cell, METRICS[m][0])
-            if m == metric or f"normal/{METRICS[m][0]}" in cell
-            else 0.0
-            for m in order
-        )
-
-    name = max(cells, key=strength)  # the first of equals: names in sorted order
-    return name, mode_mean(cells[name], METRICS[metric][0])
+    return strongest_attack(cells, metric)
 
 
 def audited(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
@@ -234,7 +215,7 @@ def claim_a_by_metric(groups: dict[str, list[dict]], family: str | None = None) 
                 continue
             statistic: Callable = lambda m, n=name: m[n] - m["cat"]  # noqa: E731
             low, high = interval(bootstrap(samples, statistic, rng))
-            rows.append(f"{name} [{low:+.3f}, {high:+.3f}]")
+            rows.append(f"{name} {bounds(low, high)}")
             better = high < 0 if sign > 0 else low > 0
             worse = low > 0 if sign > 0 else high < 0
             states.append("better" if better else "worse" if worse else "unclear")
@@ -293,7 +274,7 @@ def adversarial_training_claim(
             states.append("unclear")
             continue
         low, high = interval(bootstrap(samples, lambda m, n=name: m[n] - m[baseline], rng))
-        rows.append(f"{name} [{low:+.3f}, {high:+.3f}]")
+        rows.append(f"{name} {bounds(low, high)}")
         states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
     if "better" in states:
         verdict = "held"
@@ -372,16 +353,16 @@ def sa_rl_table(groups: dict[str, list[dict]]) -> list[str]:
                 if "ball_use" not in entry:
                     continue
                 final = next((f for key, f in finals.items() if adversary.startswith(key)), None)
-                failure = "-" if final is None else f"{mode_mean(final, 'failure_rate'):.3f}"
+                failure = number(None if final is None else mode_mean(final, "failure_rate"))
                 mad = (audit.get("per_state") or {}).get("pgd_20_2")
                 cells = [
                     failure,
-                    f"{entry['ball_use']:.2f}",
-                    f"{entry['deviation']:.3f}",
-                    f"{entry['uniform_deviation']:.3f}",
-                    f"{entry['corner_deviation']:.3f}",
-                    f"{entry['exploration_deviation']:.3f}",
-                    "-" if mad is None else f"{mad:.3f}",
+                    number(entry["ball_use"], 2),
+                    number(entry["deviation"]),
+                    number(entry["uniform_deviation"]),
+                    number(entry["corner_deviation"]),
+                    number(entry["exploration_deviation"]),
+                    number(mad),
                 ]
                 lines.append(
                     f"| {name} seed {run['seed']} | {adversary} | " + " | ".join(cells) + " |"
@@ -506,9 +487,9 @@ def mechanism_values(
         }
         if any(v is None for v in numbers.values()):
             return None
-        values.update({f"{tag}_{key}": f"{v:.2f}" for key, v in numbers.items()})
+        values.update({f"{tag}_{key}": number(v, 2) for key, v in numbers.items()})
         values[f"{tag}_name"] = name
     for key in ("mad_steer", "push_steer"):
         ratio = float(values[f"base_{key}"]) / max(float(values[f"robust_{key}"]), 1e-9)
-        values[f"{key}_ratio"] = f"{ratio:.1f}"
+        values[f"{key}_ratio"] = number(ratio, 1)
     return values

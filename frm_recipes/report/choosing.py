@@ -5,7 +5,8 @@ records: clean closed-loop crash rates and route completion (``record.json``), t
 clean and under the strongest gradient attack at eps 0.05 (``attacks.json``), the unsafe and
 failure rates under the strongest of every audited attack, learned adversaries included
 (``audit.json``, ``adversaries/``; "-" where a variant is not audited), the failure rate under
-sensor faults (``faults.json``: the seven faults at their middle severity), and the cost of one
+sensor faults (``faults.json``: the seven faults at their middle severity, and the three that
+faults_heldout_l2loss never trained on), and the cost of one
 update of its FRM side(s) against TD3Loss (``results/benchmarks/frm_update.json``, TD3, compiled
 when that record has compiled rows). The prose, with the recommendation, is ``choosing.md.tmpl``.
 """
@@ -19,7 +20,9 @@ from string import Template
 from frm_recipes.config import adversary_training_on
 from frm_recipes.report.audit import strongest
 from frm_recipes.report.claims import ATTACK_EPS
-from frm_recipes.report.faults import fault_score
+from frm_recipes.report.faults import fault_score, held_out_faults
+from frm_recipes.report.faults import measured as measured_faults
+from frm_recipes.report.formatting import number, times
 from frm_recipes.report.loading import MODES, VARIANTS, closed_loop, describe, under_attack
 from frm_recipes.report.statistics import mean_std
 
@@ -40,7 +43,7 @@ def update_cost(costs: dict, variant: str) -> tuple[str, str]:
     median = costs["median_ms"]
     mode = "compiled" if set(SIDE_ROW.values()) <= set(median.get("compiled", {})) else "fused"
     ratio = median[mode][SIDE_ROW[variant]] / median[mode]["td3_plain"]
-    return f"{ratio:.2f}x", mode
+    return times(ratio), mode
 
 
 def adversary_share(record: dict) -> float | None:
@@ -64,9 +67,11 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
     lines = [
         "| variant | seeds | crash normal / adversarial | route completion | failure clean "
         f"| failure under gradient attacks (eps {ATTACK_EPS:g}) | unsafe / failure under every "
-        "attack (audit) | failure under sensor faults | update cost |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "attack (audit) | failure under sensor faults | failure under the held-out faults "
+        "| update cost |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    held_out = held_out_faults(measured_faults(groups))
     settings = ["| variant | what it trains |", "|---|---|"]
     mode = "fused"
     for name, group in groups.items():
@@ -84,6 +89,11 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
         ]
         audited = " / ".join(mean_std(v) for v in worst) if all(worst) else "-"
         faulty = [score for r in group if (score := fault_score(r)) is not None]
+        unseen = [
+            score
+            for r in group
+            if held_out and (score := fault_score(r, names=held_out)) is not None
+        ]
         cost, mode = update_cost(costs, config["loss"]["variant"])
         if config["loss"]["variant"] != "cat" and config["loss"].get("num_steps", 3) == 0:
             cost = "-"  # noise training: no PGD step, a cost the benchmark does not measure
@@ -92,7 +102,7 @@ def choosing_rows(groups: dict[str, list[dict]], costs: dict) -> tuple[list[str]
             cost += f" + its adversary, {mean_std(shares)} of the run's time"
         lines.append(
             f"| {name} | {len(group)} | {crash[0]} / {crash[1]} | {completion} | {clean} "
-            f"| {attacked} | {audited} | {mean_std(faulty)} | {cost} |"
+            f"| {attacked} | {audited} | {mean_std(faulty)} | {mean_std(unseen)} | {cost} |"
         )
         settings.append(f"| {name} | {describe(config)} |")
     return lines, settings, mode
@@ -108,7 +118,7 @@ def render_choosing(groups: dict[str, list[dict]], costs: dict, costs_name: str)
         cost_mode=mode,
         costs=costs_name,
         machine=costs.get("machine", "unknown"),
-        eager_td3_ms=f"{costs['median_ms']['eager']['td3_plain']:.2f}",
+        eager_td3_ms=number(costs["median_ms"]["eager"]["td3_plain"], 2),
     )
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from frm_recipes.report.formatting import bounds, number, percent, signed, times
 from frm_recipes.report.loading import (
     EVAL_EPS,
     FRM,
@@ -78,7 +79,8 @@ def value_deviation_cut(runs: Runs, rng: np.random.Generator) -> dict:
             continue
         low, high = interval(bootstrap(samples, lambda m: m["cat"] / m["critic"], rng))
         ratio = np.mean(samples["cat"]) / np.mean(samples["critic"])
-        parts.append((f"{ratio:.2f}x [{low:.2f}, {high:.2f}]", verdict_above(low, high, 6.0)))
+        text = f"{times(ratio)} [{number(low, 2)}, {number(high, 2)}]"
+        parts.append((text, verdict_above(low, high, 6.0)))
     return claim(
         "1. critic FRM cuts value deviation > 6x (mean and q95)",
         "6.4x / 4.5x",
@@ -93,7 +95,7 @@ def lowest_gradient_norm(runs: Runs, rng: np.random.Generator) -> dict:
     samples = {v: table2_samples(runs, v, "grad_norm_mean") for v in VARIANTS}
     if enough(samples):
         verdict = lowest_of_all(samples, "critic", rng)
-        ours = f"cat / critic {np.mean(samples['cat']) / np.mean(samples['critic']):.2f}x"
+        ours = "cat / critic " + times(np.mean(samples["cat"]) / np.mean(samples["critic"]))
     else:
         verdict, ours = "inconclusive", "-"
     return claim(
@@ -113,7 +115,7 @@ def joint_policy_kl(runs: Runs, rng: np.random.Generator) -> dict:
         cut = verdict_above(low, high, 0.75)
         verdict = combined([cut, lowest_of_all(samples, "joint", rng)])
         point = 1 - np.mean(samples["joint"]) / np.mean(samples["cat"])
-        ours = f"cut {point:.0%} [{low:.0%}, {high:.0%}]"
+        ours = f"cut {percent(point)} [{percent(low)}, {percent(high)}]"
     else:
         verdict, ours = "inconclusive", "-"
     return claim(
@@ -132,7 +134,7 @@ def actor_raises_kl(runs: Runs, rng: np.random.Generator) -> dict:
         low, high = interval(bootstrap(samples, lambda m: m["actor"] - m["cat"], rng))
         verdict = verdict_above(low, high, 0.0)
         point = np.mean(samples["actor"]) - np.mean(samples["cat"])
-        ours = f"{point:+.3f} [{low:+.3f}, {high:+.3f}]"
+        ours = f"{signed(point)} {bounds(low, high)}"
     else:
         verdict, ours = "inconclusive", "-"
     return claim(
@@ -153,7 +155,7 @@ def crash_within_margin(runs: Runs, rng: np.random.Generator) -> tuple[dict, Bet
                 better.append((f"{variant} crash {mode}", "unclear"))
                 continue
             low, high = interval(bootstrap(samples, lambda m, v=variant: m[v] - m["cat"], rng))
-            rows.append(f"{variant} {mode[:3]} [{low:+.3f}, {high:+.3f}]")
+            rows.append(f"{variant} {mode[:3]} {bounds(low, high)}")
             if high < -MARGIN:
                 states.append("lower")
             elif low > MARGIN:
@@ -209,8 +211,7 @@ def route_completion_order(runs: Runs, rng: np.random.Generator) -> tuple[dict, 
     row = claim(
         "6. every FRM variant lowers route completion; actor the most, joint the least",
         "-0.287 / -0.103 / -0.081 (normal)",
-        "; ".join(f"{v} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for v, (d, lo, hi) in drops.items())
-        or "-",
+        "; ".join(f"{v} {signed(d)} {bounds(lo, hi)}" for v, (d, lo, hi) in drops.items()) or "-",
         "95% CI of (variant - cat) normal RC below 0 for each, and of actor - critic and "
         "critic - joint below 0 (the order); not held if one lies above 0, or actor - joint does",
         combined([*states, order]),
@@ -337,7 +338,7 @@ def short_of(verdicts: list[tuple[str, float]]) -> str:
     for (verdict, point), (title, _, _, side, bound) in zip(verdicts, TARGETS, strict=True):
         if verdict != "held":
             by_mean = ", met by the mean" if met_by_mean(point, side, bound) else ""
-            missed.append(f"{title} is {verdict} ({point:.3f}{by_mean})")
+            missed.append(f"{title} is {verdict} ({number(point)}{by_mean})")
     return "; ".join(missed)
 
 
@@ -366,7 +367,7 @@ def frm_lowers_failure_under_attack(
             states.append("unclear")
             continue
         low, high = interval(bootstrap(samples, lambda m, n=name: m[n] - m["cat"], rng))
-        rows.append(f"{name} [{low:+.3f}, {high:+.3f}]")
+        rows.append(f"{name} {bounds(low, high)}")
         states.append("lower" if high < 0 else "higher" if low > 0 else "unclear")
     if "lower" in states:
         verdict = "held"
@@ -400,7 +401,7 @@ def value_deviation_ranks_failure(
     ours, verdict = "-", "inconclusive"
     if len(pairs) >= 3:
         rho, low, high = correlation_interval([vd for vd, _ in pairs], [f for _, f in pairs], rng)
-        ours = f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(pairs)} runs"
+        ours = f"rho {signed(rho, 2)} {bounds(low, high, 2)} over {len(pairs)} runs"
         verdict = verdict_above(low, high, 0.0)
     return claim(
         "B. value deviation ranks the runs as their failure under attack does",

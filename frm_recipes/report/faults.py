@@ -3,7 +3,7 @@
 A run's fault record is ``faults.json`` of ``recipes/study/measure_faults.py`` (``run["faults"]``):
 CAT's protocol on the test scenes per fault and severity. A run's *fault failure* is its failure
 rate (mean of both traffic modes) averaged over the seven faults at their middle severity
-(`frm_recipes.measurement.MIDDLE`).
+(`torchrl_frm.audit.MIDDLE`).
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from frm_recipes.measurement import MIDDLE, SEVERITIES
 from frm_recipes.report.audit import clean_cell, mode_mean, strongest
 from frm_recipes.report.claims import claim
+from frm_recipes.report.formatting import bounds, number, signed
 from frm_recipes.report.loading import cat_baselines, td_loss, under_attack
 from frm_recipes.report.statistics import (
     SEED,
@@ -25,7 +25,8 @@ from frm_recipes.report.statistics import (
     mean_std,
     verdict_above,
 )
-from torchrl_frm.envs.faults import FAULT_UNITS
+from torchrl_frm.audit import MIDDLE, SEVERITIES
+from torchrl_frm.envs.faults import FAULT_UNITS, FAULTS, SensorFaults
 
 BASELINES = ("noise_l2loss", "faults_l2loss")
 """The robustness baselines without FRM: noise training and fault training (domain
@@ -44,10 +45,39 @@ def fault_value(run: dict, fault: str, severity: float, key: str = "failure_rate
     return None if cell is None else mode_mean(cell, key)
 
 
-def fault_score(run: dict, key: str = "failure_rate") -> float | None:
-    """``key`` averaged over every fault at its middle severity; None unless all are measured."""
-    values = [fault_value(run, name, severity, key) for name, severity in MIDDLE.items()]
+def fault_score(
+    run: dict, key: str = "failure_rate", names: tuple[str, ...] | None = None
+) -> float | None:
+    """``key`` averaged over the faults ``names`` (default: all seven) at their middle severity.
+
+    None unless all of them are measured.
+    """
+    chosen = MIDDLE if names is None else {name: MIDDLE[name] for name in names}
+    values = [fault_value(run, name, severity, key) for name, severity in chosen.items()]
     return None if any(v is None for v in values) else float(np.mean(values))
+
+
+def trained_faults(run: dict) -> frozenset[str]:
+    """The faults (`torchrl_frm.envs.faults.FAULTS`) a run trained with (empty: none)."""
+    config = run["record"]["config"].get("env", {}).get("faults")
+    values = SensorFaults.from_dict(config).scalars()
+    return frozenset(name for name, keys in FAULTS.items() if values[keys[0]] != 0)
+
+
+def held_out_faults(groups: dict[str, list[dict]]) -> tuple[str, ...] | None:
+    """The faults a fault-trained group never saw: the complement of its training faults.
+
+    From the groups trained on some but not all of the seven faults; None without one, and
+    ``ValueError`` when two such groups hold out different faults (one held-out set per page).
+    """
+    sets = {trained_faults(group[0]) for group in groups.values()}
+    partial = {s for s in sets if s and s != frozenset(FAULTS)}
+    if not partial:
+        return None
+    if len(partial) > 1:
+        raise ValueError(f"groups hold out different faults: {sorted(map(sorted, partial))}")
+    (seen,) = partial
+    return tuple(name for name in FAULTS if name not in seen)
 
 
 def measured(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:
@@ -104,7 +134,7 @@ def _difference_states(
             continue
         statistic: Callable = lambda m, x=a, y=b: m[x] - m[y]  # noqa: E731
         low, high = interval(bootstrap(samples, statistic, rng))
-        rows.append(f"{a} - {b} [{low:+.3f}, {high:+.3f}]")
+        rows.append(f"{a} - {b} {bounds(low, high)}")
         states[(a, b)] = "better" if high < 0 else "worse" if low > 0 else "unclear"
     return rows, states
 
@@ -123,7 +153,7 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
     cats = cat_baselines(groups)
     claims = []
 
-    for number, label, baseline in (
+    for tag, label, baseline in (
         ("F1a", "cat", lambda g: "cat" if "cat" in groups else None),
         ("F1b", "cat of the same TD loss", lambda g: cats.get(td_loss(g))),
     ):
@@ -131,7 +161,7 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
         rows, states = _difference_states(groups, pairs, rng)
         claims.append(
             claim(
-                f"{number}. an FRM variant fails less than {label} under sensor faults",
+                f"{tag}. an FRM variant fails less than {label} under sensor faults",
                 "(future work)",
                 "; ".join(rows) or "-",
                 "fault failure (the seven faults at their middle severity, both modes): 95% CI "
@@ -176,7 +206,7 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
                 continue
             statistic: Callable = lambda m, x=name, y=baseline: m[x] - m[y]  # noqa: E731
             low, high = interval(bootstrap(samples, statistic, rng))
-            rows.append(f"{name} - {baseline} [{low:+.3f}, {high:+.3f}]")
+            rows.append(f"{name} - {baseline} {bounds(low, high)}")
             states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
         if len(states) == len(BASELINES):
             per_variant.append(
@@ -232,12 +262,114 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
                 claim(
                     f"F3. faults and feature attacks rank the runs alike ({measure}, {label})",
                     "(not measured)",
-                    f"rho {rho:+.2f} [{low:+.2f}, {high:+.2f}] over {len(x)} runs",
+                    f"rho {signed(rho, 2)} {bounds(low, high, 2)} over {len(x)} runs",
                     f"Spearman's rho of the {measure} under faults and under the strongest of "
                     f"{label} at eps 0.05: 95% CI (bootstrap over runs) above 0",
                     verdict_above(low, high, 0.0),
                 )
             )
+    return claims
+
+
+def _shows(trained: frozenset[str], held_out: tuple[str, ...], unseen_state: str | None) -> str:
+    """What a group's fault failure shows: robustness, memorisation or neither, in words."""
+    if trained >= set(held_out):
+        return "trained on these faults: memorisation and robustness cannot be told apart"
+    if unseen_state == "better":
+        return "robustness: it fails less than plain cat on faults it never trained on"
+    if unseen_state in ("worse", "unclear"):
+        gain = "memorisation at most: " if trained else ""
+        return gain + "no lead over plain cat on faults it never trained on"
+    return "-"
+
+
+def held_out_rows(groups: dict[str, list[dict]], held_out: tuple[str, ...]) -> list[str]:
+    """Per group: the fault failure on the held-out faults and on the others, and what it shows.
+
+    ``held_out``: `held_out_faults`. The comparison with plain cat of the same TD loss
+    (`cat_baselines`) is the 95% CI of (group - cat) of the failure on the held-out faults.
+    """
+    rng = np.random.default_rng(SEED)
+    cats = cat_baselines(groups)
+    others = tuple(name for name in FAULTS if name not in held_out)
+    lines = [
+        f"| variant (runs) | trained on faults | failure, {', '.join(held_out)} (held out) | "
+        f"failure, the other {len(others)} | held out: variant - plain cat (95% CI) "
+        "| what it shows |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, group in groups.items():
+        trained = trained_faults(group[0])
+        unseen = [fault_score(r, names=held_out) for r in group]
+        seen = [fault_score(r, names=others) for r in group]
+        baseline = cats.get(td_loss(group))
+        difference, state = "-", None
+        if baseline is not None and baseline != name:
+            samples = {
+                name: unseen,
+                baseline: [fault_score(r, names=held_out) for r in groups[baseline]],
+            }
+            if enough(samples):
+                statistic: Callable = lambda m, x=name, y=baseline: m[x] - m[y]  # noqa: E731
+                low, high = interval(bootstrap(samples, statistic, rng))
+                difference = bounds(low, high)
+                state = "better" if high < 0 else "worse" if low > 0 else "unclear"
+        lines.append(
+            f"| {name} ({len(group)}) | {', '.join(n for n in FAULTS if n in trained) or 'none'} "
+            f"| {mean_std(unseen)} | {mean_std(seen)} | {difference} | "
+            f"{_shows(trained, held_out, state)} |"
+        )
+    return lines
+
+
+def held_out_claims(groups: dict[str, list[dict]], held_out: tuple[str, ...]) -> list[dict]:
+    """F4: the fair test of F2a, on the faults the held-out baseline never trained on.
+
+    F4a: the held-out baseline fails less than plain cat of its TD loss there (fault training
+    reaches faults it did not see); F4b: an FRM variant fails less than the held-out baseline
+    there (FRM against domain randomisation, neither having seen these faults).
+    """
+    rng = np.random.default_rng(SEED)
+    cats = cat_baselines(groups)
+    baselines = [
+        n for n, g in groups.items() if (t := trained_faults(g[0])) and not t >= set(held_out)
+    ]
+    score = {n: [fault_score(r, names=held_out) for r in g] for n, g in groups.items()}
+    test = f"failure under {', '.join(held_out)} at their middle severity (both modes): 95% CI "
+
+    def rows_and_states(pairs):
+        rows, states = [], []
+        for a, b in pairs:
+            samples = {a: score[a], b: score[b]}
+            if not enough(samples):
+                continue
+            statistic: Callable = lambda m, x=a, y=b: m[x] - m[y]  # noqa: E731
+            low, high = interval(bootstrap(samples, statistic, rng))
+            rows.append(f"{a} - {b} {bounds(low, high)}")
+            states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
+        return rows, states
+
+    pairs = [(b, cats[td_loss(groups[b])]) for b in baselines if td_loss(groups[b]) in cats]
+    rows, states = rows_and_states(pairs)
+    claims = [
+        claim(
+            "F4a. fault training fails less than plain cat under faults it never trained on",
+            "(not measured)",
+            "; ".join(rows) or "-",
+            test + "of (held-out baseline - cat of its TD loss) below 0",
+            _verdict(states),
+        )
+    ]
+    rows, states = rows_and_states([(n, b) for n in _candidates(groups) for b in baselines])
+    claims.append(
+        claim(
+            "F4b. an FRM variant fails less than fault training under faults neither trained on",
+            "(not measured)",
+            "; ".join(rows) or "-",
+            test + "of (variant - held-out baseline) below 0",
+            _verdict(states),
+        )
+    )
     return claims
 
 
@@ -266,7 +398,7 @@ def fault_numbers(groups: dict[str, list[dict]]) -> dict[str, str]:
     order = sorted(means, key=lambda n: (means[n][0], n))
     return {
         "fault_means": ", ".join(
-            f"{n} {means[n][0]:.3f} ({means[n][1]:+.3f} over clean)" for n in order
+            f"{n} {number(means[n][0])} ({signed(means[n][1])} over clean)" for n in order
         ),
         "fault_lowest": order[0],
     }
@@ -293,7 +425,8 @@ def measurement_cost(groups: dict[str, list[dict]]) -> dict[str, str]:
     cells_text, scenes_text = ("/".join(map(str, sorted(v))) for v in (cells, scenes))
     return {
         "fault_cost": f"{cells_text} cells of {scenes_text} scenes in median"
-        f" {np.median(seconds):.0f} s ({min(seconds):.0f}-{max(seconds):.0f} s over"
+        f" {number(np.median(seconds), 0)} s ({number(min(seconds), 0)}-"
+        f"{number(max(seconds), 0)} s over"
         f" {len(seconds)} policies; {' or '.join(sorted(machines))})"
     }
 

@@ -355,8 +355,8 @@ def fault_figure(groups: dict[str, list[dict]], out: Path) -> Path | None:
     """
     import matplotlib.pyplot as plt
 
-    from frm_recipes.measurement import SEVERITIES
     from frm_recipes.report.faults import fault_value
+    from torchrl_frm.audit import SEVERITIES
     from torchrl_frm.envs.faults import FAULT_UNITS
 
     if not groups:

@@ -14,6 +14,7 @@ from pathlib import Path
 from frm_recipes.config import VARIANTS as RECIPE_VARIANTS
 from frm_recipes.config import adversary_training_on
 from frm_recipes.runs import RECORD, load_record, parse_cell_name
+from torchrl_frm.audit import mode_mean, strongest_attack
 from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.observation import NAVIGATION_ENTRIES, OBSERVATION_LAYOUT
 
@@ -225,27 +226,48 @@ def attack_eps(run: dict) -> list[float]:
     return [0.0, *measured] if measured and "clean" in record else []
 
 
+def _audit_rerun(run: dict, eps: float) -> dict | None:
+    """The audit's re-run of the gradient attacks (its ``page`` section) if it was at ``eps``."""
+    audit = run.get("audit") or {}
+    if not audit.get("page") or eps == 0 or audit.get("attack_eps") != eps:
+        return None
+    return audit["page"]
+
+
 def under_attack(run: dict, eps: float, metric: str) -> float | None:
     """``metric`` (``normal/failure_rate``, ...) under the strongest attack at ``eps`` (0: clean).
 
-    ``failure_rate`` alone: the mean of the two traffic modes, the quantity the strongest attack
-    is chosen by. None where the run has no such measurement.
+    The strongest by failure (mean of both modes; `torchrl_frm.audit.strongest_attack`'s ties)
+    of the gradient attacks: the audit's re-run where it re-ran them at ``eps`` (it replaces
+    the attack record's figure), else the attack record's choice. ``failure_rate`` alone: the
+    mean of the two traffic modes. None where the run has no such measurement.
     """
-    strongest = (run.get("attacks") or {}).get("strongest", {})
-    cell = attack_cell(run, "clean", eps) if eps == 0 else strongest.get(f"{eps:g}")
+    if eps == 0:
+        cell = attack_cell(run, "clean", eps)
+    elif (rerun := _audit_rerun(run, eps)) is not None:
+        attacks = {name: rerun[name] for name in rerun if name != "clean"}
+        cell = attacks[strongest_attack(attacks, "failure")[0]]
+    else:
+        cell = (run.get("attacks") or {}).get("strongest", {}).get(f"{eps:g}")
     if not cell:
         return None
     if metric == "failure_rate":
-        return (cell["normal/failure_rate"] + cell["adversarial/failure_rate"]) / 2
+        return mode_mean(cell, "failure_rate")
     return float(cell[metric])
 
 
 def attack_cell(run: dict, attack: str, eps: float) -> dict | None:
-    """The summary of one (attack, eps) cell of a run's attack record, or None.
+    """The summary of one (attack, eps) cell of a run, or None.
 
-    ``attack="clean"``: the clean run, whatever ``eps``.
+    ``attack="clean"``: the clean run, whatever ``eps`` (the audit's clean pass is the same,
+    bit for bit). The audit's re-run of the gradient attacks replaces the attack record's cell
+    where it re-ran that attack at ``eps``, so that every table, claim and figure reads one
+    figure per attack.
     """
     record = run.get("attacks") or {}
     if attack == "clean":
         return record.get("clean")
+    rerun = _audit_rerun(run, eps)
+    if rerun is not None and attack in rerun:
+        return rerun[attack]
     return (record.get("cells", {}).get(attack) or {}).get(f"{eps:g}")

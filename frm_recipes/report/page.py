@@ -197,7 +197,17 @@ def fault_values(
     if not measured:
         return {}
     out = figures.fault_figure(measured, figures_dir / "study_faults.png")
+    held_out = faults.held_out_faults(measured)
+    if held_out is None:
+        held = {"fault_held_out": "none yet", "fault_held_out_table": "", "fault_held_out_rows": ""}
+    else:
+        held = {
+            "fault_held_out": ", ".join(held_out),
+            "fault_held_out_table": _lines(faults.held_out_rows(measured, held_out)),
+            "fault_held_out_rows": claim_rows(faults.held_out_claims(measured, held_out)),
+        }
     return {
+        **held,
         "fault_runs": ", ".join(f"{name} {len(group)}" for name, group in measured.items()),
         "fault_severities": faults.severity_header(),
         "fault_figure": None if out is None else _relative(out, page),

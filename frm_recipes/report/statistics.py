@@ -13,6 +13,8 @@ from collections.abc import Callable
 import numpy as np
 from scipy import stats
 
+from frm_recipes.report.formatting import bounds, number, signed
+
 RESAMPLES = 10_000
 SEED = 0
 """The generator seed of every resampling: the same records give the same page."""
@@ -23,8 +25,8 @@ def mean_std(values: list[float]) -> str:
     if not values:
         return "-"
     if len(values) == 1:
-        return f"{values[0]:.3f} (1 seed)"
-    return f"{np.mean(values):.3f} +- {np.std(values, ddof=1):.3f}"
+        return f"{number(values[0])} (1 seed)"
+    return f"{number(np.mean(values))} +- {number(np.std(values, ddof=1))}"
 
 
 def enough(samples: dict[str, list[float]]) -> bool:
@@ -119,4 +121,4 @@ def correlation_cell(x: list[float], y: list[float], rng: np.random.Generator) -
     if len(x) < 3:
         return "-"
     rho, low, high = correlation_interval(x, y, rng)
-    return f"{rho:+.2f} [{low:+.2f}, {high:+.2f}]"
+    return f"{signed(rho, 2)} {bounds(low, high, 2)}"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from frm_recipes.report.claims import TARGETS, met_by_mean, short_of, shortfall, target_verdicts
+from frm_recipes.report.formatting import number, signed, significant, times
 from frm_recipes.report.loading import (
     BLOCKS,
     COMPLETION,
@@ -82,7 +83,7 @@ def table1(runs: dict[str, list[dict]]) -> list[str]:
                 cell = mean_std(values)
                 if variant != "cat" and values and cat:
                     base = np.mean([closed_loop(run, mode, metric) for run in cat])
-                    cell += f" ({np.mean(values) - base:+.3f})"
+                    cell += f" ({signed(np.mean(values) - base)})"
                 cells.append(cell)
         lines.append(f"| {variant} | {len(group)} | " + " | ".join(cells) + " |")
     return lines
@@ -128,7 +129,7 @@ def gradient_table(profiles: dict[str, list[dict]]) -> list[str]:
     header = " | ".join(name for name, _ in PROFILE_COLUMNS)
     lines = [f"| variant | runs | {header} |", "|---|---|" + "---|" * len(PROFILE_COLUMNS)]
     for name, group in profiles.items():
-        cells = [f"{np.mean([column(p) for p in group]):.3g}" for _, column in PROFILE_COLUMNS]
+        cells = [significant(np.mean([column(p) for p in group])) for _, column in PROFILE_COLUMNS]
         lines.append(f"| {name} | {len(group)} | " + " | ".join(cells) + " |")
     return lines
 
@@ -225,9 +226,9 @@ def baseline_table(groups: dict[str, list[dict]], candidates: dict[str, list[dic
             if not mine or not theirs:
                 cells.append("-")
             elif kind == "ratio":
-                cells.append(f"{np.mean(mine) / np.mean(theirs):.2f}x")
+                cells.append(times(np.mean(mine) / np.mean(theirs)))
             else:
-                cells.append(f"{np.mean(mine) - np.mean(theirs):+.3f}")
+                cells.append(signed(np.mean(mine) - np.mean(theirs)))
         rows.append(f"| {name} | {base} | {len(group)} | " + " | ".join(cells) + " |")
     if not rows:
         return []
@@ -255,7 +256,7 @@ def target_table(
             met_by_mean(point, side, bound)
             for (_, point), (*_, side, bound) in zip(verdicts, TARGETS, strict=True)
         )
-        cells = [f"{v} ({point:.3f})" for v, point in verdicts]
+        cells = [f"{v} ({number(point)})" for v, point in verdicts]
         lines.append(
             f"| {name} | " + " | ".join(cells) + f" | {held[name]} ({by_mean[name]} by the mean) |"
         )
@@ -272,7 +273,7 @@ def target_table(
             f"no variant meets the target yet; closest: {best} ({held[best]} of "
             f"{len(TARGETS)} criteria held, {by_mean[best]} met by the mean, "
             f"{seeds} seed{'s' if seeds != 1 else ''}, relative shortfall of the means "
-            f"{shortfall(verdicts_of[best]):.2f}). What stops it: "
+            f"{number(shortfall(verdicts_of[best]), 2)}). What stops it: "
             + short_of(verdicts_of[best])
             + "."
         )
@@ -296,7 +297,7 @@ def same_loss_target_table(
             continue
         verdicts = target_verdicts(group, groups[base], rng)
         held = sum(v == "held" for v, _ in verdicts)
-        cells = [f"{v} ({point:.3f})" for v, point in verdicts]
+        cells = [f"{v} ({number(point)})" for v, point in verdicts]
         rows.append(f"| {name} | {base} | " + " | ".join(cells) + f" | {held} |")
     if not rows:
         return []
@@ -331,18 +332,18 @@ def deviation_budget(groups: dict[str, list[dict]]) -> dict[str, str] | None:
     navigation = np.mean([sum(p["per_feature"][NAVIGATION]) for p in cat])
     return {
         "runs": f"{len(pairs)}",
-        "k": f"{k:.3f}",
-        "k_low": f"{ratios.min():.3f}",
-        "k_high": f"{ratios.max():.3f}",
-        "target": f"{np.mean(cat_vd) / 3:.2f}",
-        "budget": f"{budget:.0f}",
+        "k": number(k),
+        "k_low": number(ratios.min()),
+        "k_high": number(ratios.max()),
+        "target": number(np.mean(cat_vd) / 3, 2),
+        "budget": number(budget, 0),
         "spent": (
-            f"more than the whole allowance, {navigation:.0f},"
+            f"more than the whole allowance, {number(navigation, 0)},"
             if navigation > budget
-            else f"{navigation:.0f} of it"
+            else f"{number(navigation, 0)} of it"
         ),
-        "route_left": f"{np.mean([p['per_feature'][ROUTE_LEFT] for p in cat]):.0f}",
-        "k_per_eps": f"{k / EVAL_EPS:.1f}",
+        "route_left": number(np.mean([p["per_feature"][ROUTE_LEFT] for p in cat]), 0),
+        "k_per_eps": number(k / EVAL_EPS, 1),
         "eps": f"{EVAL_EPS:g}",
     }
 

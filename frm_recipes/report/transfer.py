@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from frm_recipes.report.claims import claim
+from frm_recipes.report.formatting import bounds, signed
 from frm_recipes.report.statistics import SEED, bootstrap, enough, interval, mean_std
 
 BACKENDS = ("batched", "metadrive")
@@ -90,7 +91,7 @@ def _ci(samples: dict[str, list[float]], statistic, rng) -> tuple[float, float, 
 
 
 def _text(result: tuple[float, float, float] | None) -> str:
-    return "-" if result is None else f"{result[0]:+.3f} [{result[1]:+.3f}, {result[2]:+.3f}]"
+    return "-" if result is None else f"{signed(result[0])} {bounds(result[1], result[2])}"
 
 
 def transfer_claims(groups: dict[str, list[dict]]) -> list[dict]:

@@ -46,14 +46,7 @@ import torch
 from tqdm.auto import tqdm
 
 from frm_recipes.adversarial_training import TRAINING_ADVERSARY
-from frm_recipes.adversary import (
-    AdversarySettings,
-    Victim,
-    adversary_action_spec,
-    evaluate_adversary,
-    load_adversary,
-    make_adversary_networks,
-)
+from frm_recipes.adversary import load_adversary, run_victim
 from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.config import adversary_training_on
 from frm_recipes.factories import make_scene_env
@@ -61,20 +54,28 @@ from frm_recipes.measurement import (
     attack_rollout,
     directed_rollout,
     make_states,
-    push_directions,
+    scene_envs,
     transfer_source,
 )
 from frm_recipes.runs import (
     load_run,
-    machine_label,
     safe_load,
     saved_config,
     write_json,
 )
 from torchrl_frm.attacks import AttackedPolicy, PolicyProbe, attack_delta, corner_search
 from torchrl_frm.attacks.learned import perturbation_from_action
+from torchrl_frm.attacks.trainer import (
+    AdversarySettings,
+    adversary_action_spec,
+    evaluate_adversary,
+    make_adversary_networks,
+)
+from torchrl_frm.audit import push_directions
+from torchrl_frm.audit.families import blackbox_rollout
 from torchrl_frm.envs import TEST_IDS
-from torchrl_frm.envs.evaluation import CATEvaluation, cat_evaluation, run_episodes
+from torchrl_frm.envs.evaluation import CATEvaluation, run_episodes
+from torchrl_frm.machine import machine_label
 from torchrl_frm.pgd import PGDConfig
 
 SECTIONS = (
@@ -264,7 +265,7 @@ def training_adversary_cell(run_dir: Path, scenes: int) -> dict | None:
     )
     actor, _ = make_adversary_networks(adversary_action_spec(settings))
     actor.load_state_dict(safe_load(path))
-    victim = Victim.from_run(run_dir)
+    victim = run_victim(run_dir)
     return evaluate_adversary(victim, settings, actor, settings.evaluation_realiser())
 
 
@@ -316,11 +317,9 @@ def audit(run_dir: Path, sections: list[str], scenes: int, source: Path | None) 
         elif section == "blackbox":
             origin = source or transfer_source(run_dir)
             data["blackbox_from"] = str(origin)
-            policy = AttackedPolicy(
-                probe, evaluation, "blackbox", source=PolicyProbe(load_run(origin)[2])
-            )
-            env = make_scene_env(saved_config(run_dir), num_envs=scenes)
-            result = cat_evaluation(env, policy, scenario_ids).summary()
+            source_probe = PolicyProbe(load_run(origin)[2])
+            make_env = scene_envs(saved_config(run_dir))
+            result = blackbox_rollout(make_env, probe, source_probe, scenario_ids, evaluation)
         elif section == "directed":
             result = directed_rollout(run_dir, probe, directions, scenario_ids, evaluation)
         elif section == "per_state":

@@ -36,12 +36,12 @@ from frm_recipes.measurement import attack_rollout, strongest, transfer_source
 from frm_recipes.runs import (
     CRITIC,
     load_run,
-    machine_label,
     missing_files,
     write_json,
 )
 from torchrl_frm.attacks import PolicyProbe
 from torchrl_frm.envs import TEST_IDS
+from torchrl_frm.machine import machine_label
 from torchrl_frm.pgd import PGDConfig
 
 ATTACKS = ("random", "action", "critic", "transfer")

@@ -5,7 +5,7 @@
 
 For every run and every fault of ``--faults`` (`torchrl_frm.envs.faults.FAULTS`: lidar beams lost,
 lidar range noise, missed detections, detector position and speed noise, latency, ego speed bias,
-ego heading noise) at each of its graded severities (`frm_recipes.measurement.SEVERITIES`, in
+ego heading noise) at each of its graded severities (`torchrl_frm.audit.SEVERITIES`, in
 physical units, the highest chosen so that cat fails clearly), the policy drives the first
 ``--scenes`` test scenes through CAT's protocol: a normal pass, then the adversarial pass
 generated against it; the clean policy once. Per mode: failure rate, crash rate, route
@@ -27,17 +27,18 @@ import torch
 
 from frm_recipes.cli import ArgumentParser, check_run_folders
 from frm_recipes.factories import make_scene_env
-from frm_recipes.measurement import SEVERITIES, fault_rollout
+from frm_recipes.measurement import fault_rollout
 from frm_recipes.runs import (
     POLICY,
     RECORD,
     load_networks,
-    machine_label,
     saved_config,
     write_json,
 )
+from torchrl_frm.audit import SEVERITIES
 from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.faults import FAULT_UNITS, FAULTS, MISS_DURATION
+from torchrl_frm.machine import machine_label
 
 
 def measure_faults(

@@ -27,19 +27,19 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from frm_recipes.adversary import AdversarySettings, load_adversary
+from frm_recipes.adversary import load_adversary
 from frm_recipes.cli import ArgumentParser, check_run_folders
-from frm_recipes.factories import make_scene_env
-from frm_recipes.measurement import attack_rollout, directed_rollout, push_directions
+from frm_recipes.measurement import attack_rollout, directed_rollout, scene_envs
 from frm_recipes.runs import (
     load_run,
-    machine_label,
     saved_config,
     write_json,
 )
-from torchrl_frm.attacks import FeatureAdversaryEnv, PolicyProbe
+from torchrl_frm.attacks import PolicyProbe
+from torchrl_frm.attacks.trainer import AdversarySettings
+from torchrl_frm.audit import families, push_directions
 from torchrl_frm.envs import TEST_IDS
-from torchrl_frm.envs.evaluation import cat_evaluation
+from torchrl_frm.machine import machine_label
 from torchrl_frm.pgd import PGDConfig
 
 SECTIONS = ("clean", "mad", "directed", "learned")
@@ -62,20 +62,9 @@ def learned_rollout(
     run_dir: Path, probe: PolicyProbe, settings: AdversarySettings, scenario_ids, backend: str
 ) -> dict:
     """CAT's protocol with a learned adversary attacking the run's policy on ``backend``."""
-    actor = load_adversary(run_dir, settings)
-    env = make_scene_env(saved_config(run_dir), len(scenario_ids), backend=backend)
-    attacked = FeatureAdversaryEnv(
-        env,
-        probe,
-        settings.eps,
-        parametrisation=settings.parametrisation,
-        norm=settings.norm,
-        reward=settings.reward,
-        realiser=settings.evaluation_realiser(),
-    )
-    summary = cat_evaluation(attacked, actor, scenario_ids).summary()
-    env.close()
-    return summary
+    make_env = scene_envs(saved_config(run_dir), backend)
+    adversary = load_adversary(run_dir, settings)
+    return families.learned_rollout(make_env, probe, adversary, settings, scenario_ids)
 
 
 def measure(run_dir: Path, sections: list[str], scenes: int) -> dict:

@@ -18,15 +18,10 @@ from pathlib import Path
 
 import torch
 
-from frm_recipes.adversary import (
-    KEEP,
-    AdversarySettings,
-    adversary_dir,
-    remeasure_final,
-    train_run_adversary,
-)
+from frm_recipes.adversary import adversary_dir, remeasure_final, train_run_adversary
 from frm_recipes.cli import ArgumentParser, check_run_folders
 from torchrl_frm.attacks.learned import ADVERSARY_REWARDS, PARAMETRISATIONS
+from torchrl_frm.attacks.trainer import KEEP, AdversarySettings
 
 
 def main(argv: list[str] | None = None) -> None:

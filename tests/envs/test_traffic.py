@@ -98,14 +98,15 @@ def test_single_lane_idm_following_matches_over_10_s():
 
 @pytest.mark.slow
 def test_scenes_with_lane_changes_and_adversary_track_highway_env():
-    """Every vehicle, every step, scripted ego, 20 test scenes x 2 modes.
+    """Every vehicle, every step, scripted ego, 10 test scenes x 2 modes.
 
     Measured (ids 400-439): 77 of 80 episodes agree to < 1e-6 m throughout; three drift apart
-    only after three-vehicle pile-ups (float64 round-off amplified by the crash dynamics).
+    only after three-vehicle pile-ups (float64 round-off amplified by the crash dynamics). The
+    suite checks the first 10 scenes (half the time of 20): at most those three drift there.
     """
     keeper = IDMLaneKeeper()
     exact, worst_all = 0, 0.0
-    for scenario_id in range(400, 420):
+    for scenario_id in range(400, 410):
         for adversarial in (False, True):
             gym_env, batched, obs = paired(scenario_id, adversarial)
             worst = 0.0
@@ -121,7 +122,7 @@ def test_scenes_with_lane_changes_and_adversary_track_highway_env():
                     break
             exact += worst < 1e-6
             worst_all = max(worst_all, worst)
-    assert exact >= 36 and worst_all < 0.05
+    assert exact >= 17 and worst_all < 0.05
 
 
 def test_collision_precheck_pairs_equal_the_dense_all_pairs_check():

@@ -1,122 +1,45 @@
 import json
 
-import pytest
 import torch
-from torch import nn
-from torchrl.data import Bounded
-from torchrl.modules import Actor, ValueOperator
-from torchrl.objectives import TD3Loss
 
+from frm_recipes import adversary as module
 from frm_recipes.adversary import (
+    ADVERSARY,
+    adversary_dir,
+    load_adversary,
+    train_run_adversary,
+)
+from torchrl_frm.attacks.trainer import (
     AdversarySettings,
-    Victim,
-    evaluate_adversary,
-    make_adversary_env,
+    adversary_action_spec,
     make_adversary_networks,
-    train_adversary,
-)
-from torchrl_frm.attacks import PolicyProbe
-from torchrl_frm.envs import OBS_DIM, TEST_IDS, IDMLaneKeeper, cat_evaluation, make_driving_env
-
-TINY = AdversarySettings(
-    eps=0.02,
-    frames=2400,
-    num_envs=20,
-    frames_per_batch=80,
-    init_random_frames=400,
-    updates_per_batch=8,
-    eval_interval=1200,
-    eval_scenes=20,
-    train_pgd_steps=5,
-    eval_pgd_steps=5,
-    eval_restarts=0,
 )
 
 
-def scripted_victim() -> Victim:
-    """The IDM lane keeper as a TD3 policy (an identity layer gives TD3Loss its parameters)."""
-    identity = nn.Linear(2, 2)
-    nn.init.eye_(identity.weight)
-    nn.init.zeros_(identity.bias)
-    spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
-    actor = Actor(nn.Sequential(IDMLaneKeeper(), identity), in_keys=["observation"], spec=spec)
-    qvalue = ValueOperator(nn.Linear(OBS_DIM + 2, 1), in_keys=["observation", "action"])
-    return Victim(PolicyProbe(TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=1)))
-
-
-def failure(summary: dict) -> float:
-    return (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
-
-
-@pytest.mark.slow
-def test_a_tiny_adversary_trained_against_a_scripted_victim_raises_its_failure_rate(tmp_path):
-    victim = scripted_victim()
-    scenes = list(TEST_IDS)[: TINY.eval_scenes]
-    env = make_driving_env("batched", len(scenes), scenario_ids=scenes, terminate_on_crash=True)
-    clean = failure(cat_evaluation(env, IDMLaneKeeper().as_policy(), scenes).summary())
-    torch.manual_seed(TINY.seed)
-    untrained, _ = make_adversary_networks(
-        make_adversary_env(
-            victim,
-            TINY,
-            num_envs=1,
-            scenario_ids=scenes,
-            realiser=TINY.evaluation_realiser(),
-            adversarial_probability=0.0,
-        ).action_spec_unbatched
-    )
-    before = failure(evaluate_adversary(victim, TINY, untrained, TINY.evaluation_realiser()))
-    record = train_adversary(victim, TINY, tmp_path, progress=False)
-    after = failure(record["final"])
-    # an untrained direction net is already a near-constant push (0.88 here, against 0.30
-    # clean); training finds a stronger one (0.95)
-    assert after > clean + 0.2 and after > before
-    assert (tmp_path / "adversary.pt").is_file()
-    saved = json.loads((tmp_path / "record.json").read_text())
-    assert saved["finished"] and [p["frames"] for p in saved["history"]] == [1200, 2400]
-
-
-@pytest.mark.parametrize(
-    "kwargs, match",
-    [
-        ({"eps": 0.0}, "eps must be > 0"),
-        ({"frames": 10, "frames_per_batch": 80}, "frames >= frames_per_batch"),
-        ({"eval_scenes": 0}, "eval_scenes must be in"),
-        ({"exploration_noise": -0.1}, "exploration_noise must be >= 0"),
-        ({"keep": "first"}, "keep must be one of"),
-    ],
-)
-def test_bad_adversary_settings_raise(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        AdversarySettings(**kwargs)
-
-
-def test_an_adversarys_folder_names_a_non_default_exploration_noise():
-    assert AdversarySettings(seed=1).name == "direction_victim_eps0.05_seed1"  # as committed
-    wide = AdversarySettings(parametrisation="perturbation", exploration_noise=0.5)
-    assert wide.name == "perturbation_victim_eps0.05_noise0.5_seed0"
-
-
-@pytest.mark.slow
-def test_keep_best_saves_the_weights_of_the_strongest_point_of_the_learning_curve(
+def test_a_run_adversary_is_saved_in_its_folder_loaded_back_and_not_trained_twice(
     tmp_path, monkeypatch
 ):
-    from dataclasses import replace
+    settings = AdversarySettings(seed=3)
+    calls = []
 
-    from frm_recipes import adversary as module
+    def fake_training(victim, settings, *, name, progress):
+        calls.append(name)
+        torch.manual_seed(1)
+        actor, _ = make_adversary_networks(adversary_action_spec(settings))
+        return actor, {"settings": vars(settings), "final": {"normal/failure_rate": 0.5}}
 
-    snapshots, scripted = [], iter([0.9, 0.2, 0.5])  # the curve's two points, then the final
-
-    def fake_evaluation(victim, settings, actor, realiser):
-        snapshots.append({k: v.clone() for k, v in actor.state_dict().items()})
-        rate = next(scripted)
-        return {"normal/failure_rate": rate, "adversarial/failure_rate": rate}
-
-    monkeypatch.setattr(module, "evaluate_adversary", fake_evaluation)
-    best = replace(TINY, keep="best")
-    record = module.train_adversary(scripted_victim(), best, tmp_path, progress=False)
-    saved = torch.load(tmp_path / "adversary.pt")
-    assert record["kept_frames"] == 1200 and best.name.endswith("_best_seed0")
-    assert all(torch.equal(saved[k], snapshots[0][k]) for k in saved)
-    assert not all(torch.equal(saved[k], snapshots[1][k]) for k in saved)  # it trained on
-    assert all(torch.equal(saved[k], snapshots[2][k]) for k in saved)  # measured as kept
+    monkeypatch.setattr(module, "run_victim", lambda run: "victim")
+    monkeypatch.setattr(module, "train_in_memory", fake_training)
+    run = tmp_path / "cat_seed0"
+    record = train_run_adversary(run, settings)
+    folder = adversary_dir(run, settings)
+    assert folder == run / "adversaries" / "direction_victim_eps0.05_seed3"
+    saved = json.loads((folder / "record.json").read_text())
+    assert saved == record and saved["finished"] and calls == [str(run)]
+    torch.manual_seed(1)
+    expected, _ = make_adversary_networks(adversary_action_spec(settings))
+    loaded = load_adversary(run, settings)
+    assert (folder / ADVERSARY).is_file()
+    for key, value in expected.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value)
+    assert train_run_adversary(run, settings) == saved and len(calls) == 1  # finished: skipped

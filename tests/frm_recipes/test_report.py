@@ -711,3 +711,35 @@ def test_the_same_loss_baseline_is_plain_cat_by_its_settings_whatever_the_order(
         loading.cat_baselines({**groups, "cat_l2loss_b": group("cat", "l2")})
     idle = group("cat", "l2", adversary_training={"share": 0.0})  # the key at its default: plain
     assert loading.cat_baselines({"cat_l2loss": idle}) == {"l2": "cat_l2loss"}
+
+
+def test_the_audits_rerun_of_the_gradient_attacks_replaces_the_first_figure():
+    def summary(failure, unsafe=None):
+        out = {f"{m}/failure_rate": failure for m in ("normal", "adversarial")}
+        if unsafe is not None:
+            out.update({f"{m}/unsafe_rate": unsafe for m in ("normal", "adversarial")})
+        return out
+
+    first = {
+        "clean": summary(0.1),
+        "cells": {"action": {"0.05": summary(0.6), "0.1": summary(0.9)}},
+        "strongest": {"0.05": summary(0.6), "0.1": summary(0.9)},
+    }
+    rerun = {
+        "attack_eps": 0.05,
+        "page": {
+            "clean": summary(0.1, 0.1),
+            "random": summary(0.2, 0.2),
+            "action": summary(0.55, 0.5),
+            "critic": summary(0.55, 0.6),  # tied by failure: the more unsafe one is stronger
+        },
+    }
+    run = {"attacks": first, "audit": rerun}
+    assert loading.under_attack(run, 0.05, "failure_rate") == pytest.approx(0.55)
+    assert loading.under_attack(run, 0.05, "normal/unsafe_rate") == pytest.approx(0.6)
+    assert loading.attack_cell(run, "action", 0.05) is rerun["page"]["action"]
+    assert loading.under_attack(run, 0.1, "failure_rate") == pytest.approx(0.9)  # not re-run
+    assert loading.attack_cell(run, "action", 0.1) is first["cells"]["action"]["0.1"]
+    assert loading.under_attack({"attacks": first}, 0.05, "failure_rate") == pytest.approx(0.6)
+    elsewhere = {"attacks": first, "audit": {**rerun, "attack_eps": 0.1}}
+    assert loading.under_attack(elsewhere, 0.05, "failure_rate") == pytest.approx(0.6)

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from frm_recipes.measurement import MIDDLE, SEVERITIES
 from frm_recipes.report import faults
 from frm_recipes.report.loading import describe
+from torchrl_frm.audit import MIDDLE, SEVERITIES
 
 TRAINED = {"lidar_dropout": 0.5, "latency": 0.2}
 """Sensor faults a fault-trained baseline's config carries."""
@@ -160,3 +160,60 @@ def test_the_cost_of_a_measurement_is_the_median_over_policies_of_their_rollouts
         "29 cells of 100 scenes in median 50 s (30-110 s over 3 policies; x86_64, 1 threads)"
     )
     assert faults.measurement_cost({"cat": []}) == {"fault_cost": "not recorded"}
+
+
+HELD_OUT_TRAINED = {
+    "lidar_noise": 4.0,
+    "miss_probability": 0.5,
+    "miss_duration": 3.0,
+    "latency": 0.2,
+    "heading_noise": 0.1,
+}
+"""recipes/robust/faults_heldout_l2loss.yaml's faults."""
+
+
+def by_channel(held_out, other):
+    """Middle-severity failures: ``held_out`` on the 3 held-out faults, ``other`` on the rest."""
+    names = list(SEVERITIES)
+    return [
+        held_out if n in ("lidar_dropout", "detector_noise", "speed_bias") else other for n in names
+    ]
+
+
+def test_the_held_out_faults_are_the_ones_the_partial_baseline_never_saw_and_judge_it_fairly():
+    groups = {
+        "cat_l2loss": [run("cat", 0.1, by_channel(0.4, 0.4), loss="l2") for _ in range(3)],
+        "faults_heldout_l2loss": [
+            run("cat", 0.1, by_channel(0.5 + 0.01 * k, 0.1), loss="l2", faults=HELD_OUT_TRAINED)
+            for k in range(3)
+        ],
+        "faults_l2loss": [
+            run("cat", 0.1, uniform(0.1), loss="l2", faults={**HELD_OUT_TRAINED, **TRAINED})
+            for _ in range(3)
+        ],
+        "joint_l2loss": [
+            run("joint", 0.1, by_channel(0.2 + 0.01 * k, 0.3), loss="l2") for k in range(3)
+        ],
+    }
+    groups["faults_l2loss"][0]["record"]["config"]["env"]["faults"].update(
+        position_noise=4.0, speed_bias=-4.0
+    )
+    for r in groups["faults_l2loss"]:
+        r["record"] = groups["faults_l2loss"][0]["record"]
+    held_out = faults.held_out_faults(groups)
+    assert held_out == ("lidar_dropout", "detector_noise", "speed_bias")
+    assert faults.trained_faults(groups["joint_l2loss"][0]) == frozenset()
+    assert faults.fault_score(groups["faults_heldout_l2loss"][0], names=held_out) == pytest.approx(
+        0.5
+    )
+    rows = {line.split(" |")[0][2:]: line for line in faults.held_out_rows(groups, held_out)[2:]}
+    assert "memorisation at most" in rows["faults_heldout_l2loss (3)"]  # 0.5 against cat's 0.4
+    assert "robustness" in rows["joint_l2loss (3)"] and "| none |" in rows["joint_l2loss (3)"]
+    assert "cannot be told apart" in rows["faults_l2loss (3)"]  # it trained on all seven
+    f4a, f4b = faults.held_out_claims(groups, held_out)
+    assert f4a["verdict"] == "not held" and "faults_heldout_l2loss - cat_l2loss" in f4a["ours"]
+    assert f4b["verdict"] == "held" and "joint_l2loss - faults_heldout_l2loss" in f4b["ours"]
+    assert faults.held_out_faults({"cat_l2loss": groups["cat_l2loss"]}) is None
+    other = run("cat", 0.1, uniform(0.1), loss="l2", faults={"latency": 0.2})
+    with pytest.raises(ValueError, match="hold out different faults"):
+        faults.held_out_faults({**groups, "latency_only": [other]})

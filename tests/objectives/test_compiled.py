@@ -110,19 +110,16 @@ def cases():
 
 @pytest.mark.parametrize(("kind", "config"), list(cases()))
 def test_the_update_traces_into_one_graph_and_computes_the_eager_values(kind, config):
+    from torch._dynamo.testing import CompileCounterWithBackend
+
     torch._dynamo.reset()
     batch = make_batch(batch=32)
-    loss, _ = build(kind, config)
-    with trace_autograd_ops:
-        explanation = torch._dynamo.explain(functools.partial(step, loss))(batch)
-    assert explanation.graph_break_count == 0, [b.reason for b in explanation.break_reasons]
-    assert explanation.graph_count == 1
-
     eager_loss, eager_opt = build(kind, config)
     compiled_loss, compiled_opt = build(kind, config)
+    counter = CompileCounterWithBackend("aot_eager")  # one trace: fullgraph refuses any break
     with trace_autograd_ops:
         compiled_step = torch.compile(
-            functools.partial(step, compiled_loss), fullgraph=True, backend="aot_eager"
+            functools.partial(step, compiled_loss), fullgraph=True, backend=counter
         )
         for seed in range(2):  # the second update starts from the first's parameters
             torch.manual_seed(seed)
@@ -134,6 +131,7 @@ def test_the_update_traces_into_one_graph_and_computes_the_eager_values(kind, co
             for optimizer in (eager_opt, compiled_opt):
                 optimizer.step()
                 optimizer.zero_grad()
+    assert counter.frame_count == 1  # one graph, traced once: the new parameters reuse it
     for a, b in zip(compiled_loss.parameters(), eager_loss.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 

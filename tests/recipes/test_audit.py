@@ -79,14 +79,13 @@ def test_push_directions_are_unit_and_start_at_acceleration():
 
 
 def test_the_learned_section_measures_what_an_sa_rl_perturbation_moves(tmp_path):
-    from frm_recipes.adversary import (
-        ADVERSARY,
+    from frm_recipes.adversary import ADVERSARY, adversary_dir
+    from frm_recipes.measurement import make_states
+    from torchrl_frm.attacks.trainer import (
         AdversarySettings,
         adversary_action_spec,
-        adversary_dir,
         make_adversary_networks,
     )
-    from frm_recipes.measurement import make_states
 
     run = saved_run(tmp_path)
     script = load("study/audit_attacks")

@@ -34,9 +34,9 @@ from frm_recipes.factories import (
     make_networks,
     make_optimizers,
 )
-from frm_recipes.measurement import MIDDLE
 from frm_recipes.runs import run_name
 from frm_recipes.schedules import eps_at, lr_at, set_lr, step_size_at
+from torchrl_frm.audit import MIDDLE
 from torchrl_frm.envs import OBS_DIM
 from torchrl_frm.envs.faults import FAULTS, SensorFaults, fault
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT

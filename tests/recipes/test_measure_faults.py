@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from frm_recipes.factories import make_scene_env
-from frm_recipes.measurement import SEVERITIES, fault_rollout
+from frm_recipes.measurement import fault_rollout
 from frm_recipes.runs import load_run, write_json
+from torchrl_frm.audit import SEVERITIES
 from torchrl_frm.envs.evaluation import cat_evaluation
 from torchrl_frm.envs.faults import fault
 

@@ -13,7 +13,8 @@ from frm_recipes.config import load_config
 from frm_recipes.factories import make_loss, make_networks, make_optimizers
 from frm_recipes.runs import safe_load
 from frm_recipes.transitions import make_n_step, timeout_as_terminal
-from frm_recipes.update import NonFiniteError, NonFiniteGuard, UpdateStep, timed
+from frm_recipes.update import NonFiniteError, NonFiniteGuard, make_update_step
+from torchrl_frm.update import timed
 
 from conftest import RECIPES, TINY
 
@@ -34,7 +35,7 @@ def build(overrides, seed=0):
     actor, qvalue = make_networks(cfg, env, device)
     loss, target_updater = make_loss(cfg, actor, qvalue, env, device)
     optimizers = make_optimizers(cfg, loss)
-    return loss, UpdateStep(cfg, loss, optimizers, target_updater)
+    return loss, make_update_step(cfg, loss, optimizers, target_updater)
 
 
 def batch(seed, size=64):

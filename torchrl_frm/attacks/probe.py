@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torch import Tensor
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+from torchrl.data import TensorSpec
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ValueOperator
 from torchrl.objectives import LossModule, SACLoss, TD3Loss
 
 from torchrl_frm.objectives._frm import _infer_feature_key
@@ -27,6 +30,8 @@ class PolicyProbe:
 
     Attributes:
         stochastic: ``True`` for SAC.
+        has_critic: ``False`` for a probe of an actor alone (`from_actor`): the attacks and
+            metrics that read a critic refuse it.
     """
 
     def __init__(
@@ -58,6 +63,29 @@ class PolicyProbe:
         self.value_key = keys.state_action_value
         self._actor_params = loss.actor_network_params.detach()
         self._q_params = loss.qvalue_network_params.detach()[qvalue_head]
+        self.has_critic = True
+
+    @classmethod
+    def from_actor(
+        cls,
+        actor: TensorDictModuleBase,
+        action_spec: TensorSpec,
+        feature_dim: int,
+        *,
+        feature_key="observation",
+    ) -> PolicyProbe:
+        """A probe of a deterministic actor alone: a saved TD3 or DDPG policy without its critic.
+
+        ``actor`` reads ``feature_key`` (``[*batch, feature_dim]``) and writes the action
+        (``action_spec``, unbatched). `qvalue` raises: there is no critic to read.
+        """
+        placeholder = ValueOperator(
+            nn.Linear(feature_dim + action_spec.shape[-1], 1), in_keys=[feature_key, "action"]
+        )
+        loss = TD3Loss(actor, placeholder, action_spec=action_spec, num_qvalue_nets=1)
+        probe = cls(loss, feature_key=feature_key)
+        probe.has_critic = False
+        return probe
 
     def features(self, batch: TensorDictBase) -> Tensor:
         """The clean features of ``batch`` (the encoder's output when the loss has one)."""
@@ -80,6 +108,8 @@ class PolicyProbe:
 
     def qvalue(self, batch: TensorDictBase, feature: Tensor, action: Tensor) -> Tensor:
         """``Q(feature, action)``, shape ``[*batch]``."""
+        if not self.has_critic:
+            raise ValueError("this probe has no critic (PolicyProbe.from_actor): pass the loss.")
         td = self._at(batch, feature)
         td.set(self.action_key, action)
         with self._q_params.to_module(self.loss.qvalue_network, preserve_module_state=False):
