@@ -123,6 +123,21 @@ def summary_table(groups: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
+def _difference(
+    a: str, b: str, samples: dict[str, list[float]], rng: np.random.Generator
+) -> tuple[str, str] | None:
+    """``(95% CI of (a - b) in brackets, state)`` over the runs of ``samples``.
+
+    ``better`` when the interval lies below 0, ``worse`` above, else ``unclear``; None without
+    enough runs on either side.
+    """
+    if not enough(samples):
+        return None
+    statistic: Callable = lambda m: m[a] - m[b]  # noqa: E731
+    low, high = interval(bootstrap(samples, statistic, rng))
+    return bounds(low, high), "better" if high < 0 else "worse" if low > 0 else "unclear"
+
+
 def _difference_states(
     groups: dict[str, list[dict]], pairs: list[tuple[str, str]], rng: np.random.Generator
 ) -> tuple[list[str], dict[tuple[str, str], str]]:
@@ -130,12 +145,9 @@ def _difference_states(
     rows, states = [], {}
     for a, b in pairs:
         samples = {a: [fault_score(r) for r in groups[a]], b: [fault_score(r) for r in groups[b]]}
-        if not enough(samples):
-            continue
-        statistic: Callable = lambda m, x=a, y=b: m[x] - m[y]  # noqa: E731
-        low, high = interval(bootstrap(samples, statistic, rng))
-        rows.append(f"{a} - {b} {bounds(low, high)}")
-        states[(a, b)] = "better" if high < 0 else "worse" if low > 0 else "unclear"
+        if (found := _difference(a, b, samples, rng)) is not None:
+            rows.append(f"{a} - {b} {found[0]}")
+            states[(a, b)] = found[1]
     return rows, states
 
 
@@ -202,12 +214,9 @@ def fault_claims(groups: dict[str, list[dict]]) -> list[dict]:
                 ]
                 for n in (name, baseline)
             }
-            if not enough(samples):
-                continue
-            statistic: Callable = lambda m, x=name, y=baseline: m[x] - m[y]  # noqa: E731
-            low, high = interval(bootstrap(samples, statistic, rng))
-            rows.append(f"{name} - {baseline} {bounds(low, high)}")
-            states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
+            if (found := _difference(name, baseline, samples, rng)) is not None:
+                rows.append(f"{name} - {baseline} {found[0]}")
+                states.append(found[1])
         if len(states) == len(BASELINES):
             per_variant.append(
                 "better"
@@ -309,11 +318,8 @@ def held_out_rows(groups: dict[str, list[dict]], held_out: tuple[str, ...]) -> l
                 name: unseen,
                 baseline: [fault_score(r, names=held_out) for r in groups[baseline]],
             }
-            if enough(samples):
-                statistic: Callable = lambda m, x=name, y=baseline: m[x] - m[y]  # noqa: E731
-                low, high = interval(bootstrap(samples, statistic, rng))
-                difference = bounds(low, high)
-                state = "better" if high < 0 else "worse" if low > 0 else "unclear"
+            if (found := _difference(name, baseline, samples, rng)) is not None:
+                difference, state = found
         lines.append(
             f"| {name} ({len(group)}) | {', '.join(n for n in FAULTS if n in trained) or 'none'} "
             f"| {mean_std(unseen)} | {mean_std(seen)} | {difference} | "
@@ -340,13 +346,9 @@ def held_out_claims(groups: dict[str, list[dict]], held_out: tuple[str, ...]) ->
     def rows_and_states(pairs):
         rows, states = [], []
         for a, b in pairs:
-            samples = {a: score[a], b: score[b]}
-            if not enough(samples):
-                continue
-            statistic: Callable = lambda m, x=a, y=b: m[x] - m[y]  # noqa: E731
-            low, high = interval(bootstrap(samples, statistic, rng))
-            rows.append(f"{a} - {b} {bounds(low, high)}")
-            states.append("better" if high < 0 else "worse" if low > 0 else "unclear")
+            if (found := _difference(a, b, {a: score[a], b: score[b]}, rng)) is not None:
+                rows.append(f"{a} - {b} {found[0]}")
+                states.append(found[1])
         return rows, states
 
     pairs = [(b, cats[td_loss(groups[b])]) for b in baselines if td_loss(groups[b]) in cats]
