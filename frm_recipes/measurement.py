@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from frm_recipes.factories import make_scene_env
 from frm_recipes.runs import load_run, parse_cell_name, saved_config
 from torchrl_frm.attacks import PolicyProbe
-from torchrl_frm.audit import families
+from torchrl_frm.audit import families, strongest_attack
 from torchrl_frm.audit.families import SceneEnv
 from torchrl_frm.pgd import PGDConfig
 
@@ -40,16 +40,15 @@ def transfer_source(run_dir: Path, seeds: int = 5) -> Path:
 
 
 def strongest(cells: dict[str, dict], eps: float) -> dict:
-    """The attack with the highest failure rate at ``eps`` (mean of the two modes)."""
+    """The attack with the highest failure rate at ``eps`` (mean of the two modes).
 
-    def failure(summary: dict) -> float:
-        return (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
-
+    Ties: `torchrl_frm.audit.strongest_attack`'s rule (the other metrics, then the name).
+    """
     at_eps = {attack: runs[f"{eps:g}"] for attack, runs in cells.items() if f"{eps:g}" in runs}
     if not at_eps:
         return {}
-    name = max(at_eps, key=lambda attack: (failure(at_eps[attack]), attack))
-    return {"attack": name, "failure_rate": failure(at_eps[name]), **at_eps[name]}
+    name, failure = strongest_attack(at_eps, "failure")
+    return {"attack": name, "failure_rate": failure, **at_eps[name]}
 
 
 def scene_envs(cfg: dict, backend: str = "batched") -> SceneEnv:

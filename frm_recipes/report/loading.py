@@ -238,17 +238,20 @@ def under_attack(run: dict, eps: float, metric: str) -> float | None:
     """``metric`` (``normal/failure_rate``, ...) under the strongest attack at ``eps`` (0: clean).
 
     The strongest by failure (mean of both modes; `torchrl_frm.audit.strongest_attack`'s ties)
-    of the gradient attacks: the audit's re-run where it re-ran them at ``eps`` (it replaces
-    the attack record's figure), else the attack record's choice. ``failure_rate`` alone: the
-    mean of the two traffic modes. None where the run has no such measurement.
+    of the gradient attacks at ``eps``: the audit's re-run where it re-ran them (it replaces the
+    attack record's cells), else the attack record's cells. ``failure_rate`` alone: the mean of
+    the two traffic modes. None where the run has no such measurement.
     """
     if eps == 0:
         cell = attack_cell(run, "clean", eps)
-    elif (rerun := _audit_rerun(run, eps)) is not None:
-        attacks = {name: rerun[name] for name in rerun if name != "clean"}
-        cell = attacks[strongest_attack(attacks, "failure")[0]]
     else:
-        cell = (run.get("attacks") or {}).get("strongest", {}).get(f"{eps:g}")
+        rerun = _audit_rerun(run, eps)
+        record = (run.get("attacks") or {}).get("cells", {})
+        names = [n for n in rerun if n != "clean"] if rerun else list(record)
+        attacks = {n: c for n in names if (c := attack_cell(run, n, eps)) is not None}
+        found = strongest_attack(attacks, "failure")
+        stored = (run.get("attacks") or {}).get("strongest", {}).get(f"{eps:g}")
+        cell = stored if found is None else attacks[found[0]]  # a record of the choice alone
     if not cell:
         return None
     if metric == "failure_rate":

@@ -30,9 +30,11 @@ def _modes(summary: dict, key: str) -> float:
 def cell(run: dict, backend: str, attack: str, key: str = "failure_rate") -> float | None:
     """One run's figure on ``backend`` (``attack``: clean or one of `ATTACKS`), None if absent.
 
-    ``push``: the push with the highest failure; ``learned``: the strongest learned adversary;
-    ``every``: the highest of MAD, the strongest push and the learned adversary.
+    ``push``: the strongest push by ``key``; ``learned``: the strongest learned adversary;
+    ``every``: the strongest of MAD, the strongest push and the learned adversary. The
+    strongest raises a rate and lowers route completion (`torchrl_frm.audit.METRICS`).
     """
+    worst = min if key == "route_completion" else max
     record = (run.get("metadrive") or {}).get(backend) or {}
     if attack == "clean":
         return _modes(record["clean"], key) if "clean" in record else None
@@ -41,9 +43,11 @@ def cell(run: dict, backend: str, attack: str, key: str = "failure_rate") -> flo
     if attack in ("push", "learned"):
         section = record.get("directed" if attack == "push" else "learned") or {}
         values = [_modes(summary, key) for summary in section.values()]
-        return max(values) if values else None
-    values = [cell(run, backend, a, key) for a in ("mad", "push", "learned")]
-    return max(v for v in values if v is not None) if any(v is not None for v in values) else None
+        return worst(values) if values else None
+    values = [
+        v for a in ("mad", "push", "learned") if (v := cell(run, backend, a, key)) is not None
+    ]
+    return worst(values) if values else None
 
 
 def measured(groups: dict[str, list[dict]]) -> dict[str, list[dict]]:

@@ -743,3 +743,32 @@ def test_the_audits_rerun_of_the_gradient_attacks_replaces_the_first_figure():
     assert loading.under_attack({"attacks": first}, 0.05, "failure_rate") == pytest.approx(0.6)
     elsewhere = {"attacks": first, "audit": {**rerun, "attack_eps": 0.1}}
     assert loading.under_attack(elsewhere, 0.05, "failure_rate") == pytest.approx(0.6)
+
+
+def test_the_transfer_section_takes_the_strongest_attack_on_each_backend():
+    from frm_recipes.report import transfer
+
+    def summary(failure, completion):
+        keys = {"failure_rate": failure, "route_completion": completion}
+        return {f"{m}/{k}": v for m in ("normal", "adversarial") for k, v in keys.items()}
+
+    def backend(mad, pushes, learned):
+        return {
+            "clean": summary(0.1, 0.95),
+            "mad": summary(*mad),
+            "directed": {f"{k * 90}deg": summary(*p) for k, p in enumerate(pushes)},
+            "learned": {f"seed{k}": summary(*a) for k, a in enumerate(learned)},
+        }
+
+    run = {
+        "metadrive": {
+            "batched": backend((0.3, 0.8), [(0.2, 0.9), (0.6, 0.5)], [(0.5, 0.4)]),
+            "metadrive": backend((0.9, 0.2), [(0.4, 0.6), (0.1, 0.9)], []),
+        }
+    }
+    assert transfer.cell(run, "batched", "push") == 0.6  # not the weaker 0.2
+    assert transfer.cell(run, "batched", "every") == 0.6
+    assert transfer.cell(run, "batched", "every", "route_completion") == 0.4  # the lowest
+    assert transfer.cell(run, "metadrive", "every") == 0.9  # MAD, on this backend
+    assert transfer.cell(run, "metadrive", "learned") is None
+    assert transfer.cell(run, "metadrive", "push", "route_completion") == 0.6

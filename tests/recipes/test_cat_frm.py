@@ -237,8 +237,8 @@ def test_tiny_run_of_each_variant(recipe, tmp_path, algorithm, variant):
 @pytest.mark.slow
 def test_kill_and_resume_reaches_the_same_total(tmp_path):
     frames = [
-        "collector.total_frames=2400",
-        "eval.interval_frames=1200",
+        "collector.total_frames=1280",
+        "eval.interval_frames=640",
         "output.checkpoint_interval_frames=320",
     ]
     command = [
@@ -265,9 +265,9 @@ def test_kill_and_resume_reaches_the_same_total(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "resuming" in done.stdout
     record = json.loads((run_dir / "record.json").read_text())
-    assert record["finished"] and record["final"]["frames"] == 2400
+    assert record["finished"] and record["final"]["frames"] == 1280
     assert len(record["segments"]) == 2 and record["segments"][1]["start_frames"] > 0
-    assert [h["frames"] for h in record["history"]] == [1200, 2400]
+    assert [h["frames"] for h in record["history"]] == [640, 1280]
     again = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert "already finished" in again.stdout
 
@@ -440,6 +440,7 @@ def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
         "env.backend=highway",
         "env.num_envs=2",
         "collector.frames_per_batch=40",
+        "collector.total_frames=320",  # 4 random batches, then 4 with updates
         "eval.num_scenarios=2",
         f"output.dir={tmp_path}",
     ]
@@ -447,7 +448,8 @@ def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     (run_dir,) = tmp_path.iterdir()
     record = json.loads((run_dir / "record.json").read_text())
-    assert record["finished"] and record["final"]["frames"] == 640
+    assert record["finished"] and record["final"]["frames"] == 320
+    assert record["history"][-1]["train/updates"] > 0
 
 
 def test_a_profile_applies_before_the_command_line():

@@ -53,8 +53,8 @@ def test_a_robust_preset_is_a_cell_of_its_own(study, tmp_path, capsys):
 def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
     longer = [
-        "collector.total_frames=2400",
-        "eval.interval_frames=1200",
+        "collector.total_frames=1280",
+        "eval.interval_frames=640",
         "output.checkpoint_interval_frames=320",
     ]
     command = [
@@ -86,7 +86,7 @@ def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     cell = tmp_path / "r" / "cat_seed1"
     assert sorted(p.name for p in cell.iterdir()) == ["critic.pt", "policy.pt", "record.json"]
     record = json.loads((cell / "record.json").read_text())
-    assert record["finished"] and record["final"]["frames"] == 2400
+    assert record["finished"] and record["final"]["frames"] == 1280
     assert record["config"]["profile"] == "driver" and record["config"]["seed"] == 1
     again = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "start" not in again.stdout

@@ -108,8 +108,9 @@ def test_gradient_norm_is_the_norm_of_the_step_gradient():
 
 @pytest.mark.slow
 def test_compiled_update_matches_eager():
-    # the critic side's double-backward graph under inductor; the actor side's PGD is traced in
-    # test_a_compiled_frm_loss_stops_recompiling_under_an_eps_warm_up (joint costs 1.7x here)
+    # the critic side's double-backward graph under inductor; the actor side's PGD and an eps
+    # schedule without recompiles are traced in tests/objectives/test_compiled.py (joint costs
+    # 1.7x here)
     base = ["loss.variant=critic", "optim.fused=false"]
     compiled, out_compiled = run([*base, "compile.compile=true"])
     eager, out_eager = run(base)
@@ -303,26 +304,6 @@ def test_cuda_graph_modes_are_refused_without_a_gpu(mode):
     with pytest.raises(ValueError, match=f"compile_mode={mode} replays CUDA graphs"):
         load_config(["compile.compile=true", f"compile.compile_mode={mode}", "env.device=cpu"])
     load_config(["compile.compile=false", f"compile.compile_mode={mode}", "env.device=cpu"])
-
-
-@pytest.mark.slow
-def test_a_compiled_frm_loss_stops_recompiling_under_an_eps_warm_up():
-    # eps changes every batch under a warm-up: a guard on each new float would recompile until
-    # the cache limit and then run eager; the graphs must stop growing once eps turns dynamic
-    from torch._dynamo.utils import counters
-
-    torch._dynamo.reset()
-    counters.clear()
-    loss, _ = build(["loss.variant=joint", "loss.step_ratio=5"])
-    compiled = torch.compile(
-        lambda td: loss.value_loss(td)[0] + loss.actor_loss(td)[0], backend="eager"
-    )
-    graphs = []
-    for eps in (0.01, 0.02, 0.03, 0.04, 0.05, 0.06):
-        loss.eps, loss.step_size = eps, eps / 5
-        compiled(batch(0))
-        graphs.append(counters["stats"]["unique_graphs"])
-    assert graphs[3] == graphs[4] == graphs[5], graphs
 
 
 def test_timers_wait_for_a_gpu_at_the_end_of_their_section(monkeypatch):
