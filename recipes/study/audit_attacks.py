@@ -71,7 +71,7 @@ from torchrl_frm.attacks.trainer import (
     evaluate_adversary,
     make_adversary_networks,
 )
-from torchrl_frm.audit import push_directions
+from torchrl_frm.audit import push_directions, strongest_attack
 from torchrl_frm.audit.families import blackbox_rollout
 from torchrl_frm.envs import TEST_IDS
 from torchrl_frm.envs.evaluation import CATEvaluation, run_episodes
@@ -179,11 +179,11 @@ def burst_rollout(run_dir: Path, policy: BurstAttack, scenario_ids, groups: int)
 
 
 def strongest_push(directed: dict[str, dict]) -> str:
-    """The push angle with the highest unsafe rate (mean of both modes)."""
-    return max(
-        directed,
-        key=lambda a: directed[a]["normal/unsafe_rate"] + directed[a]["adversarial/unsafe_rate"],
-    )
+    """The push angle with the highest unsafe rate (mean of both modes).
+
+    Ties: the audit's rule (`torchrl_frm.audit.strongest_attack`).
+    """
+    return strongest_attack(directed, "unsafe")[0]
 
 
 def learned_per_state(run_dir: Path, probe: PolicyProbe) -> dict:

@@ -152,3 +152,12 @@ def test_an_adversarially_trained_run_is_audited_under_its_own_adversary(tmp_pat
     plain = saved_run(tmp_path / "plain")
     script.main([str(plain), "--scenes", "2", "--sections", "training_adversary"])
     assert not (plain / "audit.json").exists()  # nothing to record for a plain run
+
+
+def test_the_burst_push_is_the_most_unsafe_one_and_a_tie_goes_to_the_more_failing():
+    def cell(unsafe, failure):
+        keys = {"unsafe_rate": unsafe, "failure_rate": failure, "route_completion": 0.9}
+        return {f"{m}/{k}": v for m in ("normal", "adversarial") for k, v in keys.items()}
+
+    directed = {"0deg": cell(0.1, 0.2), "135deg": cell(0.245, 0.315), "225deg": cell(0.245, 0.425)}
+    assert load("study/audit_attacks").strongest_push(directed) == "225deg"  # joint_atla seed 0
