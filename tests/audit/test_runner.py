@@ -101,3 +101,28 @@ def test_the_black_box_family_needs_a_source_and_the_policy_must_be_a_loss():
         audit(keeper_loss(), AuditConfig(families=("black-box",)), progress=False)
     with pytest.raises(ValueError, match="policy: expected a TD3Loss or SACLoss"):
         audit(keeper_actor(), AuditConfig(families=()), progress=False)
+
+
+def test_a_sac_policy_is_audited_with_its_own_critic_and_deterministically():
+    from torchrl.objectives import SACLoss
+
+    from conftest import make_sac_nets
+
+    actor, critic = make_sac_nets(obs_dim=OBS_DIM)
+    loss = SACLoss(actor, critic, action_spec=SPEC)
+    config = AuditConfig(scenes=2, families=("gradient",), pgd_steps=2, pgd_restarts=0)
+    record = audit(loss, config, progress=False)
+    assert set(record.attacks["gradient"]) == {"random", "MAD", "own critic"}
+    assert audit(loss, config, progress=False).attacks == record.attacks  # SAC's mean action
+
+
+def test_the_audit_drives_on_metadrive_when_asked():
+    pytest.importorskip("metadrive")
+    config = AuditConfig(scenes=2, backend="metadrive", families=())  # each family: an engine
+    record = audit(keeper_loss(), config, progress=False)
+    ids = list(TEST_IDS)[:2]
+    env = make_driving_env(
+        "metadrive", 2, scenario_ids=ids, scenario_order="cycle", terminate_on_crash=True
+    )
+    assert record.clean == cat_evaluation(env, IDMLaneKeeper().as_policy(), ids).summary()
+    env.close()
