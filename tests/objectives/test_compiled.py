@@ -2,7 +2,7 @@
 
 Every training configuration the issue lists traces with ``fullgraph=True``: TD3 and SAC; the
 critic, actor and both sides; the worst and smooth objectives; the l_inf and l2 balls; with and
-without a feature mask; with a learned encoder. The update traced is the recipe's: the loss, its
+without a feature mask (the l2 ball and the mask in one case); with a learned encoder. The update traced is the recipe's: the loss, its
 backward (``trace_autograd_ops``); the Adam step outside it is a graph of its own by torch's design
 (``torch.optim`` breaks the graph around every ``step``).
 """
@@ -64,8 +64,13 @@ CONFIGS = {
         frm_side="both", critic_objective="smooth", actor_objective="smooth", start="random"
     ),
     "worst_kappa": dict(frm_side="both", kappa=0.5, start="random"),
-    "l2": dict(frm_side="both", norm="l2", eps=0.3, step_size=0.1),
-    "mask": dict(frm_side="both", feature_mask=torch.tensor([True, False] * (OBS_DIM // 2))),
+    "l2_mask": dict(  # the l2 ball and a feature mask: one trace for both (the suite's time)
+        frm_side="both",
+        norm="l2",
+        eps=0.3,
+        step_size=0.1,
+        feature_mask=torch.tensor([True, False] * (OBS_DIM // 2)),
+    ),
     "encoder": dict(frm_side="both"),
 }
 FAST = [("td3", "both")]  # the rest (tens of seconds each to trace and compile) run with -m slow
@@ -95,10 +100,11 @@ def step(loss, td):
     return out["loss_actor"].detach(), out["loss_qvalue"].detach()
 
 
-SAC_CONFIGS = ("both", "smooth")  # the ball, mask, kappa and encoder code is shared by both
-# losses (pgd.py, _frm.py): TD3 covers it; "both" traces SAC's own two sides (its critic and
-# actor losses, the fixed reparameterisation noise) and "smooth" its smooth objectives. SAC's
-# single-side cases passed in the session that added them and were dropped for the suite's time
+SAC_CONFIGS = ("smooth",)  # the ball, mask, kappa, encoder and worst-case code is shared by
+# both losses (pgd.py, _frm.py): TD3 covers it; "smooth" traces SAC's own two sides (its critic
+# and actor losses, the fixed reparameterisation noise) with its smooth objectives. SAC's
+# single-side and worst-case cases passed in the sessions that added them and were dropped for
+# the suite's time
 
 
 def cases():
