@@ -2,9 +2,10 @@
 
 Every training configuration the issue lists traces with ``fullgraph=True``: TD3 and SAC; the
 critic, actor and both sides; the worst and smooth objectives; the l_inf and l2 balls; with and
-without a feature mask (the l2 ball and the mask in one case); with a learned encoder. The update traced is the recipe's: the loss, its
-backward (``trace_autograd_ops``); the Adam step outside it is a graph of its own by torch's design
-(``torch.optim`` breaks the graph around every ``step``).
+without a feature mask (the l2 ball and the mask in one case); with a learned encoder. The
+update traced is the recipe's: the loss, its backward (``trace_autograd_ops``); the Adam step
+outside it is a graph of its own by torch's design (``torch.optim`` breaks the graph around
+every ``step``).
 """
 
 from __future__ import annotations
