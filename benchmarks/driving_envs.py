@@ -191,8 +191,13 @@ def metadrive_frames_per_second(num_envs: int, keeper, steps: int, parallel: boo
     return rate
 
 
-def _kinematic_drive(speed: float, action: tuple[float, float], frames: int) -> list[tuple]:
-    """highway-env's kinematic bicycle (`traffic.move`, both other backends) from rest pose."""
+def _kinematic_drive(
+    speed: float, action: tuple[float, float], frames: int, ego=None
+) -> list[tuple]:
+    """highway-env's kinematic bicycle (`traffic.move`, both other backends) from rest pose.
+
+    ``ego``: the batched backend's other ego model (`torchrl_frm.envs.dynamics`) instead.
+    """
     zeros = torch.zeros(1, 1, dtype=torch.float64)
     scene = traffic.Traffic(
         state=torch.tensor([[[100.0, 4.0, 0.0, speed]]], dtype=torch.float64),
@@ -214,7 +219,7 @@ def _kinematic_drive(speed: float, action: tuple[float, float], frames: int) -> 
     states = []
     for _ in range(frames):
         command = scene.action.clone()
-        traffic.move(scene, SIM_DT)
+        traffic.move(scene, SIM_DT, ego)
         scene.action = command
         states.append(tuple(scene.state[0, 0].tolist()))
     return states

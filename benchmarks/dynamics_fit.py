@@ -21,8 +21,11 @@ Two models fitted to MetaDrive on that grid, judged on held-out points between i
 - lookup: the grid's responses, interpolated bilinearly in (speed, action).
 
 The JSON has every response, the parametric parameters and each model's RMS error against
-MetaDrive on the grid and held out (the kinematic bicycle's, unfitted, beside them). Needs the
-``metadrive`` extra.
+MetaDrive on the grid and held out, beside the kinematic bicycle's (unfitted) and the batched
+backend's ``dynamics="metadrive"`` ego (``calibrated``: the lookup as `torchrl_frm.envs.dynamics`
+drives it, frame by frame), and CAT's protocol with the IDM keeper on the 100 test scenes on
+the batched backend with either ego and on MetaDrive (``keeper``). Needs the ``metadrive``
+extra.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from torchrl_frm.envs.adversary import SIM_DT
+from torchrl_frm.envs.dynamics import EgoDynamics
 from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
 from torchrl_frm.machine import machine_label
 
@@ -51,6 +55,7 @@ HELD_OUT = {  # between the grid's points: where a fit is judged
 YAW_FRAMES = 20  # 2 s
 ACCEL_FRAMES = 5  # 0.5 s
 BENCHMARKS = Path(__file__).resolve().parent
+METADRIVE_EGO = EgoDynamics.metadrive()  # the batched backend's dynamics="metadrive" ego
 
 
 def _kinematic_drive():
@@ -186,6 +191,9 @@ def drives(cases: list[tuple[str, float, float, float]]) -> list[dict]:
                 "metadrive": target,
                 "metadrive_mean_speed": mean_speed,
                 "kinematic": response(kind, speed, kinematic(speed, (pedal, steer), frames))[0],
+                "calibrated": response(
+                    kind, speed, kinematic(speed, (pedal, steer), frames, METADRIVE_EGO)
+                )[0],
             }
         )
     return rows
@@ -221,9 +229,41 @@ def measure() -> dict:
                 "parametric": rms(model(params, x, v), target),
                 "lookup": rms(table(x, v), target),
                 "lookup_max_abs": float(np.max(np.abs(table(x, v) - target))),
+                "calibrated": rms(arrays(chosen, "calibrated"), target),
             }
         out[kind] = {"parametric_fit": params, "rms": errors}
     return out
+
+
+def keeper_parity(scenes: int = 100) -> dict:
+    """CAT's protocol with the scripted IDM keeper on the first ``scenes`` test scenes.
+
+    On the batched backend with each ego model, and on MetaDrive (reactive traffic).
+    """
+    from torchrl_frm.envs import TEST_IDS, IDMLaneKeeper, cat_evaluation, make_driving_env
+
+    ids = list(TEST_IDS)[:scenes]
+    out = {}
+    for name, backend, dynamics in (
+        ("kinematic", "batched", "kinematic"),
+        ("calibrated", "batched", "metadrive"),
+        ("metadrive", "metadrive", "kinematic"),
+    ):
+        env = make_driving_env(
+            backend,
+            scenes,
+            scenario_ids=ids,
+            scenario_order="cycle",
+            terminate_on_crash=True,
+            dynamics=dynamics,
+        )
+        summary = cat_evaluation(env, IDMLaneKeeper().as_policy(), ids).summary()
+        env.close()
+        out[name] = {k: v for k, v in summary.items() if k.split("/")[1] in KEEPER_METRICS}
+    return out
+
+
+KEEPER_METRICS = ("crash_rate", "out_of_road_rate", "route_completion", "mean_speed")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -232,6 +272,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     report = measure()
+    report["keeper"] = keeper_parity()
     text = json.dumps(report, indent=2)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -15,6 +15,7 @@ import yaml
 from torch import nn
 
 from torchrl_frm.envs import BACKENDS, TEST_IDS
+from torchrl_frm.envs.dynamics import DYNAMICS
 from torchrl_frm.envs.faults import SensorFaults
 from torchrl_frm.envs.metadrive.scene import TRAFFIC_MODES
 from torchrl_frm.envs.observation import OBSERVATION_LAYOUT
@@ -52,10 +53,11 @@ LATER_ENV_KEYS = {
     "faults": {f.name: f.default for f in fields(SensorFaults)},
     "fault_split": False,
     "traffic": "reactive",
+    "dynamics": "kinematic",
 }
-"""Env keys added after the study (sensor faults in training, MetaDrive's traffic), at their
-study values: as `LATER_LOSS_KEYS`, a saved config without them means these values and hashes
-as before."""
+"""Env keys added after the study (sensor faults in training, MetaDrive's traffic, the batched
+ego's model), at their study values: as `LATER_LOSS_KEYS`, a saved config without them means
+these values and hashes as before."""
 PERCEPTION_BLOCKS = ("side_detector", "lane_detector", "lidar", "nearest_vehicles")
 """The blocks of the robust presets' mask (``recipes/robust/*_mask.yaml``): 84 of 101 features."""
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
@@ -218,6 +220,12 @@ def validate_config(cfg: dict) -> None:
             and (env["backend"] == "metadrive" or env.get("traffic", "reactive") == "reactive"),
             f"env.traffic must be one of {TRAFFIC_MODES} (replay: the metadrive backend only), "
             f"got {env.get('traffic')!r}",
+        ),
+        (
+            env.get("dynamics", "kinematic") in DYNAMICS
+            and (env["backend"] == "batched" or env.get("dynamics", "kinematic") == "kinematic"),
+            f"env.dynamics must be one of {DYNAMICS} (metadrive: the batched backend only), "
+            f"got {env.get('dynamics')!r}",
         ),
         (
             loss["variant"] in VARIANTS,

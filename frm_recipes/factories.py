@@ -49,6 +49,7 @@ def make_env(cfg: dict, device: torch.device) -> EnvBase:
         device=device if env_cfg["backend"] == "batched" else "cpu",
         faults=training_faults(env_cfg),
         traffic=env_cfg.get("traffic", "reactive"),
+        dynamics=env_cfg.get("dynamics", "kinematic"),
     )
 
 
@@ -65,6 +66,7 @@ def make_eval_env(cfg: dict, device: torch.device) -> EnvBase:
         bank_seed=cfg["env"]["bank_seed"],
         device=device if backend == "batched" else "cpu",
         traffic=cfg["env"].get("traffic", "reactive"),
+        dynamics=cfg["env"].get("dynamics", "kinematic"),
     )
 
 
@@ -88,6 +90,7 @@ def make_scene_env(
     ``faults``: sensor faults (per-env severities allowed; default none, whatever the run
     trained with). ``backend``: ``"batched"`` or ``"metadrive"`` (every env's car in one
     MetaDrive engine in a worker process; ``traffic`` its background, close the env after use).
+    The batched backend's ego moves as the run's did (``env.dynamics``); MetaDrive's is its own.
     """
     if backend not in ("batched", "metadrive"):
         raise ValueError(f"scene envs are batched or metadrive, got {backend!r}")
@@ -101,6 +104,7 @@ def make_scene_env(
         bank_seed=cfg["env"]["bank_seed"],
         faults=faults,
         traffic=traffic,
+        dynamics=cfg["env"].get("dynamics", "kinematic") if backend == "batched" else "kinematic",
     )
 
 

@@ -26,6 +26,7 @@ from torchrl_frm.envs.adversary import (
     EgoMemory,
     reference_trajectory,
 )
+from torchrl_frm.envs.dynamics import ego_dynamics
 from torchrl_frm.envs.faults import FaultySensors, SensorFaults
 from torchrl_frm.envs.observation import OBS_DIM, observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
@@ -84,6 +85,9 @@ class BatchedDrivingEnv(EnvBase):
         faults: sensor faults ([`SensorFaults`][torchrl_frm.envs.faults.SensorFaults] or a
             mapping of its fields; per-env severities allowed): what the ego perceives. None or
             every severity 0: the fault-free observation.
+        dynamics: the ego's model (`torchrl_frm.envs.dynamics.DYNAMICS`): ``"kinematic"``
+            (highway-env's bicycle, as every other vehicle) or ``"metadrive"`` (MetaDrive's car,
+            measured: `torchrl_frm.envs.dynamics`).
 
     Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
     `torchrl_frm.envs.specs`.
@@ -104,6 +108,7 @@ class BatchedDrivingEnv(EnvBase):
         lane_changes: bool = True,
         dense: bool | None = None,
         faults: SensorFaults | Mapping | None = None,
+        dynamics: str = "kinematic",
     ) -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -122,6 +127,7 @@ class BatchedDrivingEnv(EnvBase):
         self.reward_config = RewardConfig.from_dict(reward)
         self.dtype = dtype
         self.lane_changes = bool(lane_changes)
+        self.ego_dynamics = ego_dynamics(dynamics)
         self.dense = self.device.type != "cpu" if dense is None else bool(dense)
         self.adversary = CATAdversary()
         self._all = self.bank.batch(range(len(self.bank)), device=self.device, dtype=dtype)
@@ -416,7 +422,7 @@ class BatchedDrivingEnv(EnvBase):
 
     def _simulate_frame(self, traffic: Traffic) -> None:
         """One 0.1 s frame of every env, in place (the MetaDrive backend moves the ego itself)."""
-        simulate_frame(traffic, SIM_DT, self.lane_changes, self.dense)
+        simulate_frame(traffic, SIM_DT, self.lane_changes, self.dense, self.ego_dynamics)
 
     def _record(self, ends: torch.Tensor) -> None:
         episode, ego = self.episode, self.traffic.state[:, 0, :3]

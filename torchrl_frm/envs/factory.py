@@ -36,6 +36,7 @@ def make_driving_env(
     dense: bool | None = None,
     faults: SensorFaults | Mapping | None = None,
     traffic: str = "reactive",
+    dynamics: str = "kinematic",
 ) -> EnvBase:
     """A TorchRL driving env ready for a ``Collector``.
 
@@ -74,6 +75,9 @@ def make_driving_env(
             mapping of its fields (per-env severities: the batched backend only). None: none.
         traffic: the MetaDrive backend's background traffic: ``"reactive"`` (the package's
             traffic model, co-simulated) or ``"replay"`` (logs recorded behind the IDM keeper).
+        dynamics: the batched backend's ego model (`torchrl_frm.envs.dynamics.DYNAMICS`):
+            ``"kinematic"`` (highway-env's bicycle, every vehicle's) or ``"metadrive"``
+            (MetaDrive's car, measured).
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway
@@ -95,6 +99,11 @@ def make_driving_env(
         )
     if backend != "metadrive" and traffic != "reactive":
         raise ValueError(f"traffic={traffic!r} is a MetaDrive-backend option")
+    if backend != "batched" and dynamics != "kinematic":
+        raise ValueError(
+            f"dynamics={dynamics!r} is a batched-backend option (the {backend} backend's ego "
+            "is its own)"
+        )
     ids = [int(i) for i in scenario_ids]
     if not ids:
         raise ValueError("scenario_ids is empty")
@@ -122,6 +131,7 @@ def make_driving_env(
             dtype=dtype,
             dense=dense,
             faults=faults,
+            dynamics=dynamics,
             **base,
         )
     if backend == "metadrive":

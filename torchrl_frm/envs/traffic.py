@@ -13,8 +13,10 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from torchrl_frm.envs.dynamics import EgoDynamics
 from torchrl_frm.envs.geometry import VEHICLE_DIAGONAL, VEHICLE_LENGTH, box_collisions
 from torchrl_frm.envs.scenarios import LANE_WIDTH, MAX_LANES, SPEED_LIMIT
+from torchrl_frm.envs.specs import ACCELERATION_RANGE, STEERING_RANGE
 
 # highway-env 1.12.1 constants (IDMVehicle, ControlledVehicle, Vehicle).
 ACC_MAX = 6.0
@@ -372,8 +374,12 @@ def change_lane_policy(
     traffic.target_lane = final
 
 
-def move(traffic: Traffic, dt: float) -> None:
-    """One frame of motion: ``Vehicle.step`` for the ego and IDM vehicles; the opponent replays."""
+def move(traffic: Traffic, dt: float, ego: EgoDynamics | None = None) -> None:
+    """One frame of motion: ``Vehicle.step`` for the ego and IDM vehicles; the opponent replays.
+
+    ``ego``: another model of the ego's (slot 0's) response (`torchrl_frm.envs.dynamics`; its
+    yaw rate and acceleration from the action, moving along its heading); None: the bicycle.
+    """
     state = traffic.state
     accel, steering = traffic.action.unbind(-1)
     x, y, heading, speed = state.unbind(-1)
@@ -397,6 +403,8 @@ def move(traffic: Traffic, dt: float) -> None:
         ],
         -1,
     )
+    if ego is not None:
+        driven = _ego_driven(driven, state, traffic.action[:, 0], crashed[:, 0], ego, dt)
     new_state = torch.where((traffic.present & ~traffic.is_replay).unsqueeze(-1), driven, state)
     traffic.plan_frame = (traffic.plan_frame + 1).clamp(max=traffic.plan.shape[1] - 1)
     frame = traffic.plan_frame.reshape(-1, 1, 1).expand(-1, 1, 4)
@@ -407,6 +415,33 @@ def move(traffic: Traffic, dt: float) -> None:
     traffic.impact = torch.zeros_like(traffic.impact)
     traffic.timer = torch.where(traffic.is_idm, traffic.timer + dt, traffic.timer)
     traffic.lane = closest_lane(traffic.state[..., 1], traffic.lanes)
+
+
+def _ego_driven(
+    driven: torch.Tensor,
+    state: torch.Tensor,
+    command: torch.Tensor,
+    crashed: torch.Tensor,
+    ego: EgoDynamics,
+    dt: float,
+) -> torch.Tensor:
+    """``driven`` with the ego's row moved by ``ego`` unless it crashed (then the bicycle's)."""
+    x, y, heading, speed = state[:, 0].unbind(-1)
+    pedal = command[:, 0] / ACCELERATION_RANGE
+    steer = command[:, 1] / STEERING_RANGE
+    rate = ego.yaw_rate(speed, steer)
+    new_speed = (speed + ego.acceleration(pedal) * dt).clamp(0.0, MAX_SPEED)
+    moved = torch.stack(
+        [
+            x + speed * torch.cos(heading) * dt,
+            y + speed * torch.sin(heading) * dt,
+            heading + rate * dt,
+            new_speed,
+        ],
+        -1,
+    )
+    row = torch.where(crashed.unsqueeze(-1), driven[:, 0], moved)
+    return torch.cat([row.unsqueeze(1), driven[:, 1:]], 1)
 
 
 @dataclass
@@ -513,13 +548,17 @@ def collide(traffic: Traffic, dt: float, dense: bool = False) -> None:
 
 
 def simulate_frame(
-    traffic: Traffic, dt: float, lane_changes: bool = True, dense: bool = False
+    traffic: Traffic,
+    dt: float,
+    lane_changes: bool = True,
+    dense: bool = False,
+    ego: EgoDynamics | None = None,
 ) -> None:
     """One frame of ``AbstractEnv._simulate``: act, integrate, check collisions (in place).
 
     ``dense``: no op whose output shape depends on the data (no host sync on a GPU); the same
-    bits as the compacted default (`Selection`, `Pairs`).
+    bits as the compacted default (`Selection`, `Pairs`). ``ego``: `move`'s.
     """
     act(traffic, lane_changes, dense)
-    move(traffic, dt)
+    move(traffic, dt, ego)
     collide(traffic, dt, dense)

@@ -1,0 +1,91 @@
+"""The ego's response to its action: highway-env's kinematic bicycle, or MetaDrive's car.
+
+The batched backend moves every vehicle with highway-env's kinematic bicycle
+(`torchrl_frm.envs.traffic.move`). ``dynamics="metadrive"`` moves the ego instead by
+MetaDrive's default car as measured by ``benchmarks/dynamics_fit.py``
+(``results/benchmarks/dynamics_fit.json``, MetaDrive 0.4.3): its yaw rate looked up in a table
+over (speed, steering action), bilinear, odd in the steering and 0 at rest; its acceleration
+over the pedal action, linear between the measured pedals, the speed kept in ``[0, MAX_SPEED]``;
+the car moves along its heading. Held out between the grid's points the lookup's RMS error is
+0.040 rad/s in yaw rate and 0.196 m/s^2 in acceleration (the bicycle's: 0.278 and 3.437).
+What it leaves out: the tyres' transient (the table holds the yaw rate after 1 s of steering)
+and the speed a hard turn scrubs off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+DYNAMICS = ("kinematic", "metadrive")
+"""The ego models of the batched backend (``make_driving_env(..., dynamics=...)``)."""
+
+YAW_SPEEDS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)  # m/s; at rest a car does not turn
+YAW_STEERS = (0.0, 0.25, 0.5, 0.75, 1.0)  # the steering action's magnitude
+METADRIVE_YAW_RATE = (  # rad/s: rows YAW_SPEEDS, columns YAW_STEERS (dynamics_fit.json)
+    (0.0, 0.0, 0.0, 0.0, 0.0),
+    (0.0, 0.1171, 0.2321, 0.3425, 0.4455),
+    (0.0, 0.2441, 0.4801, 0.7069, 0.9199),
+    (0.0, 0.3669, 0.6985, 0.6702, 0.6261),
+    (0.0, 0.5293, 0.6270, 0.5967, 0.5525),
+    (0.0, 0.5894, 0.5751, 0.5459, 0.5021),
+    (0.0, 0.5492, 0.5340, 0.5050, 0.4614),
+)
+PEDALS = (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)  # the acceleration action
+METADRIVE_ACCELERATION = (-11.6683, -8.3553, -4.5069, -0.3637, 0.6995, 1.3988, 2.7977)
+"""m/s^2 per pedal of `PEDALS`, the same at every speed of 10-30 m/s (dynamics_fit.json)."""
+
+
+def _interp(grid: torch.Tensor, x: torch.Tensor) -> tuple:
+    """Indices and weights of linear interpolation of ``x`` in the sorted ``grid`` (clamped)."""
+    x = x.clamp(grid[0], grid[-1])
+    upper = torch.searchsorted(grid, x.contiguous()).clamp(1, len(grid) - 1)
+    lower = upper - 1
+    weight = (x - grid[lower]) / (grid[upper] - grid[lower])
+    return lower, upper, weight
+
+
+@dataclass(frozen=True)
+class EgoDynamics:
+    """An ego response model: ``yaw_rate(speed, steer)`` and ``acceleration(pedal)``.
+
+    ``steer`` and ``pedal`` are the action's components in ``[-1, 1]``; tables as the module's
+    constants (`metadrive`). Tensors of any shape, on any device and float dtype.
+    """
+
+    yaw_speeds: tuple[float, ...]
+    yaw_steers: tuple[float, ...]
+    yaw_rates: tuple[tuple[float, ...], ...]
+    pedals: tuple[float, ...]
+    accelerations: tuple[float, ...]
+
+    @classmethod
+    def metadrive(cls) -> EgoDynamics:
+        """MetaDrive's default car (the module's tables)."""
+        return cls(YAW_SPEEDS, YAW_STEERS, METADRIVE_YAW_RATE, PEDALS, METADRIVE_ACCELERATION)
+
+    def yaw_rate(self, speed: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
+        """The yaw rate [rad/s]: bilinear in (speed, |steer|), the sign of ``steer``."""
+        like = {"device": speed.device, "dtype": speed.dtype}
+        speeds, steers = (torch.tensor(g, **like) for g in (self.yaw_speeds, self.yaw_steers))
+        table = torch.tensor(self.yaw_rates, **like)
+        i0, i1, wi = _interp(speeds, speed)
+        j0, j1, wj = _interp(steers, steer.abs())
+        top = table[i0, j0] * (1 - wj) + table[i0, j1] * wj
+        bottom = table[i1, j0] * (1 - wj) + table[i1, j1] * wj
+        return torch.sign(steer) * (top * (1 - wi) + bottom * wi)
+
+    def acceleration(self, pedal: torch.Tensor) -> torch.Tensor:
+        """The acceleration [m/s^2], linear between the measured pedals."""
+        like = {"device": pedal.device, "dtype": pedal.dtype}
+        pedals, values = (torch.tensor(g, **like) for g in (self.pedals, self.accelerations))
+        lower, upper, weight = _interp(pedals, pedal)
+        return values[lower] * (1 - weight) + values[upper] * weight
+
+
+def ego_dynamics(name: str) -> EgoDynamics | None:
+    """The model of ``name`` (`DYNAMICS`); None for the kinematic bicycle (every vehicle's)."""
+    if name not in DYNAMICS:
+        raise ValueError(f"dynamics must be one of {DYNAMICS}, got {name!r}")
+    return None if name == "kinematic" else EgoDynamics.metadrive()
