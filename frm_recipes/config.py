@@ -224,7 +224,7 @@ def validate_config(cfg: dict) -> None:
         (
             env.get("dynamics", "kinematic") in DYNAMICS
             and (env["backend"] == "batched" or env.get("dynamics", "kinematic") == "kinematic"),
-            f"env.dynamics must be one of {DYNAMICS} (metadrive: the batched backend only), "
+            f"env.dynamics must be one of {DYNAMICS} (but kinematic: the batched backend only), "
             f"got {env.get('dynamics')!r}",
         ),
         (

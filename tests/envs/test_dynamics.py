@@ -107,3 +107,59 @@ def test_unknown_dynamics_and_other_backends_are_refused():
         BatchedDrivingEnv(2, dynamics="bicycle")
     with pytest.raises(ValueError, match="dynamics='metadrive' is a batched-backend option"):
         make_driving_env("highway", 1, dynamics="metadrive")
+
+
+def test_random_vehicles_stay_in_their_ranges_repeat_per_seed_and_change_per_episode():
+    from torchrl_frm.envs.dynamics import VEHICLE_RANGES
+
+    def factors(seed, resets=1, rows=None):
+        env = BatchedDrivingEnv(6, dynamics="metadrive_random")
+        env.set_seed(seed)
+        env.reset()
+        first = env.ego_dynamics.factors.clone()
+        for _ in range(resets - 1):
+            mask = torch.zeros(6, dtype=torch.bool)
+            mask[rows] = True
+            env.reset(TensorDict({"_reset": mask.unsqueeze(-1)}, [6]))
+        return first, env.ego_dynamics.factors, env
+
+    first, _, env = factors(0)
+    low, high = (
+        torch.tensor(b, dtype=first.dtype) for b in zip(*VEHICLE_RANGES.values(), strict=True)
+    )
+    assert ((first >= low) & (first <= high)).all() and first.std(0).min() > 0
+    assert torch.equal(factors(0)[0], first) and not torch.equal(factors(1)[0], first)
+    _, after, env = factors(0, resets=2, rows=[1, 4])
+    changed = (after != first).any(-1)
+    assert changed.tolist() == [False, True, False, False, True, False]  # the reset rows only
+    state = env.draw_state()
+    other = BatchedDrivingEnv(6, dynamics="metadrive_random")
+    other.set_seed(5)
+    other.reset()
+    other.set_draw_state(state)
+    env.reset()
+    other.reset()
+    assert torch.equal(env.ego_dynamics.factors, other.ego_dynamics.factors)  # a resume's draws
+    scenes = {d: BatchedDrivingEnv(6, dynamics=d) for d in ("metadrive", "metadrive_random")}
+    for each in scenes.values():
+        each.set_seed(0)
+    ids = [each.reset()["scenario_id"] for each in scenes.values()]
+    assert torch.equal(*ids)  # the factors draw from a stream of their own
+
+
+def test_a_random_vehicles_factors_scale_its_turn_and_its_pedals():
+    ego = EgoDynamics.metadrive()
+    plain, scaled = ego, ego.with_factors(torch.tensor([[1.25, 0.8, 0.5, 2.0]]))
+    speed, steer = torch.tensor([10.0]), torch.tensor([0.4])
+    assert scaled.yaw_rate(speed, steer) == pytest.approx(
+        0.8 * plain.yaw_rate(speed, 0.5 * torch.ones(1)).item()
+    )
+    coast = plain.acceleration(torch.tensor([0.0]))
+    throttle, brake = (plain.acceleration(torch.tensor([p])) for p in (0.5, -0.5))
+    assert scaled.acceleration(torch.tensor([0.5])) == pytest.approx(
+        (coast + 0.5 * (throttle - coast)).item()
+    )
+    assert scaled.acceleration(torch.tensor([-0.5])) == pytest.approx(
+        (coast + 2.0 * (brake - coast)).item()
+    )
+    assert scaled.acceleration(torch.tensor([0.0])) == pytest.approx(coast.item())

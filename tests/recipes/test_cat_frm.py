@@ -57,7 +57,7 @@ def recipe():
         ("env.traffic=replay", "replay: the metadrive backend only"),
         ("env.backend=metadrive env.traffic=logs", "env.traffic must be one of"),
         ("env.dynamics=bicycle", "env.dynamics must be one of"),
-        ("env.backend=metadrive env.dynamics=metadrive", "metadrive: the batched backend only"),
+        ("env.backend=metadrive env.dynamics=metadrive", "the batched backend only"),
         ("loss.eps=-0.1", "loss.eps"),
         ("loss.algorithm=ppo", "loss.algorithm"),
         ("collector.init_random_frames=5000", "must exceed the random warm-up"),

@@ -26,7 +26,7 @@ from torchrl_frm.envs.adversary import (
     EgoMemory,
     reference_trajectory,
 )
-from torchrl_frm.envs.dynamics import ego_dynamics
+from torchrl_frm.envs.dynamics import ego_dynamics, sample_factors
 from torchrl_frm.envs.faults import FaultySensors, SensorFaults
 from torchrl_frm.envs.observation import OBS_DIM, observe
 from torchrl_frm.envs.rules import RewardConfig, step_outcome
@@ -35,6 +35,7 @@ from torchrl_frm.envs.specs import ACCELERATION_RANGE, ACTION_DIM, STEERING_RANG
 from torchrl_frm.envs.traffic import RowState, Traffic, closest_lane, simulate_frame
 
 FRAMES_PER_STEP = round(SAMPLE_PERIOD / SIM_DT)
+VEHICLE_SEED = 7919  # offsets the vehicle factors' stream from the scene draws' seed
 NUM_SLOTS = 1 + MAX_BACKGROUND
 PLAN_FRAMES = round(PLAN_HORIZON / SIM_DT) + 1
 CANDIDATE_CHUNK = 128  # scenarios whose adversary candidates are rolled out at once
@@ -86,8 +87,9 @@ class BatchedDrivingEnv(EnvBase):
             mapping of its fields; per-env severities allowed): what the ego perceives. None or
             every severity 0: the fault-free observation.
         dynamics: the ego's model (`torchrl_frm.envs.dynamics.DYNAMICS`): ``"kinematic"``
-            (highway-env's bicycle, as every other vehicle) or ``"metadrive"`` (MetaDrive's car,
-            measured: `torchrl_frm.envs.dynamics`).
+            (highway-env's bicycle, as every other vehicle), ``"metadrive"`` (MetaDrive's car,
+            measured: `torchrl_frm.envs.dynamics`) or ``"metadrive_random"`` (that car scaled
+            per episode over MetaDrive's vehicle types, drawn from a stream of its own).
 
     Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
     `torchrl_frm.envs.specs`.
@@ -128,6 +130,13 @@ class BatchedDrivingEnv(EnvBase):
         self.dtype = dtype
         self.lane_changes = bool(lane_changes)
         self.ego_dynamics = ego_dynamics(dynamics)
+        # per-episode vehicle factors of "metadrive_random": a stream of their own, so the
+        # scene and adversary draws are those of the other models
+        self._vehicles = (
+            torch.Generator(device="cpu").manual_seed(VEHICLE_SEED)
+            if dynamics == "metadrive_random"
+            else None
+        )
         self.dense = self.device.type != "cpu" if dense is None else bool(dense)
         self.adversary = CATAdversary()
         self._all = self.bank.batch(range(len(self.bank)), device=self.device, dtype=dtype)
@@ -173,6 +182,8 @@ class BatchedDrivingEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
+        if self._vehicles is not None:
+            self._vehicles.manual_seed(VEHICLE_SEED + (0 if seed is None else int(seed)))
         if self.sensors is not None:
             self.sensors.seed(seed)
 
@@ -180,12 +191,15 @@ class BatchedDrivingEnv(EnvBase):
         """What the env's next scenario and adversary draws depend on, for a checkpoint.
 
         ``{"generator": bytes, "cycle": int}`` (and ``"faults": bytes``, the sensor faults'
-        draws, when there are faults): plain Python values, so loading a checkpoint with
+        draws, when there are faults; ``"vehicles": bytes``, the vehicle factors' draws of
+        ``dynamics="metadrive_random"``): plain Python values, so loading a checkpoint with
         ``map_location`` onto any device leaves them as they were.
         """
         state = {"generator": self._generator.get_state().numpy().tobytes(), "cycle": self._cycle}
         if self.sensors is not None:
             state["faults"] = self.sensors.get_state()
+        if self._vehicles is not None:
+            state["vehicles"] = self._vehicles.get_state().numpy().tobytes()
         return state
 
     def set_draw_state(self, state: dict) -> None:
@@ -195,6 +209,9 @@ class BatchedDrivingEnv(EnvBase):
         self._cycle = int(state["cycle"])
         if self.sensors is not None and "faults" in state:
             self.sensors.set_state(state["faults"])
+        if self._vehicles is not None and "vehicles" in state:
+            vehicles = torch.frombuffer(bytearray(state["vehicles"]), dtype=torch.uint8)
+            self._vehicles.set_state(vehicles)
 
     # ----------------------------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -213,9 +230,22 @@ class BatchedDrivingEnv(EnvBase):
             else:
                 self.traffic.assign(rows, traffic)
                 self.episode.assign(rows, episode)
+            if self._vehicles is not None:
+                self._draw_vehicles(rows)
         out = self._output(rows=rows)
         out.update(self.full_done_spec.zero())
         return out
+
+    def _draw_vehicles(self, rows: torch.Tensor) -> None:
+        """New vehicle factors for the episodes of ``rows`` (``dynamics="metadrive_random"``)."""
+        drawn = sample_factors(len(rows), self._vehicles).to(self.device, self.dtype)
+        factors = self.ego_dynamics.factors
+        if factors is None:
+            factors = torch.ones(
+                self.num_envs, drawn.shape[-1], device=self.device, dtype=self.dtype
+            )
+        factors = factors.index_copy(0, rows, drawn)
+        self.ego_dynamics = self.ego_dynamics.with_factors(factors)
 
     def _reset_check_done(self, tensordict, tensordict_reset) -> None:
         # TorchRL's check that no done entry is set after a reset reads one ``any()`` back per

@@ -9,17 +9,20 @@ over the pedal action, linear between the measured pedals, the speed kept in ``[
 the car moves along its heading. Held out between the grid's points the lookup's RMS error is
 0.040 rad/s in yaw rate and 0.196 m/s^2 in acceleration (the bicycle's: 0.278 and 3.437).
 What it leaves out: the tyres' transient (the table holds the yaw rate after 1 s of steering)
-and the speed a hard turn scrubs off.
+and the speed a hard turn scrubs off. ``dynamics="metadrive_random"`` scales that car's response
+per episode over MetaDrive's vehicle types (`VEHICLE_RANGES`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import torch
 
-DYNAMICS = ("kinematic", "metadrive")
-"""The ego models of the batched backend (``make_driving_env(..., dynamics=...)``)."""
+DYNAMICS = ("kinematic", "metadrive", "metadrive_random")
+"""The ego models of the batched backend (``make_driving_env(..., dynamics=...)``):
+highway-env's bicycle, MetaDrive's default car, and that car's response scaled per episode over
+MetaDrive's vehicle types (`VEHICLE_RANGES`)."""
 
 YAW_SPEEDS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)  # m/s; at rest a car does not turn
 YAW_STEERS = (0.0, 0.25, 0.5, 0.75, 1.0)  # the steering action's magnitude
@@ -35,6 +38,19 @@ METADRIVE_YAW_RATE = (  # rad/s: rows YAW_SPEEDS, columns YAW_STEERS (dynamics_f
 PEDALS = (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)  # the acceleration action
 METADRIVE_ACCELERATION = (-11.6683, -8.3553, -4.5069, -0.3637, 0.6995, 1.3988, 2.7977)
 """m/s^2 per pedal of `PEDALS`, the same at every speed of 10-30 m/s (dynamics_fit.json)."""
+
+
+VEHICLE_RANGES = {  # factor -> (low, high), relative to the default car's (pg_space.py, 0.4.3)
+    "steer_gain": (35.0 / 40.0, 50.0 / 40.0),  # max steering 35-50 deg over the default's 40
+    "grip": (0.7 / 0.9, 1.0),  # wheel friction 0.7-0.9 over the default's 0.9: the yaw rate
+    "throttle": (350.0 / 800.0, 850.0 / 800.0),  # max engine force over the default's mean 800
+    "brake": (35.0 / 130.0, 180.0 / 130.0),  # max brake force over the default's mean 130
+}
+"""The per-episode factors of ``dynamics="metadrive_random"``, uniform over MetaDrive's vehicle
+types S, M, L, XL and the default (`../shared/notes/robust-training.md`): the steering action is
+multiplied by ``steer_gain`` (then clipped to the table's full lock), the yaw rate by ``grip``,
+the throttle's acceleration by ``throttle`` and the braking beyond coasting by ``brake``. A
+first-order scaling of the measured car, not a measurement of the other types."""
 
 
 def _interp(grid: torch.Tensor, x: torch.Tensor) -> tuple:
@@ -59,6 +75,17 @@ class EgoDynamics:
     yaw_rates: tuple[tuple[float, ...], ...]
     pedals: tuple[float, ...]
     accelerations: tuple[float, ...]
+    factors: torch.Tensor | None = field(default=None, compare=False)
+    """``[N, 4]`` per-row factors in `VEHICLE_RANGES`' order (None: all 1, the default car)."""
+
+    def with_factors(self, factors: torch.Tensor) -> EgoDynamics:
+        """The same tables with per-row factors ``[N, 4]`` (`sample_factors`)."""
+        return replace(self, factors=factors)
+
+    def _factor(self, name: str, like: torch.Tensor) -> torch.Tensor | float:
+        if self.factors is None:
+            return 1.0
+        return self.factors[:, list(VEHICLE_RANGES).index(name)].to(like.device, like.dtype)
 
     @classmethod
     def metadrive(cls) -> EgoDynamics:
@@ -66,7 +93,11 @@ class EgoDynamics:
         return cls(YAW_SPEEDS, YAW_STEERS, METADRIVE_YAW_RATE, PEDALS, METADRIVE_ACCELERATION)
 
     def yaw_rate(self, speed: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
-        """The yaw rate [rad/s]: bilinear in (speed, |steer|), the sign of ``steer``."""
+        """The yaw rate [rad/s]: bilinear in (speed, |steer|), the sign of ``steer``.
+
+        With `factors`: ``speed`` and ``steer`` are ``[N]``, one per row.
+        """
+        steer = (steer * self._factor("steer_gain", steer)).clamp(-1.0, 1.0)
         like = {"device": speed.device, "dtype": speed.dtype}
         speeds, steers = (torch.tensor(g, **like) for g in (self.yaw_speeds, self.yaw_steers))
         table = torch.tensor(self.yaw_rates, **like)
@@ -74,18 +105,40 @@ class EgoDynamics:
         j0, j1, wj = _interp(steers, steer.abs())
         top = table[i0, j0] * (1 - wj) + table[i0, j1] * wj
         bottom = table[i1, j0] * (1 - wj) + table[i1, j1] * wj
-        return torch.sign(steer) * (top * (1 - wi) + bottom * wi)
+        rate = torch.sign(steer) * (top * (1 - wi) + bottom * wi)
+        return rate * self._factor("grip", speed)
 
     def acceleration(self, pedal: torch.Tensor) -> torch.Tensor:
         """The acceleration [m/s^2], linear between the measured pedals."""
         like = {"device": pedal.device, "dtype": pedal.dtype}
         pedals, values = (torch.tensor(g, **like) for g in (self.pedals, self.accelerations))
         lower, upper, weight = _interp(pedals, pedal)
-        return values[lower] * (1 - weight) + values[upper] * weight
+        accel = values[lower] * (1 - weight) + values[upper] * weight
+        if self.factors is None:
+            return accel
+        coast = values[list(self.pedals).index(0.0)]
+        throttle, brake = self._factor("throttle", pedal), self._factor("brake", pedal)
+        return torch.where(
+            pedal > 0, coast + (accel - coast) * throttle, coast + (accel - coast) * brake
+        )
+
+
+def sample_factors(count: int, generator: torch.Generator) -> torch.Tensor:
+    """``[count, 4]`` factors drawn uniformly from `VEHICLE_RANGES` (float64, on the CPU)."""
+    low, high = (
+        torch.tensor(bounds, dtype=torch.float64)
+        for bounds in zip(*VEHICLE_RANGES.values(), strict=True)
+    )
+    return low + (high - low) * torch.rand(
+        count, len(VEHICLE_RANGES), generator=generator, dtype=torch.float64
+    )
 
 
 def ego_dynamics(name: str) -> EgoDynamics | None:
-    """The model of ``name`` (`DYNAMICS`); None for the kinematic bicycle (every vehicle's)."""
+    """The model of ``name`` (`DYNAMICS`); None for the kinematic bicycle (every vehicle's).
+
+    ``"metadrive_random"``: the default car's tables; the env draws its factors per episode.
+    """
     if name not in DYNAMICS:
         raise ValueError(f"dynamics must be one of {DYNAMICS}, got {name!r}")
     return None if name == "kinematic" else EgoDynamics.metadrive()

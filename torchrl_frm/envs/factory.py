@@ -76,8 +76,9 @@ def make_driving_env(
         traffic: the MetaDrive backend's background traffic: ``"reactive"`` (the package's
             traffic model, co-simulated) or ``"replay"`` (logs recorded behind the IDM keeper).
         dynamics: the batched backend's ego model (`torchrl_frm.envs.dynamics.DYNAMICS`):
-            ``"kinematic"`` (highway-env's bicycle, every vehicle's) or ``"metadrive"``
-            (MetaDrive's car, measured).
+            ``"kinematic"`` (highway-env's bicycle, every vehicle's), ``"metadrive"``
+            (MetaDrive's car, measured) or ``"metadrive_random"`` (that car scaled per episode
+            over MetaDrive's vehicle types).
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway
