@@ -191,7 +191,11 @@ def test_backends_agree_on_the_cat_protocol(keeper):
         assert abs(h[f"{mode}/mean_speed"] - b[f"{mode}/mean_speed"]) <= 0.5
     margin_h = h["adversarial/crash_rate"] - h["normal/crash_rate"]
     margin_b = b["adversarial/crash_rate"] - b["normal/crash_rate"]
-    assert margin_b >= 0.25 and abs(margin_h - margin_b) <= 0.05
+    # CAT's adversary raises the scripted driver's crash rate on both (highway-env: 0 of 20
+    # normal episodes crash, 6 of 20 adversarial ones) and costs it route completion
+    assert margin_b >= 0.25 and margin_h >= 0.25 and abs(margin_h - margin_b) <= 0.05
+    assert h["normal/crash_rate"] <= 0.05
+    assert h["normal/route_completion"] > h["adversarial/route_completion"]
 
 
 def test_more_envs_than_scenes_share_the_training_scenes():

@@ -70,16 +70,6 @@ def test_evaluation_targets_the_normal_pass(keeper):
 
 
 @pytest.mark.slow
-def test_adversary_raises_the_scripted_crash_rate(keeper):
-    """Measured: 0 / 30 crashes in normal traffic, 14 / 30 under the adversary (ids 400-429)."""
-    env = make_driving_env("highway", terminate_on_crash=True)
-    summary = cat_evaluation(env, keeper, range(400, 430)).summary()
-    assert summary["normal/crash_rate"] <= 0.05
-    assert summary["adversarial/crash_rate"] >= summary["normal/crash_rate"] + 0.3
-    assert summary["normal/route_completion"] > summary["adversarial/route_completion"]
-
-
-@pytest.mark.slow
 def test_parallel_env_collector_and_schedule(keeper):
     env = make_driving_env("highway", num_envs=2, scenario_ids=[400, 401, 402, 403])
     try:

@@ -144,8 +144,11 @@ def recipe():
     return load("cat_frm")
 
 
-def test_at_eps_0_the_victim_trains_as_the_plain_run_bit_for_bit(recipe, tmp_path):
+def test_at_eps_0_the_victim_trains_as_the_plain_run_bit_for_bit(recipe, tmp_path, capsys):
     plain = recipe.main([*TINY, f"output.dir={tmp_path}", "output.name=plain"])
+    capsys.readouterr()
+    assert recipe.main([*TINY, f"output.dir={tmp_path}", "output.name=plain"]) == plain
+    assert "already finished" in capsys.readouterr().out  # a finished run is not trained again
     zero = recipe.main([*TINY, *ADVERSARIAL, "adversary_training.eps=0", f"output.dir={tmp_path}"])
     for name in ("policy.pt", "critic.pt"):
         ours, theirs = torch.load(plain / name), torch.load(zero / name)

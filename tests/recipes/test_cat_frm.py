@@ -2,13 +2,10 @@
 
 import copy
 import json
-import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -237,44 +234,6 @@ def test_tiny_run_of_each_variant(recipe, tmp_path, algorithm, variant):
 
 
 @pytest.mark.slow
-def test_kill_and_resume_reaches_the_same_total(tmp_path):
-    frames = [
-        "collector.total_frames=1280",
-        "eval.interval_frames=640",
-        "output.checkpoint_interval_frames=320",
-    ]
-    command = [
-        sys.executable,
-        str(RECIPES / "cat_frm.py"),
-        *TINY,
-        *frames,
-        f"output.dir={tmp_path}",
-    ]
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 240
-    while (
-        not list(tmp_path.glob("*/checkpoint.pt"))
-        and time.time() < deadline
-        and process.poll() is None
-    ):
-        time.sleep(0.2)
-    assert process.poll() is None, "the run ended before it could be interrupted"
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    (run_dir,) = tmp_path.iterdir()
-    assert not json.loads((run_dir / "record.json").read_text())["finished"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert "resuming" in done.stdout
-    record = json.loads((run_dir / "record.json").read_text())
-    assert record["finished"] and record["final"]["frames"] == 1280
-    assert len(record["segments"]) == 2 and record["segments"][1]["start_frames"] > 0
-    assert [h["frames"] for h in record["history"]] == [640, 1280]
-    again = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert "already finished" in again.stdout
-
-
-@pytest.mark.slow
 def test_a_restart_without_checkpoint_does_not_keep_the_stale_history(recipe, tmp_path):
     stale = {"frames": 320, "eval/normal/crash_rate": -1.0}
     overrides = [*TINY, f"output.dir={tmp_path}", "output.checkpoint_interval_frames=640"]
@@ -421,7 +380,9 @@ def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
     path.write_text(yaml.safe_dump(sweep))
     monkeypatch.setenv("WANDB_MODE", "offline")
     overrides = [o for o in TINY if not o.startswith("logger")] + [
-        f"output.dir={tmp_path / 'runs'}"
+        "collector.total_frames=320",  # two points of 2 update rounds: the sweep, not the run
+        "eval.interval_frames=320",
+        f"output.dir={tmp_path / 'runs'}",
     ]
     summaries = load("sweep_local").run_sweep(path, overrides)
     assert [s["exit_code"] for s in summaries] == [0, 0]

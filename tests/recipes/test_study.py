@@ -87,6 +87,9 @@ def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
     assert sorted(p.name for p in cell.iterdir()) == ["critic.pt", "policy.pt", "record.json"]
     record = json.loads((cell / "record.json").read_text())
     assert record["finished"] and record["final"]["frames"] == 1280
+    # the recipe resumed the killed run from its checkpoint: two segments, one evaluation each
+    assert len(record["segments"]) == 2 and record["segments"][1]["start_frames"] > 0
+    assert [h["frames"] for h in record["history"]] == [640, 1280]
     assert record["config"]["profile"] == "driver" and record["config"]["seed"] == 1
     again = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and "start" not in again.stdout
