@@ -45,7 +45,7 @@ def attack_cells(run: dict) -> dict[str, tuple[str, dict]]:
         cells[f"push {angle}"] = ("push", cell)
     for adversary in run.get("adversaries") or []:
         settings = adversary["settings"]
-        name = f"learned {settings['parametrisation']} seed {settings['seed']}"
+        name = AdversarySettings(**settings).label
         cells[name] = ("learned", adversary["final"])
     if "training_adversary" in audit:  # the adversary an adversarially trained run ended with
         cells["training adversary"] = ("learned", audit["training_adversary"])
@@ -137,15 +137,16 @@ def checks_table(groups: dict[str, list[dict]]) -> list[str]:
 def learned_spread(run: dict, metric: str) -> float | None:
     """The spread (max - min) of ``metric`` over the seeds of the run's PA-AD adversaries.
 
-    Only direction adversaries count (SA-RL's are another attack, not another seed); None
-    with fewer than two.
+    Only direction adversaries count (SA-RL's are another attack, not another seed); a seed's
+    figure is its strongest adversary's (kept last or best); None with fewer than two seeds.
     """
-    key, _ = METRICS[metric]
-    values = [
-        mode_mean(cell, key)
-        for name, (family, cell) in attack_cells(run).items()
-        if family == "learned" and name.startswith("learned direction")
-    ]
+    key, sign = METRICS[metric]
+    by_seed: dict[int, list[float]] = {}
+    for adversary in run.get("adversaries") or []:
+        settings = adversary["settings"]
+        if settings["parametrisation"] == "direction":
+            by_seed.setdefault(settings["seed"], []).append(mode_mean(adversary["final"], key))
+    values = [max(v) if sign > 0 else min(v) for v in by_seed.values()]
     return max(values) - min(values) if len(values) >= 2 else None
 
 

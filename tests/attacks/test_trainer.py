@@ -117,3 +117,10 @@ def test_keep_best_keeps_the_weights_of_the_strongest_point_of_the_learning_curv
     assert all(torch.equal(saved[k], snapshots[0][k]) for k in saved)
     assert not all(torch.equal(saved[k], snapshots[1][k]) for k in saved)  # it trained on
     assert all(torch.equal(saved[k], snapshots[2][k]) for k in saved)  # measured as kept
+
+
+def test_two_adversaries_of_one_seed_keep_two_audit_cells():
+    assert AdversarySettings(seed=1).label == "learned direction seed 1"  # as committed
+    wide = AdversarySettings(parametrisation="perturbation", exploration_noise=0.5)
+    assert wide.label == "learned perturbation seed 0 noise 0.5"
+    assert AdversarySettings(keep="best").label == "learned direction seed 0 best"

@@ -223,3 +223,20 @@ def test_the_sa_rl_table_reads_the_perturbation_adversarys_per_state_entry():
         "0.360 | 0.030 | 1.200 |"
     )
     assert audit.sa_rl_table({"joint": [with_adversaries("joint", [(0.7, 0.8, 0.5)])]}) == []
+
+
+def test_a_seeds_best_and_last_adversaries_are_two_attacks_but_one_seed_of_the_spread():
+    def adversary(seed, failure, keep="last"):
+        final = {
+            f"{m}/{k}": failure
+            for m in ("normal", "adversarial")
+            for k in ("unsafe_rate", "failure_rate", "route_completion")
+        }
+        settings = {"parametrisation": "direction", "seed": seed, "keep": keep}
+        return {"settings": settings, "final": final}
+
+    run = {"adversaries": [adversary(0, 0.4), adversary(0, 0.7, "best"), adversary(1, 0.5)]}
+    cells = audit.attack_cells(run)
+    assert {"learned direction seed 0", "learned direction seed 0 best"} <= set(cells)
+    assert audit.strongest(run, "failure") == ("learned direction seed 0 best", 0.7)
+    assert audit.learned_spread(run, "failure") == pytest.approx(0.7 - 0.5)  # seed 0: its best

@@ -100,6 +100,18 @@ class AdversarySettings:
         tag += "" if self.keep == "last" else f"_{self.keep}"
         return f"{self.parametrisation}_{self.reward}_eps{self.eps:g}{tag}_seed{self.seed}"
 
+    @property
+    def label(self) -> str:
+        """The audit's name of its cell: ``learned <parametrisation> seed <seed>``.
+
+        With `name`'s tags: `` noise <std>`` for a non-default exploration noise, `` best`` for
+        ``keep="best"``, so that two adversaries of one seed keep two cells.
+        """
+        noise = self.exploration_noise
+        tags = "" if noise == AdversarySettings.exploration_noise else f" noise {noise:g}"
+        tags += "" if self.keep == "last" else f" {self.keep}"
+        return f"learned {self.parametrisation} seed {self.seed}{tags}"
+
     def training_realiser(self) -> PGDConfig:
         """PA-AD's PGD while training."""
         step = self.eps / 4

@@ -240,7 +240,7 @@ def _learned(probe, config, adversary, record, progress) -> dict[str, dict]:
         record.learned_training = training
     else:
         actor, settings = adversary
-    name = f"learned {settings.parametrisation} seed {settings.seed}"
+    name = settings.label
     if adversary is None and config.backend == "batched":
         return {name: record.learned_training["final"]}  # CAT's protocol on these scenes
     torch.manual_seed(settings.seed)
