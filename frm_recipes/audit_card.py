@@ -16,6 +16,7 @@ import numpy as np
 
 from frm_recipes.report.audit import attack_cells, audited, clean_cell
 from frm_recipes.report.faults import fault_value
+from frm_recipes.report.figures import _save as save_figure
 from frm_recipes.report.formatting import number
 from frm_recipes.report.loading import load_study
 from torchrl_frm.audit import METRICS, AuditRecord, mode_mean, strongest_attack
@@ -169,7 +170,4 @@ def figure(
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(loc="upper left", fontsize=8)
     fig.suptitle(f"eps {record.config['eps']:g}, {record.config['scenes']} test scenes", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120, metadata={"Software": None})
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
