@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import torch
@@ -114,10 +114,11 @@ def _l2_norm(x: Tensor) -> Tensor:
     return x.norm(dim=-1, keepdim=True)
 
 
-def _project(delta: Tensor, eps: float, norm: str) -> Tensor:
+def _project(delta: Tensor, eps: float | Tensor, norm: str) -> Tensor:
     if norm == "linf":
         return delta.clamp_(-eps, eps)
-    return delta * (eps / _l2_norm(delta).clamp_min(eps))
+    # reciprocal() * eps is what ``float / Tensor`` computes: a 0-dim eps gives the same bits
+    return delta * (_l2_norm(delta).clamp_min(eps).reciprocal() * eps)
 
 
 def _random_start(
@@ -251,16 +252,18 @@ def _checked_pgd(
     mask: Tensor | None,
     generator: torch.Generator | None,
     check_finite: bool,
+    zero_radius: bool,
 ) -> PGDResult:
     """`feature_pgd` once its settings are known to be valid (a `PGDConfig` validated them).
 
-    No Python check of a float setting here: under torch.compile a scheduled eps is a symbolic
-    float, which ``math.isfinite`` cannot read.
+    No Python test of a float setting here (``zero_radius`` is ``eps == 0``, read by the
+    config): under torch.compile a scheduled eps is a symbolic float, which a Python test would
+    turn into a constant of the graph, and every new eps into a recompile.
     """
     _check_features(features, check_finite)
     mask = check_feature_mask(mask, features)
     features = features.detach()
-    if eps == 0:
+    if zero_radius:
         return PGDResult(torch.zeros_like(features), None, None)
 
     with torch.enable_grad():
@@ -319,6 +322,8 @@ class PGDConfig:
     start: Start = "zero"
     restarts: int = 0
     norm: Norm = "linf"
+    zero_radius: bool = field(init=False, repr=False, compare=False)
+    """``eps == 0``, read once here: a compiled step tests this flag, not the scheduled float."""
 
     def __post_init__(self) -> None:
         check_pgd_args(
@@ -330,6 +335,7 @@ class PGDConfig:
             self.restarts,
             self.norm,
         )
+        object.__setattr__(self, "zero_radius", self.eps == 0)
 
     @classmethod
     def evaluation(
@@ -367,4 +373,5 @@ class PGDConfig:
             mask,
             generator,
             check_finite,
+            self.zero_radius,
         )

@@ -2,10 +2,11 @@
 
 Every training configuration the issue lists traces with ``fullgraph=True``: TD3 and SAC; the
 critic, actor and both sides; the worst and smooth objectives; the l_inf and l2 balls; with and
-without a feature mask (the l2 ball and the mask in one case); with a learned encoder. The
-update traced is the recipe's: the loss, its backward (``trace_autograd_ops``); the Adam step
-outside it is a graph of its own by torch's design (``torch.optim`` breaks the graph around
-every ``step``).
+without a feature mask; with a learned encoder. Options that touch different parts of the loss
+share a trace (one trace is 10-25 s, most of it dynamo's): the l2 ball, the mask, kappa and the
+random start in one case; the smooth objectives and the encoder in another. The update traced
+is the recipe's: the loss, its backward (``trace_autograd_ops``); the Adam step outside it is a
+graph of its own by torch's design (``torch.optim`` breaks the graph around every ``step``).
 """
 
 from __future__ import annotations
@@ -61,26 +62,28 @@ CONFIGS = {
     "critic": dict(frm_side="critic"),
     "actor": dict(frm_side="actor"),
     "both": dict(frm_side="both"),
-    "smooth": dict(
+    "smooth_encoder": dict(  # the smooth objectives on the features a learned encoder gives
         frm_side="both", critic_objective="smooth", actor_objective="smooth", start="random"
     ),
-    "worst_kappa": dict(frm_side="both", kappa=0.5, start="random"),
-    "l2_mask": dict(  # the l2 ball and a feature mask: one trace for both (the suite's time)
+    "l2_mask_kappa": dict(  # the l2 ball, a feature mask, kappa's mix and the random start
         frm_side="both",
         norm="l2",
         eps=0.3,
         step_size=0.1,
+        kappa=0.5,
+        start="random",
         feature_mask=torch.tensor([True, False] * (OBS_DIM // 2)),
     ),
-    "encoder": dict(frm_side="both"),
 }
-FAST = [("td3", "both")]  # the rest (tens of seconds each to trace and compile) run with -m slow
+ENCODED = ("smooth_encoder",)
+# td3-both is traced by the eps-schedule test below (fast); the rest (tens of seconds each to
+# trace) run with -m slow
 
 
 def build(kind: str, config: str):
     """An FRM loss of ``kind`` with ``CONFIGS[config]``, and an Adam on its parameters."""
     kwargs = dict(CONFIGS[config])
-    if config == "encoder":
+    if config in ENCODED:
         encoder, actor, critic = encoded_nets(kind)
         kwargs["encoder"] = encoder
     else:
@@ -101,9 +104,9 @@ def step(loss, td):
     return out["loss_actor"].detach(), out["loss_qvalue"].detach()
 
 
-SAC_CONFIGS = ("smooth",)  # the ball, mask, kappa, encoder and worst-case code is shared by
-# both losses (pgd.py, _frm.py): TD3 covers it; "smooth" traces SAC's own two sides (its critic
-# and actor losses, the fixed reparameterisation noise) with its smooth objectives. SAC's
+SAC_CONFIGS = ("smooth_encoder",)  # the ball, mask, kappa and worst-case code is shared by
+# both losses (pgd.py, _frm.py): TD3 covers it; "smooth_encoder" traces SAC's own two sides (its
+# critic and actor losses, the fixed reparameterisation noise) with its smooth objectives. SAC's
 # single-side and worst-case cases passed in the sessions that added them and were dropped for
 # the suite's time
 
@@ -111,52 +114,67 @@ SAC_CONFIGS = ("smooth",)  # the ball, mask, kappa, encoder and worst-case code 
 def cases():
     for kind, configs in (("td3", CONFIGS), ("sac", SAC_CONFIGS)):
         for config in configs:
-            marks = () if (kind, config) in FAST else (pytest.mark.slow,)
-            yield pytest.param(kind, config, marks=marks, id=f"{kind}-{config}")
+            if (kind, config) != ("td3", "both"):
+                yield pytest.param(kind, config, marks=pytest.mark.slow, id=f"{kind}-{config}")
 
 
-@pytest.mark.parametrize(("kind", "config"), list(cases()))
-def test_the_update_traces_into_one_graph_and_computes_the_eager_values(kind, config):
+def compiled_with_eager_twin(kind: str, config: str):
+    """Two identical losses and optimisers: one stepped eagerly, one through a compiled step.
+
+    Returns ``update(seed)``, which runs one update of both and asserts equal losses, and the
+    pair of losses and the counter of compiled frames (``aot_eager``: dynamo, then AOT autograd
+    traces the backward; a frame compiled again is a recompile).
+    """
     from torch._dynamo.testing import CompileCounterWithBackend
 
     torch._dynamo.reset()
     batch = make_batch(batch=32)
     eager_loss, eager_opt = build(kind, config)
     compiled_loss, compiled_opt = build(kind, config)
-    counter = CompileCounterWithBackend("aot_eager")  # one trace: fullgraph refuses any break
-    with trace_autograd_ops:
-        compiled_step = torch.compile(
-            functools.partial(step, compiled_loss), fullgraph=True, backend=counter
-        )
-        for seed in range(2):  # the second update starts from the first's parameters
+    counter = CompileCounterWithBackend("aot_eager")
+    compiled_step = torch.compile(
+        functools.partial(step, compiled_loss), fullgraph=True, backend=counter
+    )
+
+    def update(seed: int) -> None:
+        with trace_autograd_ops:
             torch.manual_seed(seed)
             expected = step(eager_loss, batch)
             torch.manual_seed(seed)
             got = compiled_step(batch)
-            for a, b in zip(got, expected, strict=True):
-                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-            for optimizer in (eager_opt, compiled_opt):
-                optimizer.step()
-                optimizer.zero_grad()
-    assert counter.frame_count == 1  # one graph, traced once: the new parameters reuse it
+        for a, b in zip(got, expected, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        for optimizer in (eager_opt, compiled_opt):
+            optimizer.step()
+            optimizer.zero_grad()
+
+    return update, (compiled_loss, eager_loss), counter
+
+
+def assert_same_parameters(compiled_loss, eager_loss) -> None:
     for a, b in zip(compiled_loss.parameters(), eager_loss.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["td3"])  # eps lives on the mixin both losses share
-def test_an_eps_schedule_does_not_recompile(kind):
-    from torch._dynamo.utils import counters
+@pytest.mark.parametrize(("kind", "config"), list(cases()))
+def test_the_update_traces_into_one_graph_and_computes_the_eager_values(kind, config):
+    update, losses, counter = compiled_with_eager_twin(kind, config)
+    for seed in range(2):  # the second update starts from the first's parameters
+        update(seed)
+    assert counter.frame_count == 1  # one graph (fullgraph refuses any break), traced once
+    assert_same_parameters(*losses)
 
-    torch._dynamo.reset()
-    counters.clear()
-    loss, _ = build(kind, "both")
-    batch = make_batch(batch=16)
-    with trace_autograd_ops:
-        compiled = torch.compile(functools.partial(step, loss), fullgraph=True, backend="eager")
-        graphs = []
-        for eps in torch.linspace(0.01, 0.1, 10).tolist():
+
+def test_both_sides_trace_once_and_an_eps_schedule_keeps_the_graph():
+    # td3-both of the test above, then an eps schedule: eps lives on the mixin both losses share
+    update, losses, counter = compiled_with_eager_twin("td3", "both")
+    for seed in range(2):
+        update(seed)
+    assert counter.frame_count == 1
+    for seed, eps in enumerate(torch.linspace(0.01, 0.1, 5).tolist(), start=2):
+        for loss in losses:
             loss.eps, loss.step_size = eps, eps / 5
-            compiled(batch)
-            graphs.append(counters["stats"]["unique_graphs"])
-    # the first eps compiles with it as a constant, the second marks it dynamic: then no more
-    assert graphs[1:] == [graphs[1]] * 9, graphs
+        update(seed)
+    # eps and the step are tensors the setters fill in place: one graph for every eps
+    assert counter.frame_count == 1
+    assert_same_parameters(*losses)

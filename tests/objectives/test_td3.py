@@ -267,6 +267,7 @@ def test_eps_schedule_and_state_dict(batch):
     other = build()
     other.load_state_dict(loss.state_dict())
     assert other.eps == 0.01 and other.step_size == 0.02
+    assert run(other, batch)["frm_delta_linf_actor"] == pytest.approx(0.01)  # the PGD reads it
     with pytest.raises(ValueError, match="eps"):
         loss.eps = -1.0
 

@@ -17,7 +17,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.utils import _cache_values, distance_loss
 
-from torchrl_frm.pgd import Norm, PGDConfig, PGDResult, Start, StepRule
+from torchrl_frm.pgd import Norm, PGDConfig, PGDResult, Start, StepRule, _checked_pgd
 
 FRMSide = Literal["none", "actor", "critic", "both"]
 Objective = Literal["worst", "smooth"]
@@ -117,6 +117,13 @@ class FRMMixin:
         self.critic_beta = _check_weight("critic_beta", critic_beta)
         self.actor_beta = _check_weight("actor_beta", actor_beta)
         self.pgd_config = PGDConfig(eps, step_size, num_steps, step_rule, start, norm=norm)
+        # the radius and step a training step reads, as 0-dim tensors filled in place by the
+        # setters: a compiled step then keeps one graph under an eps schedule (a Python float
+        # would be a constant of the graph, and each new eps a recompile)
+        self._eps: Tensor
+        self._step_size: Tensor
+        for name, value in (("_eps", eps), ("_step_size", step_size)):
+            self.register_buffer(name, torch.tensor([value], dtype=torch.float64), persistent=False)
         self.feature_mask: Tensor | None
         self.register_buffer("feature_mask", _check_mask(feature_mask), persistent=False)
 
@@ -152,6 +159,7 @@ class FRMMixin:
     @eps.setter
     def eps(self, value: float) -> None:
         self.pgd_config = dataclasses.replace(self.pgd_config, eps=value)
+        self._eps.fill_(value)
 
     @property
     def step_size(self) -> float:
@@ -161,6 +169,7 @@ class FRMMixin:
     @step_size.setter
     def step_size(self, value: float) -> None:
         self.pgd_config = dataclasses.replace(self.pgd_config, step_size=value)
+        self._step_size.fill_(value)
 
     def get_extra_state(self) -> dict:
         """Saved in ``state_dict``: the current eps and step (a resumed run keeps its schedule)."""
@@ -185,7 +194,9 @@ class FRMMixin:
     def _side_active(self, side: Literal["actor", "critic"]) -> bool:
         config = self.pgd_config
         moves = config.num_steps > 0 or config.start == "random"
-        return self.frm_side in (side, "both") and config.eps > 0 and moves
+        # zero_radius, not eps > 0: a Python test of the scheduled float would make it a
+        # constant of a compiled graph, and every new eps a recompile
+        return self.frm_side in (side, "both") and not config.zero_radius and moves
 
     def _set_in_keys(self) -> None:
         super()._set_in_keys()
@@ -232,7 +243,22 @@ class FRMMixin:
     def _run_pgd(self, objective, features: Tensor) -> PGDResult:
         # a random start draws from the global RNG: the one stream torch.compile traces (and
         # CUDA graphs replay), so the update stays one graph; it advances that stream
-        return self.pgd_config.run(objective, features, check_finite=False, mask=self.feature_mask)
+        config = self.pgd_config
+        return _checked_pgd(
+            objective,
+            features,
+            self._eps.to(features.dtype),  # what a Python float becomes in the ops
+            self._step_size.to(features.dtype),
+            config.num_steps,
+            config.step_rule,
+            config.start,
+            config.restarts,
+            config.norm,
+            self.feature_mask,
+            generator=None,
+            check_finite=False,
+            zero_radius=config.zero_radius,
+        )
 
     def _diagnostics(
         self, side: str, gap: Tensor, result: PGDResult, tensordict: TensorDictBase
