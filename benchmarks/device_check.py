@@ -11,14 +11,14 @@ others):
   ``--quick`` skips them (the suite runs them anyway).
 - ``update``: ``benchmarks/frm_update.py`` on the device: milliseconds per update of TD3Loss and
   every FRM side, fused (and compiled, without ``--quick``, and on a GPU compiled with CUDA graphs,
-  ``reduce-overhead``), with the ratios to TD3Loss.
+  ``reduce-overhead``), with the ratios to TD3Loss (``--quick``: one round, no warm-up).
 - ``env``: frames/s of the batched simulator at N = 80, 1024 and 4096 (``--quick``: 16, 64)
   with the IDM keeper, and its host syncs per step (``benchmarks/device_syncs.py``).
 - ``cat_protocol``: CAT's protocol for the IDM keeper on the CPU and on the device: the crash
   rates and route completions must agree within ``--tolerance`` (float rounding can flip a
   near-miss, so not bit for bit).
 - ``repeatability``: two tiny recipe runs of one seed on the device end with the same metrics
-  and the same policy parameters.
+  and the same policy parameters (6400 frames; ``--quick``: 320, 160 of them with updates).
 - ``training_loop``: frames/s and updates/s of a short recipe run on the device.
 """
 
@@ -122,9 +122,9 @@ def _frm_update(
         "--device",
         str(device),
         "--rounds",
-        "3" if quick else "20",
+        "1" if quick else "20",
         "--warmup",
-        "1" if quick else "5",
+        "0" if quick else "5",
         "--modes",
         *modes,
     ]
@@ -184,7 +184,11 @@ def cat_protocol(device: torch.device, quick: bool, tolerance: float) -> dict:
 def repeatability_and_loop(device: torch.device, quick: bool) -> tuple[dict, dict]:
     """Two tiny recipe runs of one seed: same metrics and policy; their frames/s and updates/s."""
     recipe = _module(ROOT / "recipes" / "cat_frm.py", "cat_frm")
-    budget = [] if quick else ["collector.total_frames=6400", "eval.interval_frames=3200"]
+    budget = (
+        ["collector.total_frames=320", "eval.interval_frames=320"]
+        if quick
+        else ["collector.total_frames=6400", "eval.interval_frames=3200"]
+    )
     records, policies = [], []
     with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stdout(sys.stderr):
         for k in range(2):

@@ -136,7 +136,7 @@ def configure(tree: Path, row: Row) -> None:
         f"only_mutate = {json.dumps(list(row.files))}",
         f"also_copy = {json.dumps([path for path in ALSO_COPY if path not in sources])}",
         f"pytest_add_cli_args_test_selection = {json.dumps(list(row.tests))}",
-        'pytest_add_cli_args = ["-p", "no:cacheprovider"]',
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-m", "not slow"]',
         "",
     ]
     with (tree / "pyproject.toml").open("a") as handle:

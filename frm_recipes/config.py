@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import copy
 import functools
 from dataclasses import fields
 from pathlib import Path
@@ -87,20 +88,33 @@ def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) 
     Raises ``ValueError`` with one line naming the key for a malformed override, a key that
     ``config.yaml`` does not have (also in a profile), an unknown profile or a bad value.
     """
-    from hydra import compose, initialize_config_dir
-    from hydra.errors import HydraException, MissingConfigException
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
     overrides = list(overrides)
     for override in overrides:
         key, sep, _ = override.partition("=")
         if not sep or not key or override.startswith("-"):
             raise ValueError(f"overrides look like section.key=value, got {override!r}")
         _parse_override(override)
-    with initialize_config_dir(config_dir=str(Path(config_dir).resolve()), version_base="1.3"):
+    config_dir = Path(config_dir).resolve()
+    composed = _composed(tuple(overrides), config_dir, _config_stamp(config_dir))
+    return checked_config(copy.deepcopy(composed), config_dir)
+
+
+def _config_stamp(config_dir: Path) -> tuple:
+    """The config files with their modification times: an edited file is composed again."""
+    return tuple(sorted((str(p), p.stat().st_mtime_ns) for p in config_dir.rglob("*.yaml")))
+
+
+@functools.lru_cache(maxsize=64)
+def _composed(overrides: tuple[str, ...], config_dir: Path, stamp: tuple) -> dict:
+    """Hydra's composition as a plain dict, cached: a compose reads every file again (0.1 s)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException, MissingConfigException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
         try:
-            composed = compose(config_name="config", overrides=overrides)
+            composed = compose(config_name="config", overrides=list(overrides))
         except MissingConfigException as error:
             for group in ("profile", "robust"):
                 chosen = [o.partition("=")[2] for o in overrides if o.partition("=")[0] == group]
@@ -111,7 +125,7 @@ def load_config(overrides: list[str] = (), config_dir: Path | str = CONFIG_DIR) 
             raise ValueError(_first_line(error)) from None
         except (HydraException, OmegaConfBaseException) as error:
             raise ValueError(_override_error(error)) from None
-    return checked_config(OmegaConf.to_container(composed, resolve=True), config_dir)
+    return OmegaConf.to_container(composed, resolve=True)
 
 
 def checked_config(config: dict, config_dir: Path | str = CONFIG_DIR) -> dict:

@@ -17,6 +17,11 @@ OBS_DIM = 6
 ACT_DIM = 2
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow tests first: the long ones start at once, the short ones fill in around them."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def action_spec() -> Bounded:
     return Bounded(-torch.ones(ACT_DIM), torch.ones(ACT_DIM), (ACT_DIM,))
 

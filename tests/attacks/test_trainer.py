@@ -110,10 +110,10 @@ def test_keep_best_keeps_the_weights_of_the_strongest_point_of_the_learning_curv
         return {"normal/failure_rate": rate, "adversarial/failure_rate": rate}
 
     monkeypatch.setattr(module, "evaluate_adversary", fake_evaluation)
-    best = replace(TINY, keep="best")
+    best = replace(TINY, keep="best", frames=1600, eval_interval=800)
     actor, record = module.train_adversary(scripted_victim(), best, progress=False)
     saved = actor.state_dict()
-    assert record["kept_frames"] == 1200 and best.name.endswith("_best_seed0")
+    assert record["kept_frames"] == 800 and best.name.endswith("_best_seed0")
     assert all(torch.equal(saved[k], snapshots[0][k]) for k in saved)
     assert not all(torch.equal(saved[k], snapshots[1][k]) for k in saved)  # it trained on
     assert all(torch.equal(saved[k], snapshots[2][k]) for k in saved)  # measured as kept

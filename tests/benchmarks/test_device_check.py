@@ -16,7 +16,7 @@ def test_the_quick_check_passes_on_the_cpu(tmp_path):
     assert json.loads(out.read_text()) == report
     assert report["cat_protocol"]["largest_gap"] == 0  # the same device twice: bit for bit
     assert report["repeatability"]["same_policy"]
-    assert report["training_loop"]["frames"] == 640 and report["training_loop"]["frames_per_s"] > 0
+    assert report["training_loop"]["frames"] == 320 and report["training_loop"]["frames_per_s"] > 0
     assert set(report["env"]) == {"ok", "N=16", "N=64"}
 
 

@@ -38,9 +38,12 @@ def test_every_ci_step_is_in_ci_run():
         "mkdocs build --strict",
         "cffconvert --validate -i CITATION.cff",
         "\nOMP_NUM_THREADS=1 python -m pytest -q -n 2\n",  # the README's test command
-        "\nOMP_NUM_THREADS=1 python -m pytest -q -m slow -n 2\n",
     ):
         assert step in script, step
+    # that command is the whole suite: nothing deselects the slow tests by default
+    addopts = re.search(r"^addopts = (.*)$", (ROOT / "pyproject.toml").read_text(), re.M)
+    assert addopts is None or "-m" not in addopts[1].strip("\"'").split()
+    assert "-m slow" not in script
     # cluster: the grid's tests of submitit's executor; metadrive: the MetaDrive backend's tests
     extras = r"test,recipes,docs,cluster,metadrive"
     assert re.search(rf'pip install -q -c constraints.txt -e "\.\[{extras}\]"', script)

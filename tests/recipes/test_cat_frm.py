@@ -2,10 +2,12 @@
 
 import copy
 import json
+import os
 import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -395,21 +397,19 @@ def test_local_sweep_runs_a_two_point_grid_offline(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_tiny_run_on_highway_env_in_parallel_processes(tmp_path):
-    command = [
-        sys.executable,
-        str(RECIPES / "cat_frm.py"),
-        *TINY,
-        "env.backend=highway",
-        "env.num_envs=2",
-        "collector.frames_per_batch=40",
-        "collector.total_frames=320",  # 4 random batches, then 4 with updates
-        "eval.num_scenarios=2",
-        f"output.dir={tmp_path}",
-    ]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    (run_dir,) = tmp_path.iterdir()
+def test_tiny_run_on_highway_env_in_parallel_processes(recipe, tmp_path):
+    run_dir = recipe.main(  # the envs in processes of their own (TorchRL's ParallelEnv)
+        [
+            *TINY,
+            "env.backend=highway",
+            "env.num_envs=2",
+            "collector.frames_per_batch=40",
+            "collector.total_frames=320",  # 4 random batches, then 4 with updates
+            "eval.num_scenarios=2",
+            f"output.dir={tmp_path}",
+        ]
+    )
+    assert [p for p in tmp_path.iterdir()] == [run_dir]
     record = json.loads((run_dir / "record.json").read_text())
     assert record["finished"] and record["final"]["frames"] == 320
     assert record["history"][-1]["train/updates"] > 0
@@ -422,6 +422,18 @@ def test_a_profile_applies_before_the_command_line():
     assert cfg["optim"]["updates_per_batch"] == profile["optim"]["updates_per_batch"]
     assert cfg["collector"]["total_frames"] == 30000  # the command line wins
     assert load_config([])["loss"]["variant"] != profile["loss"]["variant"]
+
+
+def test_a_composed_config_is_cached_but_an_edited_file_is_read_again(tmp_path):
+    shutil.copytree(RECIPES / "profile", tmp_path / "profile")
+    shutil.copy(RECIPES / "config.yaml", tmp_path)
+    first = load_config(["profile=driver"], config_dir=tmp_path)
+    first["optim"]["lr"] = -1.0  # the caller's copy: the next load is untouched
+    assert load_config(["profile=driver"], config_dir=tmp_path) == load_config(["profile=driver"])
+    driver = tmp_path / "profile" / "driver.yaml"
+    driver.write_text(driver.read_text() + "seed: 11\n")
+    os.utime(driver, ns=(time.time_ns(), time.time_ns() + 1))  # a new time on coarse clocks
+    assert load_config(["profile=driver"], config_dir=tmp_path)["seed"] == 11
 
 
 def test_unknown_profiles_and_profile_keys_are_refused(tmp_path):

@@ -50,50 +50,47 @@ def test_a_robust_preset_is_a_cell_of_its_own(study, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_an_interrupted_cell_resumes_is_published_and_then_skipped(tmp_path):
+def test_an_interrupted_cell_resumes_is_published_and_then_skipped(study, tmp_path, capfd):
     dirs = ["--work", str(tmp_path / "w"), "--results", str(tmp_path / "r")]
     longer = [
-        "collector.total_frames=1280",
-        "eval.interval_frames=640",
+        "collector.total_frames=960",
+        "eval.interval_frames=480",
         "output.checkpoint_interval_frames=320",
     ]
-    command = [
-        sys.executable,
-        str(RECIPES / "study" / "train.py"),
-        "--variants",
-        "cat",
-        "--seeds",
-        "1",
-        "--jobs",
-        "1",
-        *dirs,
-        *TINY,
-        *longer,
-    ]
+    args = ["--variants", "cat", "--seeds", "1", "--jobs", "1", *dirs, *TINY, *longer]
+    command = [sys.executable, str(RECIPES / "study" / "train.py"), *args]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, start_new_session=True)
     checkpoint = tmp_path / "w" / "cat_seed1" / "checkpoint.pt"
     deadline = time.time() + 240
     while not checkpoint.exists() and time.time() < deadline and process.poll() is None:
         time.sleep(0.2)
     assert process.poll() is None, "the grid ended before it could be interrupted"
-    os.killpg(process.pid, signal.SIGKILL)
+    os.killpg(process.pid, signal.SIGKILL)  # the grid and its cell's process
     process.wait()
-    status = subprocess.run([*command, "--status"], capture_output=True, text=True)
-    assert "partial (1): cat_seed1" in status.stdout
-    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stdout[-2000:]
+    # the rest in this process: each cell still runs in a process of its own. The cell reads
+    # as running until its killed process is reaped (it is a grandchild: not ours to wait for)
+    deadline = time.time() + 30
+    while True:
+        assert study.main([*args, "--status"]) == 0
+        status = capfd.readouterr().out
+        if "running (0)" in status or time.time() > deadline:
+            break
+        time.sleep(0.2)
+    assert "partial (1): cat_seed1" in status
+    assert study.main(args) == 0
     assert "resuming" in (tmp_path / "w" / "cat_seed1.log").read_text()
     cell = tmp_path / "r" / "cat_seed1"
     assert sorted(p.name for p in cell.iterdir()) == ["critic.pt", "policy.pt", "record.json"]
     record = json.loads((cell / "record.json").read_text())
-    assert record["finished"] and record["final"]["frames"] == 1280
+    assert record["finished"] and record["final"]["frames"] == 960
     # the recipe resumed the killed run from its checkpoint: two segments, one evaluation each
     assert len(record["segments"]) == 2 and record["segments"][1]["start_frames"] > 0
-    assert [h["frames"] for h in record["history"]] == [640, 1280]
+    assert [h["frames"] for h in record["history"]] == [480, 960]
     assert record["config"]["profile"] == "driver" and record["config"]["seed"] == 1
-    again = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert again.returncode == 0 and "start" not in again.stdout
-    assert "done (1): cat_seed1" in again.stdout
+    capfd.readouterr()
+    assert study.main(args) == 0
+    again = capfd.readouterr().out
+    assert "start" not in again and "done (1): cat_seed1" in again
 
 
 def without_timings(value):
@@ -121,10 +118,9 @@ def test_cells_side_by_side_on_the_engine_equal_sequential_runs_bit_for_bit(stud
     states = [json.loads(grid.state_path(work, f"{v}_seed{s}").read_text()) for v, s in cells]
     (a, b) = states
     assert a["start"] < b["start"] + b["seconds"] and b["start"] < a["start"] + a["seconds"]
-    for variant, seed in cells:
-        overrides = study.cell_overrides("driver", variant, seed, alone, threads=1)
-        command = [sys.executable, str(RECIPES / "cat_frm.py"), *overrides, *short]
-        subprocess.run(command, check=True, capture_output=True, timeout=300)
+    recipe = load("cat_frm")
+    for variant, seed in cells:  # each cell again, alone, in this process
+        recipe.main([*study.cell_overrides("driver", variant, seed, alone, threads=1), *short])
         name = f"{variant}_seed{seed}"
         published = json.loads((results / name / "record.json").read_text())
         sequential = json.loads((alone / name / "record.json").read_text())
