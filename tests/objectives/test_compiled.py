@@ -4,7 +4,8 @@ Every training configuration the issue lists traces with ``fullgraph=True``: TD3
 critic, actor and both sides; the worst and smooth objectives; the l_inf and l2 balls; with and
 without a feature mask; with a learned encoder. Options that touch different parts of the loss
 share a trace (one trace is 10-25 s, most of it dynamo's): the l2 ball, the mask, kappa and the
-random start in one case; the smooth objectives and the encoder in another. The update traced
+random start in one case; the smooth objectives and the encoder in another; one PGD step
+but in td3-both, which traces the paper's three. The update traced
 is the recipe's: the loss, its backward (``trace_autograd_ops``); the Adam step outside it is a
 graph of its own by torch's design (``torch.optim`` breaks the graph around every ``step``).
 """
@@ -58,14 +59,21 @@ def encoded_nets(kind: str):
     return encoder, actor, critic
 
 
+ONE_STEP = dict(num_steps=1)  # dynamo unrolls PGD's loop: "both" traces the paper's 3 steps
+# and the step-to-step carry; the other cases trace the code of their options once
 CONFIGS = {
-    "critic": dict(frm_side="critic"),
-    "actor": dict(frm_side="actor"),
+    "critic": dict(frm_side="critic", **ONE_STEP),
+    "actor": dict(frm_side="actor", **ONE_STEP),
     "both": dict(frm_side="both"),
     "smooth_encoder": dict(  # the smooth objectives on the features a learned encoder gives
-        frm_side="both", critic_objective="smooth", actor_objective="smooth", start="random"
+        frm_side="both",
+        critic_objective="smooth",
+        actor_objective="smooth",
+        start="random",
+        **ONE_STEP,
     ),
     "l2_mask_kappa": dict(  # the l2 ball, a feature mask, kappa's mix and the random start
+        **ONE_STEP,
         frm_side="both",
         norm="l2",
         eps=0.3,
