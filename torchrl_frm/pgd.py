@@ -356,15 +356,21 @@ class PGDConfig:
         generator: torch.Generator | None = None,
         check_finite: bool = True,
         mask: Tensor | None = None,
+        eps: Tensor | None = None,
+        step_size: Tensor | None = None,
     ) -> PGDResult:
-        """Run `feature_pgd` with these settings (``mask``: the perturbable features)."""
+        """Run `feature_pgd` with these settings (``mask``: the perturbable features).
+
+        ``eps`` / ``step_size``: tensors holding the fields' values, read instead of the floats
+        (a compiled step's scheduled values: a float would be a constant of its graph).
+        """
         # the fields one by one: asdict deep-copies them, and under torch.compile a guard on
         # each float's identity would recompile for every new eps
         return _checked_pgd(
             objective,
             features,
-            self.eps,
-            self.step_size,
+            self.eps if eps is None else eps,
+            self.step_size if step_size is None else step_size,
             self.num_steps,
             self.step_rule,
             self.start,

@@ -17,7 +17,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.utils import _cache_values, distance_loss
 
-from torchrl_frm.pgd import Norm, PGDConfig, PGDResult, Start, StepRule, _checked_pgd
+from torchrl_frm.pgd import Norm, PGDConfig, PGDResult, Start, StepRule
 
 FRMSide = Literal["none", "actor", "critic", "both"]
 Objective = Literal["worst", "smooth"]
@@ -117,8 +117,8 @@ class FRMMixin:
         self.critic_beta = _check_weight("critic_beta", critic_beta)
         self.actor_beta = _check_weight("actor_beta", actor_beta)
         self.pgd_config = PGDConfig(eps, step_size, num_steps, step_rule, start, norm=norm)
-        # the radius and step a training step reads, as 0-dim tensors filled in place by the
-        # setters: a compiled step then keeps one graph under an eps schedule (a Python float
+        # the radius and step a training step reads, as one-element tensors filled in place by
+        # the setters: a compiled step then keeps one graph under an eps schedule (a Python float
         # would be a constant of the graph, and each new eps a recompile)
         self._eps: Tensor
         self._step_size: Tensor
@@ -194,8 +194,7 @@ class FRMMixin:
     def _side_active(self, side: Literal["actor", "critic"]) -> bool:
         config = self.pgd_config
         moves = config.num_steps > 0 or config.start == "random"
-        # zero_radius, not eps > 0: a Python test of the scheduled float would make it a
-        # constant of a compiled graph, and every new eps a recompile
+        # zero_radius, not eps > 0: a Python test would make the scheduled float a constant
         return self.frm_side in (side, "both") and not config.zero_radius and moves
 
     def _set_in_keys(self) -> None:
@@ -243,21 +242,13 @@ class FRMMixin:
     def _run_pgd(self, objective, features: Tensor) -> PGDResult:
         # a random start draws from the global RNG: the one stream torch.compile traces (and
         # CUDA graphs replay), so the update stays one graph; it advances that stream
-        config = self.pgd_config
-        return _checked_pgd(
+        return self.pgd_config.run(
             objective,
             features,
-            self._eps.to(features.dtype),  # what a Python float becomes in the ops
-            self._step_size.to(features.dtype),
-            config.num_steps,
-            config.step_rule,
-            config.start,
-            config.restarts,
-            config.norm,
-            self.feature_mask,
-            generator=None,
             check_finite=False,
-            zero_radius=config.zero_radius,
+            mask=self.feature_mask,
+            eps=self._eps.to(features.dtype),  # what a Python float becomes in the ops
+            step_size=self._step_size.to(features.dtype),
         )
 
     def _diagnostics(
