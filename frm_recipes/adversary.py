@@ -24,8 +24,27 @@ from torchrl_frm.attacks.trainer import (
     make_adversary_networks,
 )
 from torchrl_frm.attacks.trainer import train_adversary as train_in_memory
+from torchrl_frm.audit import push_directions, strongest_attack
 
 ADVERSARY = "adversary.pt"
+
+
+def best_push(victim_run: Path) -> tuple[str, list[float]]:
+    """``(angle, direction)``: the strongest fixed push against a run, by failure rate.
+
+    Reads the ``directed`` section of ``<run>/audit.json`` (``recipes/study/audit_attacks.py``:
+    the pushes of `torchrl_frm.audit.push_directions` at the evaluation PGD), strongest by the
+    failure rate, mean of both modes (the rule of ``keep="best"``, ties by the audit's rule).
+    """
+    path = Path(victim_run) / "audit.json"
+    directed = json.loads(path.read_text()).get("directed") if path.exists() else None
+    if not directed:
+        raise ValueError(
+            f"{path} has no pushes: run recipes/study/audit_attacks.py {victim_run} "
+            "--sections directed first"
+        )
+    angle = strongest_attack(directed, "failure")[0]
+    return angle, push_directions(len(directed))[angle]
 
 
 def adversary_dir(victim_run: Path, settings: AdversarySettings) -> Path:

@@ -220,12 +220,19 @@ def fault_values(
 
 
 def metadrive_values(
-    groups: dict[str, list[dict]], trained: list[dict], figures_dir: Path, page: Path
+    groups: dict[str, list[dict]],
+    trained: list[dict],
+    figures_dir: Path,
+    page: Path,
+    sources: dict[str, dict[str, list[dict]]] | None = None,
 ) -> dict[str, str | None]:
     """The MetaDrive section's values: the transfer of saved policies, the MetaDrive-trained run.
 
     ``groups``: the policies measured on both backends (cat, joint_l2loss; cat is the driver
-    profile trained on the batched simulator); ``trained``: the drivers trained on MetaDrive.
+    profile trained on the batched simulator); ``trained``: the drivers trained on MetaDrive;
+    ``sources``: cat's and joint_l2loss's runs per training source
+    (`frm_recipes.report.transfer.training_sources`), their table shown once a calibrated or
+    randomised batched source has a run.
     """
     measured = transfer.measured(groups)
     if not measured:
@@ -244,6 +251,9 @@ def metadrive_values(
         records = [run["record"] for run in (*reference, *trained)]
         out = plot_curves(records, figures_dir / "study_metadrive_curves.png", "env.backend")
         values["trained_curves"] = _relative(out, page)
+    found = (sources or {}).values()
+    if any(runs.get(source) for runs in found for source in transfer.SOURCE_SUFFIXES):
+        values["sources_table"] = _lines(transfer.sources_table(sources))
     return values
 
 
@@ -255,11 +265,12 @@ def render(
     beyond: dict[str, list[dict]] | None = None,
     transfer_groups: dict[str, list[dict]] | None = None,
     metadrive_trained: list[dict] | None = None,
+    training_sources: dict[str, dict[str, list[dict]]] | None = None,
 ) -> str:
     """The Markdown page; writes the figures to ``figures_dir``.
 
-    ``beyond``: the presets' runs; ``transfer_groups`` and ``metadrive_trained``: the MetaDrive
-    section's (`metadrive_values`).
+    ``beyond``: the presets' runs; ``transfer_groups``, ``metadrive_trained`` and
+    ``training_sources``: the MetaDrive section's (`metadrive_values`).
     """
     figures_dir.mkdir(parents=True, exist_ok=True)
     values = paper_values(runs, figures_dir, page, study)
@@ -268,7 +279,9 @@ def render(
     values.update(audit_values({**runs, **(beyond or {})}, figures_dir, page))
     values.update(fault_values({**runs, **(beyond or {})}, figures_dir, page))
     values.update(
-        metadrive_values(transfer_groups or {}, metadrive_trained or [], figures_dir, page)
+        metadrive_values(
+            transfer_groups or {}, metadrive_trained or [], figures_dir, page, training_sources
+        )
     )
     present = {name: value for name, value in values.items() if value is not None}
     return fill(template_blocks(TEMPLATE.read_text()), present)

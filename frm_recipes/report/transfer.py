@@ -198,3 +198,110 @@ def trained_table(trained: list[dict], reference: list[dict]) -> list[str]:
 def _mode_values(group: list[dict], backend: str, mode: str, key: str) -> list[float]:
     records = [((r.get("metadrive") or {}).get(backend) or {}).get("clean") for r in group]
     return [record[f"{mode}/{key}"] for record in records if record]
+
+
+SOURCES = ("kinematic batched", "calibrated batched", "randomised batched", "MetaDrive")
+"""Where a policy trained: the batched simulator with its default ego (the kinematic bicycle),
+with MetaDrive's car fitted (``env.dynamics=metadrive``) or randomised over MetaDrive's vehicle
+types (``metadrive_random``), or MetaDrive itself (``env.backend=metadrive``)."""
+
+SOURCE_SUFFIXES = {"calibrated batched": "_calibrated", "randomised batched": "_randomised"}
+"""The preset of a batched source other than the default: ``<policy><suffix>``
+(``recipes/robust/cat_calibrated.yaml``, ...)."""
+
+TARGET_FAILURE = 0.15
+"""Issue #50's target: clean failure on MetaDrive at most this, for a policy trained at
+batched cost..."""
+
+TARGET_CRASH_RISE = 0.02
+"""...with its batched crash rate (each mode) at most this above the kinematic-trained one's."""
+
+
+def training_sources(
+    groups: dict[str, list[dict]],
+    metadrive_trained: dict[str, list[dict]],
+    policies: tuple[str, ...] = ("cat", "joint_l2loss"),
+) -> dict[str, dict[str, list[dict]]]:
+    """``policy -> source -> runs`` (`SOURCES`), the runs with a MetaDrive record only.
+
+    ``groups``: runs by variant or preset name (``cat``, ``cat_calibrated``, ...);
+    ``metadrive_trained``: by policy, the runs trained with ``env.backend=metadrive``.
+    A policy without any run is left out.
+    """
+    out = {}
+    for policy in policies:
+        found = {
+            "kinematic batched": groups.get(policy, []),
+            **{s: groups.get(policy + suffix, []) for s, suffix in SOURCE_SUFFIXES.items()},
+            "MetaDrive": metadrive_trained.get(policy, []),
+        }
+        found = {source: [r for r in runs if r.get("metadrive")] for source, runs in found.items()}
+        if any(found.values()):
+            out[policy] = found
+    return out
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def source_target(runs: list[dict], reference: list[dict]) -> str:
+    """Issue #50's target for batched-trained ``runs`` against the kinematic ``reference``.
+
+    Met when the mean clean failure on MetaDrive is at most `TARGET_FAILURE` and the mean
+    clean crash rate on the batched simulator, in each mode, is at most `TARGET_CRASH_RISE`
+    above the reference's; otherwise what misses, measured.
+    """
+    failure = _mean(_values(runs, "metadrive", "clean"))
+    if failure is None:
+        return "-"
+    misses = [] if failure <= TARGET_FAILURE else [f"MetaDrive failure {failure:.3f}"]
+    for mode in ("normal", "adversarial"):
+        crash = _mean(_mode_values(runs, "batched", mode, "crash_rate"))
+        base = _mean(_mode_values(reference, "batched", mode, "crash_rate"))
+        if crash is not None and base is not None and crash > base + TARGET_CRASH_RISE:
+            misses.append(f"batched {mode} crash {signed(crash - base)}")
+    return "met" if not misses else "not met: " + ", ".join(misses)
+
+
+def sources_table(sources: dict[str, dict[str, list[dict]]]) -> list[str]:
+    """A row per policy and training source (`training_sources`), measured on both backends.
+
+    MetaDrive: clean failure, crash and route completion (RC) per mode, failure under every
+    attack; the batched simulator: clean failure and crash; issue #50's target
+    (`source_target`) for the calibrated and randomised sources. Means +- std over runs.
+    """
+    lines = [
+        "| policy | trained on (runs) | MetaDrive: clean failure | crash normal / adversarial | "
+        "RC normal / adversarial | every attack failure | batched: clean failure | "
+        "crash normal / adversarial | target |",
+        "|" + "---|" * 9,
+    ]
+    for policy, found in sources.items():
+        for source in SOURCES:
+            runs = found.get(source, [])
+            if not runs:
+                continue
+            per_backend = []
+            for backend in ("metadrive", "batched"):
+                crash = [
+                    mean_std(_mode_values(runs, backend, mode, "crash_rate"))
+                    for mode in ("normal", "adversarial")
+                ]
+                per_backend.append((mean_std(_values(runs, backend, "clean")), " / ".join(crash)))
+            completion = " / ".join(
+                mean_std(_mode_values(runs, "metadrive", mode, "route_completion"))
+                for mode in ("normal", "adversarial")
+            )
+            every = mean_std(_values(runs, "metadrive", "every"))
+            target = (
+                source_target(runs, found["kinematic batched"])
+                if source in SOURCE_SUFFIXES
+                else "-"
+            )
+            lines.append(
+                f"| {policy} | {source} ({len(runs)}) | {per_backend[0][0]} | {per_backend[0][1]} "
+                f"| {completion} | {every} | {per_backend[1][0]} | {per_backend[1][1]} "
+                f"| {target} |"
+            )
+    return lines

@@ -10,8 +10,10 @@ trains nothing. Writes the Markdown page and its PNGs (``docs/figures/study_*.pn
 "Choosing an FRM setting" page (every variant's driving, failure under attack and update cost,
 the last from the update-cost benchmark's record). The MetaDrive section reads
 ``metadrive.json`` (``recipes/study/measure_metadrive.py``) of the study's cat, joint_l2loss,
-atla_l2loss and joint_atla runs (the reference drivers are cat seeds 0-2) and of the drivers
-trained on MetaDrive (``<study>/../metadrive/driver_seed*``).
+atla_l2loss and joint_atla runs (the reference drivers are cat seeds 0-2), of the drivers
+trained on MetaDrive (``<study>/../metadrive/driver_seed*``, cat, and ``joint_l2loss_seed*``)
+and of cat and joint_l2loss trained on the batched simulator with MetaDrive's car fitted or
+randomised (the ``*_calibrated`` and ``*_randomised`` presets, shown there only).
 Deterministic: the same records give the same page byte for byte (fixed bootstrap seed, no
 timestamps).
 
@@ -36,10 +38,17 @@ from frm_recipes.config import ROOT, robust_presets
 from frm_recipes.report.choosing import load_costs, render_choosing
 from frm_recipes.report.loading import load_study
 from frm_recipes.report.page import render
+from frm_recipes.report.transfer import SOURCE_SUFFIXES, training_sources
 
 TRANSFER_PRESETS = ("joint_l2loss", "atla_l2loss", "joint_atla")
 """The presets beside cat in the MetaDrive section (the default, and training against a learned
 adversary with and without FRM)."""
+
+SOURCE_PRESETS = tuple(
+    policy + suffix for policy in ("cat", "joint_l2loss") for suffix in SOURCE_SUFFIXES.values()
+)
+"""cat and joint_l2loss trained on another batched ego: the MetaDrive section's training
+sources only (a question of simulators, not a defence: left out of the robustness sections)."""
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -57,15 +66,20 @@ def main(argv: list[str] | None = None) -> Path:
     if not args.study.is_dir():
         parser.error(f"no study folder at {args.study}")
     runs = load_study(args.study)
-    beyond = load_study(args.study, tuple(robust_presets()))
+    presets = load_study(args.study, tuple(robust_presets()))
+    beyond = {name: group for name, group in presets.items() if name not in SOURCE_PRESETS}
     results = args.study.parent
     transfer = {"cat": runs.get("cat", [])}
     transfer.update({n: beyond[n] for n in TRANSFER_PRESETS if n in beyond})
-    trained = load_study(results / "metadrive", ("driver",)).get("driver", [])
+    on_metadrive = load_study(results / "metadrive", ("driver", "joint_l2loss"))
+    trained = on_metadrive.get("driver", [])
+    sources = training_sources(
+        {**runs, **presets}, {"cat": trained, "joint_l2loss": on_metadrive.get("joint_l2loss", [])}
+    )
     page = args.out
     page.parent.mkdir(parents=True, exist_ok=True)
     page.write_text(
-        render(runs, page.parent / "figures", page, args.study, beyond, transfer, trained)
+        render(runs, page.parent / "figures", page, args.study, beyond, transfer, trained, sources)
     )
     print(f"wrote {page}")
     if args.costs.is_file():

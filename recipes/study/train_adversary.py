@@ -3,25 +3,33 @@
     python recipes/study/train_adversary.py results/study/cat_seed0 results/study/joint_l2loss_seed0
     python recipes/study/train_adversary.py RUN --parametrisation perturbation --frames 200000
     python recipes/study/train_adversary.py RUN --seed 1    # a second adversary seed
+    python recipes/study/train_adversary.py RUN --warm-start best-push --keep best
 
 For every run: an adversary (``frm_recipes.adversary``) trained on the training scenes in both
 traffic modes against the run's frozen policy, its learning curve (CAT's protocol on the test
 scenes every ``--eval-interval`` frames) and a final measurement with the evaluation PGD, in
 ``<run>/adversaries/<parametrisation>_<reward>_eps<eps>_seed<seed>/`` (``record.json``,
-``adversary.pt``). A finished adversary is skipped; ``--remeasure`` measures its final
-evaluation again instead (after the episode summary gained a metric).
+``adversary.pt``). ``--warm-start`` starts a PA-AD adversary from a fixed push (``best-push``:
+the run's strongest by failure rate in its ``audit.json``, or an angle such as ``180deg``),
+for adversaries that end weaker than the push. A finished adversary is skipped;
+``--remeasure`` measures its final evaluation again instead (after the episode summary gained a
+metric).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from frm_recipes.adversary import adversary_dir, remeasure_final, train_run_adversary
+from frm_recipes.adversary import adversary_dir, best_push, remeasure_final, train_run_adversary
 from frm_recipes.cli import ArgumentParser, check_run_folders
 from torchrl_frm.attacks.learned import ADVERSARY_REWARDS, PARAMETRISATIONS
 from torchrl_frm.attacks.trainer import KEEP, AdversarySettings
+from torchrl_frm.audit import push_directions
+
+BEST_PUSH = "best-push"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -51,6 +59,11 @@ def main(argv: list[str] | None = None) -> None:
         default=defaults.exploration_noise,
         help="std of the Gaussian noise on its action (its folder name says a non-default one)",
     )
+    parser.add_argument(
+        "--warm-start",
+        choices=[BEST_PUSH, *push_directions()],
+        help="start from a fixed push: the run's strongest (best-push) or one angle",
+    )
     parser.add_argument("--remeasure", action="store_true", help="re-measure finished ones")
     parser.add_argument(
         "--threads", type=int, default=1, help="torch CPU threads (1: side by side)"
@@ -72,8 +85,18 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as error:
         parser.error(str(error))
     check_run_folders(parser, args.run_dirs)
+    if args.warm_start is not None and settings.parametrisation != "direction":
+        parser.error("--warm-start needs --parametrisation direction")
+    starts = {}
+    for run in args.run_dirs:
+        try:
+            angle = best_push(run)[0] if args.warm_start == BEST_PUSH else args.warm_start
+        except ValueError as error:
+            parser.error(str(error))
+        starts[run] = None if angle is None else tuple(push_directions()[angle])
     torch.set_num_threads(args.threads)
     for run in args.run_dirs:
+        settings = replace(settings, warm_start=starts[run])
         if args.remeasure:
             record = remeasure_final(run, settings)
         else:

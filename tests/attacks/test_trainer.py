@@ -1,20 +1,31 @@
+import json
+from dataclasses import asdict
+
 import pytest
 import torch
+from tensordict import TensorDict
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import Actor, ValueOperator
 from torchrl.objectives import TD3Loss
 
 from torchrl_frm.attacks import PolicyProbe
+from torchrl_frm.attacks.learned import adversary_perturbation
 from torchrl_frm.attacks.trainer import (
+    WARM_START_SCALE,
     AdversarySettings,
     Victim,
+    adversary_action_spec,
     evaluate_adversary,
     make_adversary_env,
     make_adversary_networks,
+    make_adversary_td3,
     train_adversary,
 )
+from torchrl_frm.audit import push_directions
 from torchrl_frm.envs import OBS_DIM, TEST_IDS, IDMLaneKeeper, cat_evaluation, make_driving_env
+
+from linear import td3_linear
 
 TINY = AdversarySettings(
     eps=0.02,
@@ -97,12 +108,12 @@ def test_an_adversarys_folder_names_a_non_default_exploration_noise():
 
 
 @pytest.mark.slow
-def test_keep_best_keeps_the_weights_of_the_strongest_point_of_the_learning_curve(monkeypatch):
+def test_keep_best_keeps_the_strongest_point_of_a_warm_started_learning_curve(monkeypatch):
     from dataclasses import replace
 
     from torchrl_frm.attacks import trainer as module
 
-    snapshots, scripted = [], iter([0.9, 0.2, 0.5])  # the curve's two points, then the final
+    snapshots, scripted = [], iter([0.4, 0.9, 0.2, 0.5])  # frames 0 (the push), 800, 1600; final
 
     def fake_evaluation(victim, settings, actor, realiser):
         snapshots.append({k: v.clone() for k, v in actor.state_dict().items()})
@@ -110,13 +121,18 @@ def test_keep_best_keeps_the_weights_of_the_strongest_point_of_the_learning_curv
         return {"normal/failure_rate": rate, "adversarial/failure_rate": rate}
 
     monkeypatch.setattr(module, "evaluate_adversary", fake_evaluation)
-    best = replace(TINY, keep="best", frames=1600, eval_interval=800)
+    best = replace(TINY, keep="best", frames=1600, eval_interval=800, warm_start=(-1.0, 0.0))
     actor, record = module.train_adversary(scripted_victim(), best, progress=False)
+    assert [point["frames"] for point in record["history"]] == [0, 800, 1600]
+    assert record["history"][0]["updates"] == 0 and best.name.endswith("_warm180deg_best_seed0")
+    last_weight = [k for k in snapshots[0] if k.endswith("weight")][-1]
+    assert not snapshots[0][last_weight].any()  # it started as the constant push
     saved = actor.state_dict()
-    assert record["kept_frames"] == 800 and best.name.endswith("_best_seed0")
-    assert all(torch.equal(saved[k], snapshots[0][k]) for k in saved)
-    assert not all(torch.equal(saved[k], snapshots[1][k]) for k in saved)  # it trained on
-    assert all(torch.equal(saved[k], snapshots[2][k]) for k in saved)  # measured as kept
+    assert record["kept_frames"] == 800
+    assert all(torch.equal(saved[k], snapshots[1][k]) for k in saved)
+    for other in (snapshots[0], snapshots[2]):  # it trained on, from the push
+        assert not all(torch.equal(saved[k], other[k]) for k in saved)
+    assert all(torch.equal(saved[k], snapshots[3][k]) for k in saved)  # measured as kept
 
 
 def test_two_adversaries_of_one_seed_keep_two_audit_cells():
@@ -124,3 +140,50 @@ def test_two_adversaries_of_one_seed_keep_two_audit_cells():
     wide = AdversarySettings(parametrisation="perturbation", exploration_noise=0.5)
     assert wide.label == "learned perturbation seed 0 noise 0.5"
     assert AdversarySettings(keep="best").label == "learned direction seed 0 best"
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"warm_start": (1.0, 0.0), "parametrisation": "perturbation"},
+        {"warm_start": (1.0, 0.0, 0.0)},
+        {"warm_start": (0.0, 0.0)},
+        {"warm_start": (float("nan"), 1.0)},
+    ],
+)
+def test_a_warm_start_must_be_a_direction_of_the_victims_action(kwargs):
+    with pytest.raises(ValueError, match="warm_start must be a non-zero finite direction"):
+        AdversarySettings(**kwargs)
+
+
+def test_a_warm_started_adversary_is_named_by_its_push_and_survives_its_json_record():
+    settings = AdversarySettings(warm_start=push_directions()["180deg"], keep="best", seed=1)
+    assert settings.name == "direction_victim_eps0.05_warm180deg_best_seed1"
+    assert settings.label == "learned direction seed 1 warm 180deg best"
+    assert AdversarySettings(warm_start=[0.3, -0.3]).warm_angle == "315deg"
+    again = AdversarySettings(**json.loads(json.dumps(asdict(settings))))
+    assert again == settings and hash(again) == hash(settings)
+
+
+@pytest.mark.parametrize("angle", ["0deg", "135deg", "270deg"])
+def test_a_warm_started_adversary_realises_its_fixed_push_in_every_state(angle):
+    # mu(f) = W f: the push along d moves the features to eps * sign(W^T d), in every state
+    direction = torch.tensor(push_directions()[angle])
+    settings = AdversarySettings(warm_start=direction.tolist())
+    torch.manual_seed(0)
+    actor, loss, _ = make_adversary_td3(adversary_action_spec(settings), settings)
+    states = TensorDict(observation=torch.randn(16, OBS_DIM), batch_size=[16])
+    action = actor(states)["action"]
+    largest = direction.abs().max()  # the push, scaled: the directed objective ignores length
+    torch.testing.assert_close(action, (WARM_START_SCALE / largest * direction).expand(16, 2))
+    targets = loss.target_actor_network_params.flatten_keys()
+    assert all(
+        torch.equal(v, loss.actor_network_params.flatten_keys()[k]) for k, v in targets.items()
+    )
+    W = 0.1 * torch.randn(2, OBS_DIM, generator=torch.Generator().manual_seed(1))
+    victim = PolicyProbe(td3_linear(W, torch.zeros(OBS_DIM), torch.zeros(2)))
+    states["observation"] = states["observation"].clamp(-1, 1)
+    realised = adversary_perturbation(
+        victim, states, action, "direction", settings.training_realiser()
+    )
+    torch.testing.assert_close(realised, settings.eps * (direction @ W).sign().expand(16, -1))

@@ -1,11 +1,13 @@
 import json
 
+import pytest
 import torch
 
 from frm_recipes import adversary as module
 from frm_recipes.adversary import (
     ADVERSARY,
     adversary_dir,
+    best_push,
     load_adversary,
     train_run_adversary,
 )
@@ -14,6 +16,7 @@ from torchrl_frm.attacks.trainer import (
     adversary_action_spec,
     make_adversary_networks,
 )
+from torchrl_frm.audit import push_directions
 
 
 def test_a_run_adversary_is_saved_in_its_folder_loaded_back_and_not_trained_twice(
@@ -43,3 +46,21 @@ def test_a_run_adversary_is_saved_in_its_folder_loaded_back_and_not_trained_twic
     for key, value in expected.state_dict().items():
         assert torch.equal(loaded.state_dict()[key], value)
     assert train_run_adversary(run, settings) == saved and len(calls) == 1  # finished: skipped
+
+
+def push(failure: float, unsafe: float) -> dict:
+    return {
+        f"{mode}/{key}": value
+        for mode in ("normal", "adversarial")
+        for key, value in (("failure_rate", failure), ("unsafe_rate", unsafe))
+    }
+
+
+def test_the_best_push_is_the_audits_strongest_by_failure_rate(tmp_path):
+    with pytest.raises(ValueError, match="has no pushes: run recipes/study/audit_attacks.py"):
+        best_push(tmp_path)
+    cells = {name: push(0.1, 0.1) for name in push_directions(4)}
+    cells["90deg"] = push(0.3, 0.9)  # the most unsafe, not the most failing
+    cells["270deg"] = push(0.4, 0.2)
+    (tmp_path / "audit.json").write_text(json.dumps({"directed": cells}))
+    assert best_push(tmp_path) == ("270deg", [0.0, -1.0])

@@ -772,3 +772,39 @@ def test_the_transfer_section_takes_the_strongest_attack_on_each_backend():
     assert transfer.cell(run, "metadrive", "every") == 0.9  # MAD, on this backend
     assert transfer.cell(run, "metadrive", "learned") is None
     assert transfer.cell(run, "metadrive", "push", "route_completion") == 0.6
+
+
+def test_the_training_sources_table_judges_the_transfer_target_by_each_runs_figures():
+    from frm_recipes.report import transfer
+
+    def run(metadrive_failure, batched_crash):
+        def clean(failure, crash):
+            keys = {"failure_rate": failure, "crash_rate": crash, "route_completion": 0.9}
+            return {
+                "clean": {f"{m}/{k}": v for m in ("normal", "adversarial") for k, v in keys.items()}
+            }
+
+        normal, adversarial = batched_crash
+        batched = clean(0.1, normal)
+        batched["clean"]["adversarial/crash_rate"] = adversarial
+        return {"metadrive": {"metadrive": clean(metadrive_failure, 0.0), "batched": batched}}
+
+    groups = {
+        "cat": [run(0.9, (0.02, 0.18)), run(0.8, (0.04, 0.20))],  # crash 0.03 / 0.19
+        "cat_calibrated": [run(0.10, (0.05, 0.21)), {"record": {}}],  # +0.02 each: met
+        "cat_randomised": [run(0.15, (0.03, 0.25))],  # failure on the bound; adversarial +0.06
+        "joint_l2loss_calibrated": [run(0.30, (0.0, 0.0))],  # no kinematic run to compare with
+    }
+    sources = transfer.training_sources(groups, {"cat": [run(0.05, (0.5, 0.5))]})
+    assert list(sources) == ["cat", "joint_l2loss"]
+    assert [len(sources["cat"][s]) for s in transfer.SOURCES] == [2, 1, 1, 1]
+    rows = {tuple(line.split(" | ")[:2]): line for line in transfer.sources_table(sources)[2:]}
+    assert rows[("| cat", "calibrated batched (1)")].endswith("| met |")
+    assert rows[("| cat", "randomised batched (1)")].endswith(
+        "| not met: batched adversarial crash +0.060 |"
+    )
+    assert rows[("| joint_l2loss", "calibrated batched (1)")].endswith(
+        "| not met: MetaDrive failure 0.300 |"
+    )
+    assert rows[("| cat", "kinematic batched (2)")].endswith("| - |")
+    assert rows[("| cat", "MetaDrive (1)")].split(" | ")[2] == "0.050 (1 seed)"

@@ -137,9 +137,24 @@ def test_the_screened_presets_keep_the_td_loss_they_trained_with(profile):
     assert load_config(["profile=driver"])["loss"]["loss_function"] == "smooth_l1"
     for name in robust_presets():
         cfg = load_config([*profile, f"robust={name}"])
-        # joint_atla: joint_l2loss trained against a learned adversary (the issue's name)
-        expected = "l2" if name.endswith("l2loss") or name == "joint_atla" else "smooth_l1"
+        # joint_atla: joint_l2loss trained against a learned adversary (the issue's name);
+        # joint_l2loss_<dynamics>: joint_l2loss on another batched ego
+        expected = "l2" if "l2loss" in name or name == "joint_atla" else "smooth_l1"
         assert cfg["loss"]["loss_function"] == expected, name
+
+
+def test_the_transfer_presets_are_their_baselines_on_another_batched_ego():
+    # issue #50's runs: the study's cat and joint_l2loss with MetaDrive's fitted (or randomised) car
+    for preset, baseline in (
+        ("cat", ["loss.variant=cat"]),
+        ("joint_l2loss", ["robust=joint_l2loss"]),
+    ):
+        for suffix, dynamics in (("calibrated", "metadrive"), ("randomised", "metadrive_random")):
+            cfg = load_config(["profile=driver", f"robust={preset}_{suffix}"])
+            expected = load_config(["profile=driver", *baseline, f"env.dynamics={dynamics}"])
+            assert cfg.pop("robust") == f"{preset}_{suffix}"
+            expected.pop("robust")
+            assert cfg == expected, preset
 
 
 def test_defaults_are_cat_td3_hyperparameters():

@@ -20,6 +20,22 @@ from conftest import load
         ("study/train", ["--profile", "fast"], "--profile must be one of ['driver']"),
         ("study/train", ["loss.epsilon=1"], "unknown config key 'loss.epsilon'"),
         ("summarize", ["nowhere"], "no record.json in nowhere"),
+        (
+            "study/train_adversary",
+            [
+                "results/study/cat_seed0",
+                "--warm-start",
+                "best-push",
+                "--parametrisation",
+                "perturbation",
+            ],
+            "--warm-start needs --parametrisation direction",
+        ),
+        (
+            "study/train_adversary",
+            ["results/study/actor_seed2", "--warm-start", "best-push"],
+            "actor_seed2/audit.json has no pushes",
+        ),
         ("study/measure", ["nowhere"], "nowhere has no"),
         ("sweep_local", ["--sweep", "nowhere.yaml"], "no sweep file at nowhere.yaml"),
         ("sweep_local", ["threads=0"], "threads must be null or an int >= 1"),

@@ -10,6 +10,7 @@ measurement uses the evaluation PGD (`PGDConfig.evaluation`) to realise PA-AD's 
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -44,7 +45,10 @@ class AdversarySettings:
     directed objective has a gradient at ``delta = 0``); the final measurement uses
     ``PGDConfig.evaluation(eps, eval_pgd_steps, eval_restarts)``. ``keep``: the weights it ends
     with, ``"last"`` or ``"best"`` (those of the learning curve's point with the highest failure
-    rate, mean of both modes: an attacker may keep its strongest state).
+    rate, mean of both modes: an attacker may keep its strongest state). ``warm_start``: PA-AD
+    only, a direction ``[acceleration, steering]`` of the victim's action space the actor starts
+    from as a constant push (`warm_start_actor`; e.g. the audit's strongest fixed push), and the
+    learning curve gains a point at frame 0, so that ``keep="best"`` can keep the push itself.
     """
 
     parametrisation: str = "direction"
@@ -70,8 +74,23 @@ class AdversarySettings:
     eval_restarts: int = 2
     seed: int = 0
     keep: str = "last"
+    warm_start: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.warm_start is not None:
+            start = tuple(float(v) for v in self.warm_start)
+            object.__setattr__(self, "warm_start", start)  # a JSON record's list, hashable
+            if (
+                self.parametrisation != "direction"
+                or len(start) != ACTION_DIM
+                or not all(math.isfinite(v) for v in start)
+                or not any(start)
+            ):
+                raise ValueError(
+                    f"warm_start must be a non-zero finite direction of {ACTION_DIM} entries "
+                    f"with the direction parametrisation, got {self.warm_start} "
+                    f"({self.parametrisation})."
+                )
         if self.frames < self.frames_per_batch or self.frames_per_batch < self.num_envs:
             raise ValueError(
                 f"need frames >= frames_per_batch >= num_envs, got {self.frames}, "
@@ -89,14 +108,24 @@ class AdversarySettings:
             )
 
     @property
-    def name(self) -> str:
-        """The folder name: ``<parametrisation>_<reward>_eps<eps>[_noise<std>][_best]_seed<seed>``.
+    def warm_angle(self) -> str | None:
+        """The warm start's angle as the audit names pushes (``"180deg"``), None without one."""
+        if self.warm_start is None:
+            return None
+        acceleration, steering = self.warm_start
+        angle = round(math.degrees(math.atan2(steering, acceleration)) % 360.0, 6)
+        return f"{angle:g}deg"
 
-        ``_noise<std>`` only for an exploration noise other than the default's, ``_best`` for
-        ``keep="best"``.
+    @property
+    def name(self) -> str:
+        """The folder name, ``<parametrisation>_<reward>_eps<eps><tags>_seed<seed>``.
+
+        The tags: ``_noise<std>`` only for an exploration noise other than the default's,
+        ``_warm<angle>`` for a warm start (`warm_angle`), ``_best`` for ``keep="best"``.
         """
         noise = self.exploration_noise
         tag = "" if noise == AdversarySettings.exploration_noise else f"_noise{noise:g}"
+        tag += "" if self.warm_start is None else f"_warm{self.warm_angle}"
         tag += "" if self.keep == "last" else f"_{self.keep}"
         return f"{self.parametrisation}_{self.reward}_eps{self.eps:g}{tag}_seed{self.seed}"
 
@@ -104,11 +133,13 @@ class AdversarySettings:
     def label(self) -> str:
         """The audit's name of its cell: ``learned <parametrisation> seed <seed>``.
 
-        With `name`'s tags: `` noise <std>`` for a non-default exploration noise, `` best`` for
-        ``keep="best"``, so that two adversaries of one seed keep two cells.
+        With `name`'s tags: `` noise <std>`` for a non-default exploration noise, `` warm
+        <angle>`` for a warm start, `` best`` for ``keep="best"``, so that two adversaries of
+        one seed keep two cells.
         """
         noise = self.exploration_noise
         tags = "" if noise == AdversarySettings.exploration_noise else f" noise {noise:g}"
+        tags += "" if self.warm_start is None else f" warm {self.warm_angle}"
         tags += "" if self.keep == "last" else f" {self.keep}"
         return f"learned {self.parametrisation} seed {self.seed}{tags}"
 
@@ -172,10 +203,38 @@ def adversary_action_spec(settings: AdversarySettings) -> Bounded:
     return Bounded(-1.0, 1.0, (size,), dtype=torch.float32)
 
 
-def make_adversary_networks(spec: Bounded, hidden: tuple[int, ...] = (256, 256)):
+WARM_START_SCALE = 0.5
+"""A warm-started actor's constant action: the direction scaled to this largest entry (the
+directed objective ``<mu(f + delta), a>`` does not depend on ``a``'s length; at 0.5 the tanh
+is far from saturation, so the actor's gradient is not damped)."""
+
+
+def warm_start_actor(actor: TensorDictModule, direction) -> None:
+    """Make ``actor`` (`make_adversary_networks`'s) a constant push along ``direction``, in place.
+
+    The last linear layer's weights are zeroed and its bias set so that the actor outputs
+    ``WARM_START_SCALE * direction / max|direction|`` in every state; the hidden layers keep
+    their initialisation, and TD3's actor gradient reaches the zeroed weights at once.
+    """
+    target = torch.as_tensor(direction, dtype=torch.float32)
+    target = WARM_START_SCALE * target / target.abs().max()
+    last = [module for module in actor.modules() if isinstance(module, nn.Linear)][-1]
+    if last.out_features != target.numel():
+        raise ValueError(
+            f"the direction has {target.numel()} entries, the actor {last.out_features}."
+        )
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.atanh(target).to(last.bias))
+
+
+def make_adversary_networks(
+    spec: Bounded, hidden: tuple[int, ...] = (256, 256), *, warm_start=None
+):
     """``(actor, qvalue)``: CAT-sized MLPs from the clean observation to an action of ``spec``.
 
-    ``spec``: the adversary's unbatched action spec (`adversary_action_spec`).
+    ``spec``: the adversary's unbatched action spec (`adversary_action_spec`); ``warm_start``:
+    an optional direction the actor starts from (`warm_start_actor`).
     """
     size = spec.shape[-1]
     body = nn.Sequential(
@@ -194,6 +253,8 @@ def make_adversary_networks(spec: Bounded, hidden: tuple[int, ...] = (256, 256))
         ),
         in_keys=["observation", "action"],
     )
+    if warm_start is not None:
+        warm_start_actor(actor, warm_start)
     return actor, qvalue
 
 
@@ -209,10 +270,11 @@ def make_adversary_td3(
     ``spec``: its unbatched action spec (`adversary_action_spec`); ``settings``: its lr, gamma,
     tau and policy delay. ``step(batch, update)`` is one update (critic every update, actor and
     targets every ``policy_delay``: `torchrl_frm.update.UpdateStep`, its timers named ``timer``);
-    ``step.optimizers``: the actor's and critic's Adam.
+    ``step.optimizers``: the actor's and critic's Adam. A ``settings.warm_start`` is set before
+    TD3's target networks are copied, so they start from it too.
     """
     device = torch.device(device)
-    actor, qvalue = make_adversary_networks(spec)
+    actor, qvalue = make_adversary_networks(spec, warm_start=settings.warm_start)
     actor, qvalue = actor.to(device), qvalue.to(device)
     loss = TD3Loss(
         actor, qvalue, action_spec=spec.to(device), num_qvalue_nets=2, loss_function="l2"
@@ -303,6 +365,28 @@ def train_adversary(
     )
     history, frames, updates, ended, failed = [], 0, 0, 0, 0
     best = None  # (failure rate, frames, actor weights) of the strongest point of the curve
+
+    def measure_point() -> float:
+        """A point of the learning curve; returns its adversarial-mode failure rate."""
+        nonlocal ended, failed, best
+        summary = evaluate_adversary(victim, settings, actor, settings.training_realiser())
+        history.append(
+            {
+                "frames": frames,
+                "updates": updates,
+                "train/failure_rate": failed / max(ended, 1),
+                "train/episodes": ended,
+                **{f"eval/{k}": v for k, v in summary.items()},
+            }
+        )
+        ended = failed = 0
+        strength = (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
+        if best is None or strength > best[0]:
+            best = (strength, frames, copy.deepcopy(actor.state_dict()))
+        return summary["adversarial/failure_rate"]
+
+    if settings.warm_start is not None:
+        measure_point()  # the push it starts from: the curve's point at frame 0
     next_eval = settings.eval_interval
     start = time.perf_counter()
     bar = tqdm(
@@ -321,22 +405,8 @@ def train_adversary(
                 updates += 1
                 step(buffer.sample(), updates)
         if frames >= next_eval or frames >= settings.frames:
-            summary = evaluate_adversary(victim, settings, actor, settings.training_realiser())
-            history.append(
-                {
-                    "frames": frames,
-                    "updates": updates,
-                    "train/failure_rate": failed / max(ended, 1),
-                    "train/episodes": ended,
-                    **{f"eval/{k}": v for k, v in summary.items()},
-                }
-            )
-            ended = failed = 0
+            bar.set_postfix(failure=f"{measure_point():.2f}")
             next_eval += settings.eval_interval
-            strength = (summary["normal/failure_rate"] + summary["adversarial/failure_rate"]) / 2
-            if best is None or strength > best[0]:
-                best = (strength, frames, copy.deepcopy(actor.state_dict()))
-            bar.set_postfix(failure=f"{summary['adversarial/failure_rate']:.2f}")
         bar.update(batch.numel())
     collector.shutdown()
     bar.close()
