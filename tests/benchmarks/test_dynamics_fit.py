@@ -25,3 +25,24 @@ def test_the_fits_recover_known_responses_and_the_lookup_interpolates_between_it
     between = table(np.array([0.375, 0.125]), np.array([12.5, 7.5]))  # bilinear: exact here
     assert between == pytest.approx([0.1 * 12.5 * 0.375, 0.1 * 7.5 * 0.125])
     assert fit.rms(np.array([1.0, 3.0]), np.array([0.0, 0.0])) == pytest.approx(np.sqrt(5.0))
+
+
+def test_the_steering_transients_summaries_read_a_known_response():
+    transient = load_benchmark("steering_transient")
+    lagged = [0.1, 0.5, 0.95, 1.0, -0.2, -1.5, -1.2, -1.0]  # 4 frames held, then reversed
+    assert transient.rise_frames(lagged, 4) == 3  # 0.95 >= 0.9 * 1.0, 0.5 is not
+    assert transient.rise_frames([1.0, 1.0, 1.0, 1.0], 4) == 1
+    assert transient.turn_back_frames(lagged, 4) == 1
+    assert transient.turn_back_frames([-0.5, -0.5, -0.4, -0.3], 2) is None  # never turns back
+    assert transient.reversal_ratio(lagged, 4) == pytest.approx(1.5)
+    import torch
+
+    steering = torch.tensor([[0.5, 1.0], [-0.5, 1.0], [-0.5, -1.0], [0.0, 0.0]])
+    alive = torch.tensor([[True, True], [True, True], [True, True], [True, False]])
+    stats = transient.steering_statistics(steering, alive)
+    # pairs of running frames: column 0's three, column 1's two: changes 1, 0, 0.5 and 0, 2
+    assert stats["mean_abs_change"] == pytest.approx(3.5 / 5)
+    assert stats["sign_flips"] == pytest.approx(2 / 5)  # 0.5 -> -0.5 and 1 -> -1
+    assert stats["mean_abs"] == pytest.approx(4.5 / 7) and stats["full_lock"] == pytest.approx(
+        3 / 7
+    )
