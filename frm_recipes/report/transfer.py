@@ -209,6 +209,13 @@ SOURCE_SUFFIXES = {"calibrated batched": "_calibrated", "randomised batched": "_
 """The preset of a batched source other than the default: ``<policy><suffix>``
 (``recipes/robust/cat_calibrated.yaml``, ...)."""
 
+SOURCE_PRESETS = tuple(
+    policy + suffix for policy in ("cat", "joint_l2loss") for suffix in SOURCE_SUFFIXES.values()
+)
+"""cat and joint_l2loss trained on another batched ego: the MetaDrive section's training sources
+only (a question of simulators, not a defence: the robustness sections and the choosing page
+leave them out)."""
+
 TARGET_FAILURE = 0.15
 """Issue #50's target: clean failure on MetaDrive at most this, for a policy trained at
 batched cost..."""

@@ -38,17 +38,11 @@ from frm_recipes.config import ROOT, robust_presets
 from frm_recipes.report.choosing import load_costs, render_choosing
 from frm_recipes.report.loading import load_study
 from frm_recipes.report.page import render
-from frm_recipes.report.transfer import SOURCE_SUFFIXES, training_sources
+from frm_recipes.report.transfer import SOURCE_PRESETS, training_sources
 
 TRANSFER_PRESETS = ("joint_l2loss", "atla_l2loss", "joint_atla")
 """The presets beside cat in the MetaDrive section (the default, and training against a learned
 adversary with and without FRM)."""
-
-SOURCE_PRESETS = tuple(
-    policy + suffix for policy in ("cat", "joint_l2loss") for suffix in SOURCE_SUFFIXES.values()
-)
-"""cat and joint_l2loss trained on another batched ego: the MetaDrive section's training
-sources only (a question of simulators, not a defence: left out of the robustness sections)."""
 
 
 def main(argv: list[str] | None = None) -> Path:

@@ -86,9 +86,11 @@ def test_the_committed_page_is_the_one_the_committed_records_give():
     from frm_recipes.config import ROOT, robust_presets
     from frm_recipes.report.choosing import load_costs
     from frm_recipes.report.loading import load_study
+    from frm_recipes.report.transfer import SOURCE_PRESETS
 
     study = ROOT / "results" / "study"
-    groups = {**load_study(study), **load_study(study, tuple(robust_presets()))}
+    defences = tuple(name for name in robust_presets() if name not in SOURCE_PRESETS)
+    groups = {**load_study(study), **load_study(study, defences)}
     costs = load_costs(ROOT / "results" / "benchmarks" / "frm_update.json")
     page = render_choosing(groups, costs, "results/benchmarks/frm_update.json")
     assert page == (ROOT / "docs" / "choosing.md").read_text()

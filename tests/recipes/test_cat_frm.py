@@ -155,6 +155,9 @@ def test_the_transfer_presets_are_their_baselines_on_another_batched_ego():
             assert cfg.pop("robust") == f"{preset}_{suffix}"
             expected.pop("robust")
             assert cfg == expected, preset
+    from frm_recipes.report.transfer import SOURCE_PRESETS  # what the results page sets apart
+
+    assert set(SOURCE_PRESETS) <= set(robust_presets()) and len(SOURCE_PRESETS) == 4
 
 
 def test_defaults_are_cat_td3_hyperparameters():
