@@ -15,8 +15,15 @@ misses (issue 50):
   None if it does not within the second hold) and ``reversal_ratio`` (the largest yaw rate after
   the reversal over that value: 1 for a car that turns back as fast as it turned, more when the
   tyres overshoot).
+- ``lag``: the transient of ``dynamics="metadrive_lag"`` fitted to those traces: the lag of
+  `torchrl_frm.envs.dynamics.EgoDynamics.lagged_yaw_rate` whose yaw rates over the hold (the
+  lookup fed MetaDrive's speeds, frame by frame) are nearest MetaDrive's by least squares, and
+  the RMS error of the lookup and of the lagged lookup over the hold and over both holds.
 - ``policies``: each saved run's deterministic policy on the batched backend with the ego it
   trained with, ``SCENES`` test scenes for up to ``FRAMES`` frames (`steering_statistics`).
+- ``egos``: each ``--egos`` run's clean policy through CAT's protocol on the test scenes on the
+  batched backend with every ego of `EGOS` (`policy_on_egos`): a model as faithful as MetaDrive
+  lets a policy trained on MetaDrive drive as it does there (its ``metadrive.json``).
 
 Needs the ``metadrive`` extra.
 """
@@ -28,7 +35,9 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
+from scipy.optimize import minimize_scalar
 
 from torchrl_frm.envs.adversary import SIM_DT
 from torchrl_frm.envs.dynamics import EgoDynamics
@@ -40,6 +49,7 @@ STEERS = (0.25, 1.0)
 HOLD_FRAMES = 10  # 1 s each way: MetaDrive's car stays on its road surface
 SCENES = 50
 FRAMES = 150
+EGOS = ("kinematic", "metadrive", "metadrive_lag")
 
 
 def rise_frames(rates: list[float], hold: int, share: float = 0.9) -> int:
@@ -109,6 +119,7 @@ def transient() -> list[dict]:
                 "speed": speed,
                 "steer": steer,
                 "metadrive": rates,
+                "metadrive_speeds": [frame[row][3] for frame in trace],
                 "lookup": lookup,
                 "rise_frames": {
                     "metadrive": rise_frames(rates, HOLD_FRAMES),
@@ -125,6 +136,42 @@ def transient() -> list[dict]:
             }
         )
     return out
+
+
+def lagged_rates(case: dict, lag: float | None) -> list[float]:
+    """The yaw rate per frame of ``case`` (`transient`'s) by the lookup with ``lag``'s transient.
+
+    The lookup is fed MetaDrive's speed and the held steering of each frame.
+    """
+    ego = EgoDynamics.metadrive(lag)
+    speeds = [case["speed"], *case["metadrive_speeds"][:-1]]
+    steers = [case["steer"]] * HOLD_FRAMES + [-case["steer"]] * HOLD_FRAMES
+    memory, rates = torch.zeros(1, 2, dtype=torch.float64), []
+    for speed, steer in zip(speeds, steers, strict=True):
+        speed, steer = torch.tensor([speed], dtype=torch.float64), torch.tensor([steer]).double()
+        rate, memory = ego.lagged_yaw_rate(speed, steer, memory)
+        rates.append(float(rate[0]))
+    return rates
+
+
+def fit_lag(cases: list[dict]) -> dict:
+    """The least-squares lag over the holds of ``cases``, and the RMS errors it leaves."""
+
+    def error(lag: float | None, frames: slice) -> float:
+        residuals = [
+            np.subtract(lagged_rates(case, lag)[frames], case["metadrive"][frames])
+            for case in cases
+        ]
+        return float(np.sqrt(np.mean(np.concatenate(residuals) ** 2)))
+
+    hold = slice(0, HOLD_FRAMES)
+    lag = float(minimize_scalar(lambda v: error(v, hold), bounds=(0.01, 1.0), method="bounded").x)
+    both = slice(0, 2 * HOLD_FRAMES)
+    return {
+        "lag": lag,
+        "rms_hold": {"lookup": error(None, hold), "lagged": error(lag, hold)},
+        "rms_both": {"lookup": error(None, both), "lagged": error(lag, both)},
+    }
 
 
 def policy_steering(run_dir: Path) -> dict:
@@ -153,16 +200,54 @@ def policy_steering(run_dir: Path) -> dict:
     return {"dynamics": cfg["env"].get("dynamics", "kinematic"), **stats}
 
 
+def policy_on_egos(run_dir: Path, egos: tuple[str, ...] = EGOS) -> dict[str, dict]:
+    """CAT's protocol with the run's clean policy on the batched backend, per ego of ``egos``.
+
+    Failure, crash and off-road rates per traffic mode, on the run's test scenes.
+    """
+    import copy
+
+    from frm_recipes.factories import eval_scenarios
+    from frm_recipes.measurement import scene_envs
+    from frm_recipes.runs import load_run
+    from torchrl_frm.attacks import PolicyProbe
+    from torchrl_frm.audit import families
+    from torchrl_frm.pgd import PGDConfig
+
+    cfg, _, loss, _ = load_run(run_dir)
+    probe, out = PolicyProbe(loss), {}
+    for ego in egos:
+        ego_cfg = copy.deepcopy(cfg)
+        ego_cfg["env"].update(backend="batched", dynamics=ego)
+        clean = families.attack_rollout(
+            scene_envs(ego_cfg),
+            probe,
+            None,
+            "random",
+            [0.0],
+            eval_scenarios(ego_cfg),
+            PGDConfig.evaluation(0.05),
+        )
+        summary = clean[0.0]
+        keys = ("failure_rate", "crash_rate", "out_of_road_rate")
+        out[ego] = {k: v for k, v in summary.items() if k.split("/")[1] in keys}
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Measure, print the JSON (and write it to ``--out``)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path)
     parser.add_argument("--runs", nargs="*", type=Path, default=[])
+    parser.add_argument("--egos", nargs="*", type=Path, default=[])
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    cases = transient()
     report = {
-        "transient": transient(),
+        "transient": cases,
+        "lag": fit_lag(cases),
         "policies": {str(run): policy_steering(run) for run in args.runs},
+        "egos": {str(run): policy_on_egos(run) for run in args.egos},
         "machine": machine_label(),
     }
     text = json.dumps(report, indent=2)

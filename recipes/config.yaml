@@ -42,7 +42,8 @@ env:
   traffic: reactive         # metadrive: reactive (our traffic model, co-simulated) | replay (logs)
   dynamics: kinematic       # batched ego: kinematic (highway-env's bicycle) | metadrive (its car,
                             # measured: torchrl_frm.envs.dynamics, benchmarks/dynamics_fit.py) |
-                            # metadrive_random (that car scaled per episode over its vehicle types)
+                            # metadrive_random (that car scaled per episode over its vehicle types) |
+                            # metadrive_lag (that car with its yaw-rate transient)
   num_envs: 80              # paper: 1 (CAT); 3.5x the frames/s of 16 (benchmarks/training_loop.py)
   device: auto              # auto (a GPU when there is one) | cpu | cuda | cuda:1 ...
   terminate_on_crash: true  # CAT: false; here a crashed car stops, the rest of its episode is dead

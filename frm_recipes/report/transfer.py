@@ -200,12 +200,23 @@ def _mode_values(group: list[dict], backend: str, mode: str, key: str) -> list[f
     return [record[f"{mode}/{key}"] for record in records if record]
 
 
-SOURCES = ("kinematic batched", "calibrated batched", "randomised batched", "MetaDrive")
+SOURCES = (
+    "kinematic batched",
+    "calibrated batched",
+    "randomised batched",
+    "lagged batched",
+    "MetaDrive",
+)
 """Where a policy trained: the batched simulator with its default ego (the kinematic bicycle),
-with MetaDrive's car fitted (``env.dynamics=metadrive``) or randomised over MetaDrive's vehicle
-types (``metadrive_random``), or MetaDrive itself (``env.backend=metadrive``)."""
+with MetaDrive's car fitted (``env.dynamics=metadrive``), randomised over MetaDrive's vehicle
+types (``metadrive_random``) or fitted with its yaw-rate transient (``metadrive_lag``), or
+MetaDrive itself (``env.backend=metadrive``)."""
 
-SOURCE_SUFFIXES = {"calibrated batched": "_calibrated", "randomised batched": "_randomised"}
+SOURCE_SUFFIXES = {
+    "calibrated batched": "_calibrated",
+    "randomised batched": "_randomised",
+    "lagged batched": "_lagged",
+}
 """The preset of a batched source other than the default: ``<policy><suffix>``
 (``recipes/robust/cat_calibrated.yaml``, ...)."""
 

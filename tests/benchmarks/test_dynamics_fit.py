@@ -46,3 +46,21 @@ def test_the_steering_transients_summaries_read_a_known_response():
     assert stats["mean_abs"] == pytest.approx(4.5 / 7) and stats["full_lock"] == pytest.approx(
         3 / 7
     )
+
+
+def test_the_lagged_egos_transient_is_the_committed_fit():
+    import json
+    from pathlib import Path
+
+    from torchrl_frm.envs.dynamics import METADRIVE_YAW_LAG
+
+    transient = load_benchmark("steering_transient")
+    path = Path(__file__).resolve().parents[2] / "results/benchmarks/steering_transient.json"
+    record = json.loads(path.read_text())
+    fit = transient.fit_lag(record["transient"])
+    assert fit["lag"] == pytest.approx(record["lag"]["lag"], abs=1e-6)  # reproduced from traces
+    for part in ("rms_hold", "rms_both"):
+        assert fit[part] == pytest.approx(record["lag"][part], abs=1e-6)
+    assert METADRIVE_YAW_LAG == pytest.approx(record["lag"]["lag"], abs=0.005)
+    # the lag more than halves the lookup's error over the first second of held steering
+    assert fit["rms_hold"]["lagged"] < 0.5 * fit["rms_hold"]["lookup"]

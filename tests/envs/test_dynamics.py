@@ -13,6 +13,7 @@ from torchrl_frm.envs.adversary import SIM_DT
 from torchrl_frm.envs.batched import BatchedDrivingEnv
 from torchrl_frm.envs.dynamics import (
     METADRIVE_ACCELERATION,
+    METADRIVE_YAW_LAG,
     METADRIVE_YAW_RATE,
     PEDALS,
     YAW_SPEEDS,
@@ -163,3 +164,41 @@ def test_a_random_vehicles_factors_scale_its_turn_and_its_pedals():
         (coast + 2.0 * (brake - coast)).item()
     )
     assert scaled.acceleration(torch.tensor([0.0])) == pytest.approx(coast.item())
+
+
+def test_the_lagged_ego_closes_its_share_of_the_gap_each_frame_one_frame_late():
+    lag = METADRIVE_YAW_LAG
+    ego = EgoDynamics.metadrive(lag)
+    speed = torch.full((3,), 20.0, dtype=torch.float64)
+    steer = torch.tensor([0.5, -0.25, 1.0], dtype=torch.float64)
+    target = ego.yaw_rate(speed, steer)
+    memory = torch.zeros(3, 2, dtype=torch.float64)
+    for frame in range(1, 8):  # held steering from straight: r_k = L (1 - (1 - lag)^(k - 1))
+        rate, memory = ego.lagged_yaw_rate(speed, steer, memory)
+        torch.testing.assert_close(rate, target * (1 - (1 - lag) ** (frame - 1)))
+    rate, _ = EgoDynamics.metadrive().lagged_yaw_rate(speed, steer, torch.zeros(3, 2))
+    assert torch.equal(rate, target)  # without the transient: the lookup at once
+    with pytest.raises(ValueError, match="yaw_lag must be in"):
+        EgoDynamics.metadrive(0.0)
+
+
+def test_a_lagged_env_turns_one_frame_late_and_starts_every_episode_straight():
+    env = BatchedDrivingEnv(
+        2, scenario_ids=[400, 401], dynamics="metadrive_lag", dtype=torch.float64
+    )
+    env.set_seed(0)
+    env.reset()
+    heading, speed = env.traffic.state[:, 0, 2:].clone().unbind(-1)
+    env.traffic.action[:, 0] = torch.tensor([0.0, 0.5 * STEERING_RANGE])
+    move(env.traffic, SIM_DT, env.ego_dynamics)
+    assert torch.equal(env.traffic.state[:, 0, 2], heading)  # the lookup read one frame late
+    move(env.traffic, SIM_DT, env.ego_dynamics)
+    late = env.ego_dynamics.yaw_rate(speed, torch.full_like(speed, 0.5))  # the first frame's
+    turned = env.traffic.state[:, 0, 2] - heading
+    torch.testing.assert_close(turned, METADRIVE_YAW_LAG * late * SIM_DT)
+    for _ in range(3):
+        env.step(_action_td(env, [0.0, 0.5]))
+    kept = env.traffic.ego_yaw[1].clone()
+    assert env.traffic.ego_yaw.abs().min() > 0
+    env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, env.batch_size))
+    assert not env.traffic.ego_yaw[0].any() and torch.equal(env.traffic.ego_yaw[1], kept)

@@ -797,7 +797,7 @@ def test_the_training_sources_table_judges_the_transfer_target_by_each_runs_figu
     }
     sources = transfer.training_sources(groups, {"cat": [run(0.05, (0.5, 0.5))]})
     assert list(sources) == ["cat", "joint_l2loss"]
-    assert [len(sources["cat"][s]) for s in transfer.SOURCES] == [2, 1, 1, 1]
+    assert [len(sources["cat"][s]) for s in transfer.SOURCES] == [2, 1, 1, 0, 1]
     rows = {tuple(line.split(" | ")[:2]): line for line in transfer.sources_table(sources)[2:]}
     assert rows[("| cat", "calibrated batched (1)")].endswith("| met |")
     assert rows[("| cat", "randomised batched (1)")].endswith(

@@ -149,7 +149,11 @@ def test_the_transfer_presets_are_their_baselines_on_another_batched_ego():
         ("cat", ["loss.variant=cat"]),
         ("joint_l2loss", ["robust=joint_l2loss"]),
     ):
-        for suffix, dynamics in (("calibrated", "metadrive"), ("randomised", "metadrive_random")):
+        for suffix, dynamics in (
+            ("calibrated", "metadrive"),
+            ("randomised", "metadrive_random"),
+            ("lagged", "metadrive_lag"),
+        ):
             cfg = load_config(["profile=driver", f"robust={preset}_{suffix}"])
             expected = load_config(["profile=driver", *baseline, f"env.dynamics={dynamics}"])
             assert cfg.pop("robust") == f"{preset}_{suffix}"
@@ -157,7 +161,7 @@ def test_the_transfer_presets_are_their_baselines_on_another_batched_ego():
             assert cfg == expected, preset
     from frm_recipes.report.transfer import SOURCE_PRESETS  # what the results page sets apart
 
-    assert set(SOURCE_PRESETS) <= set(robust_presets()) and len(SOURCE_PRESETS) == 4
+    assert set(SOURCE_PRESETS) <= set(robust_presets()) and len(SOURCE_PRESETS) == 6
 
 
 def test_defaults_are_cat_td3_hyperparameters():

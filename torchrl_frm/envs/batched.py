@@ -88,8 +88,9 @@ class BatchedDrivingEnv(EnvBase):
             every severity 0: the fault-free observation.
         dynamics: the ego's model (`torchrl_frm.envs.dynamics.DYNAMICS`): ``"kinematic"``
             (highway-env's bicycle, as every other vehicle), ``"metadrive"`` (MetaDrive's car,
-            measured: `torchrl_frm.envs.dynamics`) or ``"metadrive_random"`` (that car scaled
-            per episode over MetaDrive's vehicle types, drawn from a stream of its own).
+            measured: `torchrl_frm.envs.dynamics`), ``"metadrive_random"`` (that car scaled
+            per episode over MetaDrive's vehicle types, drawn from a stream of its own) or
+            ``"metadrive_lag"`` (that car with its yaw-rate transient, reset per episode).
 
     Partial resets follow TorchRL's ``"_reset"`` mask; reset requests as in
     `torchrl_frm.envs.specs`.
@@ -339,6 +340,7 @@ class BatchedDrivingEnv(EnvBase):
             lanes=batch.lanes,
             plan=plan,
             plan_frame=torch.zeros(count, dtype=torch.int64, device=device),
+            ego_yaw=torch.zeros(count, 2, dtype=dtype, device=device),
         )
         zeros = torch.zeros(count, dtype=dtype, device=device)
         episode = Episode(

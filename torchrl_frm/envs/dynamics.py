@@ -10,7 +10,9 @@ the car moves along its heading. Held out between the grid's points the lookup's
 0.040 rad/s in yaw rate and 0.196 m/s^2 in acceleration (the bicycle's: 0.278 and 3.437).
 What it leaves out: the tyres' transient (the table holds the yaw rate after 1 s of steering)
 and the speed a hard turn scrubs off. ``dynamics="metadrive_random"`` scales that car's response
-per episode over MetaDrive's vehicle types (`VEHICLE_RANGES`).
+per episode over MetaDrive's vehicle types (`VEHICLE_RANGES`). ``dynamics="metadrive_lag"`` adds
+the transient as MetaDrive's car shows it (``benchmarks/steering_transient.py``): the yaw rate
+follows the lookup's one frame late, through a first-order lag (`METADRIVE_YAW_LAG`).
 """
 
 from __future__ import annotations
@@ -19,10 +21,11 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-DYNAMICS = ("kinematic", "metadrive", "metadrive_random")
+DYNAMICS = ("kinematic", "metadrive", "metadrive_random", "metadrive_lag")
 """The ego models of the batched backend (``make_driving_env(..., dynamics=...)``):
-highway-env's bicycle, MetaDrive's default car, and that car's response scaled per episode over
-MetaDrive's vehicle types (`VEHICLE_RANGES`)."""
+highway-env's bicycle, MetaDrive's default car, that car's response scaled per episode over
+MetaDrive's vehicle types (`VEHICLE_RANGES`), and that car with its yaw-rate transient
+(`METADRIVE_YAW_LAG`)."""
 
 YAW_SPEEDS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)  # m/s; at rest a car does not turn
 YAW_STEERS = (0.0, 0.25, 0.5, 0.75, 1.0)  # the steering action's magnitude
@@ -38,6 +41,12 @@ METADRIVE_YAW_RATE = (  # rad/s: rows YAW_SPEEDS, columns YAW_STEERS (dynamics_f
 PEDALS = (-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0)  # the acceleration action
 METADRIVE_ACCELERATION = (-11.6683, -8.3553, -4.5069, -0.3637, 0.6995, 1.3988, 2.7977)
 """m/s^2 per pedal of `PEDALS`, the same at every speed of 10-30 m/s (dynamics_fit.json)."""
+
+METADRIVE_YAW_LAG = 0.49
+"""``dynamics="metadrive_lag"``'s share of the gap to the lookup's yaw rate closed per 0.1 s
+frame, the lookup read one frame late: ``r_t = r_(t-1) + lag * (lookup_(t-1) - r_(t-1))``.
+Fitted by least squares to MetaDrive's yaw rate over the first second of held steering
+(``benchmarks/steering_transient.py``, ``results/benchmarks/steering_transient.json``)."""
 
 
 VEHICLE_RANGES = {  # factor -> (low, high), relative to the default car's (pg_space.py, 0.4.3)
@@ -77,6 +86,8 @@ class EgoDynamics:
     accelerations: tuple[float, ...]
     factors: torch.Tensor | None = field(default=None, compare=False)
     """``[N, 4]`` per-row factors in `VEHICLE_RANGES`' order (None: all 1, the default car)."""
+    yaw_lag: float | None = None
+    """The transient's `METADRIVE_YAW_LAG` (None: the lookup's yaw rate at once)."""
 
     def with_factors(self, factors: torch.Tensor) -> EgoDynamics:
         """The same tables with per-row factors ``[N, 4]`` (`sample_factors`)."""
@@ -88,9 +99,33 @@ class EgoDynamics:
         return self.factors[:, list(VEHICLE_RANGES).index(name)].to(like.device, like.dtype)
 
     @classmethod
-    def metadrive(cls) -> EgoDynamics:
-        """MetaDrive's default car (the module's tables)."""
-        return cls(YAW_SPEEDS, YAW_STEERS, METADRIVE_YAW_RATE, PEDALS, METADRIVE_ACCELERATION)
+    def metadrive(cls, yaw_lag: float | None = None) -> EgoDynamics:
+        """MetaDrive's default car (the module's tables), with ``yaw_lag``'s transient if given."""
+        if yaw_lag is not None and not 0.0 < yaw_lag <= 1.0:
+            raise ValueError(f"yaw_lag must be in (0, 1], got {yaw_lag}.")
+        return cls(
+            YAW_SPEEDS,
+            YAW_STEERS,
+            METADRIVE_YAW_RATE,
+            PEDALS,
+            METADRIVE_ACCELERATION,
+            yaw_lag=yaw_lag,
+        )
+
+    def lagged_yaw_rate(
+        self, speed: torch.Tensor, steer: torch.Tensor, memory: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(yaw rate [N], new memory [N, 2])`` of one frame with the transient.
+
+        ``memory``: ``[N, 2]``, the last frame's yaw rate and lookup (zeros on a straight start);
+        without `yaw_lag` the yaw rate is `yaw_rate`'s and the memory is carried along.
+        """
+        target = self.yaw_rate(speed, steer)
+        if self.yaw_lag is None:
+            return target, torch.stack([target, target], -1)
+        rate, late = memory.to(target.dtype).unbind(-1)
+        rate = rate + self.yaw_lag * (late - rate)
+        return rate, torch.stack([rate, target], -1)
 
     def yaw_rate(self, speed: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
         """The yaw rate [rad/s]: bilinear in (speed, |steer|), the sign of ``steer``.
@@ -141,4 +176,6 @@ def ego_dynamics(name: str) -> EgoDynamics | None:
     """
     if name not in DYNAMICS:
         raise ValueError(f"dynamics must be one of {DYNAMICS}, got {name!r}")
-    return None if name == "kinematic" else EgoDynamics.metadrive()
+    if name == "kinematic":
+        return None
+    return EgoDynamics.metadrive(METADRIVE_YAW_LAG if name == "metadrive_lag" else None)

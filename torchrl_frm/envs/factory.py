@@ -77,8 +77,9 @@ def make_driving_env(
             traffic model, co-simulated) or ``"replay"`` (logs recorded behind the IDM keeper).
         dynamics: the batched backend's ego model (`torchrl_frm.envs.dynamics.DYNAMICS`):
             ``"kinematic"`` (highway-env's bicycle, every vehicle's), ``"metadrive"``
-            (MetaDrive's car, measured) or ``"metadrive_random"`` (that car scaled per episode
-            over MetaDrive's vehicle types).
+            (MetaDrive's car, measured), ``"metadrive_random"`` (that car scaled per episode
+            over MetaDrive's vehicle types) or ``"metadrive_lag"`` (that car with its yaw-rate
+            transient).
 
     Raises:
         ValueError: unknown backend, ``num_envs < 1``, no scenario, fewer scenarios than highway

@@ -47,7 +47,8 @@ class RowState:
     def assign(self, rows: torch.Tensor, other: RowState) -> None:
         """Overwrite the envs at ``rows`` with ``other``'s (a partial reset)."""
         for field in fields(self):
-            getattr(self, field.name)[rows] = getattr(other, field.name)
+            if getattr(self, field.name) is not None:
+                getattr(self, field.name)[rows] = getattr(other, field.name)
 
 
 @dataclass
@@ -65,6 +66,9 @@ class Traffic(RowState):
         timer: ``[B, N]`` MOBIL decision timer [s].
         lanes: ``[B]`` int64 lane counts.
         plan: ``[B, T + 1, 4]`` the opponent's replayed states per frame; ``plan_frame`` ``[B]``.
+        ego_yaw: ``[B, 2]`` the ego's last yaw rate [rad/s] and the lookup's, for an ego model
+            with a transient (`EgoDynamics.lagged_yaw_rate`); zeros at a reset. None where no
+            such model drives (highway-env's scenes read into this state).
     """
 
     state: torch.Tensor
@@ -82,6 +86,7 @@ class Traffic(RowState):
     lanes: torch.Tensor
     plan: torch.Tensor
     plan_frame: torch.Tensor
+    ego_yaw: torch.Tensor | None = None
 
 
 def not_zero(x: torch.Tensor, eps: float = 1e-2) -> torch.Tensor:
@@ -404,7 +409,7 @@ def move(traffic: Traffic, dt: float, ego: EgoDynamics | None = None) -> None:
         -1,
     )
     if ego is not None:
-        driven = _ego_driven(driven, state, traffic.action[:, 0], crashed[:, 0], ego, dt)
+        driven = _ego_driven(driven, traffic, crashed[:, 0], ego, dt)
     new_state = torch.where((traffic.present & ~traffic.is_replay).unsqueeze(-1), driven, state)
     traffic.plan_frame = (traffic.plan_frame + 1).clamp(max=traffic.plan.shape[1] - 1)
     frame = traffic.plan_frame.reshape(-1, 1, 1).expand(-1, 1, 4)
@@ -419,17 +424,25 @@ def move(traffic: Traffic, dt: float, ego: EgoDynamics | None = None) -> None:
 
 def _ego_driven(
     driven: torch.Tensor,
-    state: torch.Tensor,
-    command: torch.Tensor,
+    traffic: Traffic,
     crashed: torch.Tensor,
     ego: EgoDynamics,
     dt: float,
 ) -> torch.Tensor:
-    """``driven`` with the ego's row moved by ``ego`` unless it crashed (then the bicycle's)."""
-    x, y, heading, speed = state[:, 0].unbind(-1)
+    """``driven`` with the ego's row moved by ``ego`` unless it crashed (then the bicycle's).
+
+    A model with a transient (``ego.yaw_lag``) reads and advances ``traffic.ego_yaw``.
+    """
+    x, y, heading, speed = traffic.state[:, 0].unbind(-1)
+    command = traffic.action[:, 0]
     pedal = command[:, 0] / ACCELERATION_RANGE
     steer = command[:, 1] / STEERING_RANGE
-    rate = ego.yaw_rate(speed, steer)
+    if ego.yaw_lag is None:
+        rate = ego.yaw_rate(speed, steer)
+    elif traffic.ego_yaw is None:
+        raise ValueError("an ego model with a transient needs the traffic's ego_yaw state")
+    else:
+        rate, traffic.ego_yaw = ego.lagged_yaw_rate(speed, steer, traffic.ego_yaw)
     new_speed = (speed + ego.acceleration(pedal) * dt).clamp(0.0, MAX_SPEED)
     moved = torch.stack(
         [
