@@ -50,6 +50,7 @@ HOLD_FRAMES = 10  # 1 s each way: MetaDrive's car stays on its road surface
 SCENES = 50
 FRAMES = 150
 EGOS = ("kinematic", "metadrive", "metadrive_lag")
+MODELS = ("metadrive", "lookup")  # the yaw-rate traces each case summarises
 
 
 def rise_frames(rates: list[float], hold: int, share: float = 0.9) -> int:
@@ -107,34 +108,22 @@ def transient() -> list[dict]:
             trace.append(cars.step(rows, [(0.0, sign * s * STEERING_RANGE) for _, s in cases]))
     finally:
         cars.close()
-    ego = EgoDynamics.metadrive()
     out = []
     for row, (speed, steer) in enumerate(cases):
-        rates = _yaw_rates([0.0] + [frame[row][2] for frame in trace])
-        speeds = torch.tensor([speed] + [frame[row][3] for frame in trace[:-1]])
-        steers = torch.tensor([steer] * HOLD_FRAMES + [-steer] * HOLD_FRAMES)
-        lookup = ego.yaw_rate(speeds.double(), steers.double()).tolist()
-        out.append(
-            {
-                "speed": speed,
-                "steer": steer,
-                "metadrive": rates,
-                "metadrive_speeds": [frame[row][3] for frame in trace],
-                "lookup": lookup,
-                "rise_frames": {
-                    "metadrive": rise_frames(rates, HOLD_FRAMES),
-                    "lookup": rise_frames(lookup, HOLD_FRAMES),
-                },
-                "turn_back_frames": {
-                    "metadrive": turn_back_frames(rates, HOLD_FRAMES),
-                    "lookup": turn_back_frames(lookup, HOLD_FRAMES),
-                },
-                "reversal_ratio": {
-                    "metadrive": reversal_ratio(rates, HOLD_FRAMES),
-                    "lookup": reversal_ratio(lookup, HOLD_FRAMES),
-                },
-            }
-        )
+        case = {
+            "speed": speed,
+            "steer": steer,
+            "metadrive": _yaw_rates([0.0] + [frame[row][2] for frame in trace]),
+            "metadrive_speeds": [frame[row][3] for frame in trace],
+        }
+        case["lookup"] = lagged_rates(case, None)
+        for name, summary in (
+            ("rise_frames", rise_frames),
+            ("turn_back_frames", turn_back_frames),
+            ("reversal_ratio", reversal_ratio),
+        ):
+            case[name] = {model: summary(case[model], HOLD_FRAMES) for model in MODELS}
+        out.append(case)
     return out
 
 
